@@ -1,0 +1,35 @@
+# Set-up on a fresh machine needs only Python 3.11 and pip: every target creates .venv first.
+PY ?= python3.11
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: venv test test-all lint demo bench clean
+
+$(STAMP): pyproject.toml
+	@command -v $(PY) >/dev/null 2>&1 || { echo "python3.11 not found; set PY=/path/to/python3.11"; exit 1; }
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e '.[test]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+test: $(STAMP)
+	$(BIN)/ruff check jaxdrive kernels experiments tests
+	$(BIN)/python -m pytest
+
+test-all: $(STAMP)
+	$(BIN)/python -m pytest -m ''
+
+lint: $(STAMP)
+	$(BIN)/ruff check jaxdrive kernels experiments tests
+
+demo: $(STAMP)
+	$(BIN)/jaxdrive demo --out out
+
+bench: $(STAMP)
+	for f in experiments/bench/*.py; do $(BIN)/python $$f --json || exit 1; done
+
+clean:
+	rm -rf $(VENV) out .pytest_cache .ruff_cache

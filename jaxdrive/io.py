@@ -1,0 +1,67 @@
+"""Atomic file output: a run interrupted mid-write never leaves a half-written result."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+
+def _atomic(path, write, mode):
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, mode) as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def _default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    if hasattr(o, "__array__"):
+        return np.asarray(o).tolist()
+    raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+def to_jsonable(obj):
+    """Round-trip through json so numpy/jax scalars and arrays become plain Python values."""
+    return json.loads(json.dumps(obj, default=_default))
+
+
+def write_json(path, obj, indent=2):
+    return _atomic(path, lambda f: json.dump(obj, f, indent=indent, default=_default), "w")
+
+
+def write_text(path, text):
+    return _atomic(path, lambda f: f.write(text), "w")
+
+
+def write_bytes(path, data: bytes):
+    return _atomic(path, lambda f: f.write(data), "wb")
+
+
+def write_npz(path, **arrays):
+    return _atomic(path, lambda f: np.savez(f, **{k: np.asarray(v) for k, v in arrays.items()}), "wb")
+
+
+def save_figure(fig, path, dpi=120):
+    """Render a matplotlib figure to PNG/GIF-safe bytes and write them atomically."""
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format=Path(path).suffix.lstrip(".") or "png", dpi=dpi, bbox_inches="tight")
+    return write_bytes(path, buf.getvalue())

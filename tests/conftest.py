@@ -1,0 +1,9 @@
+import os
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+from hypothesis import settings  # noqa: E402
+
+settings.register_profile("jaxdrive", deadline=None, max_examples=25, print_blob=True)
+settings.load_profile("jaxdrive")
