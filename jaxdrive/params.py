@@ -147,13 +147,6 @@ class TyreParams(_Validated):
         self._need(v, "D", lambda x: (x > 0) & (x <= 2), "in (0, 2]")
         self._need(v, "E", lambda x: x <= 1, "<= 1")
 
-    @property
-    def peak_slip(self):
-        """s* = tan(pi / (2C)) / B (with S_h = 0)."""
-        import jax.numpy as jnp
-
-        return jnp.tan(jnp.pi / (2 * self.C)) / self.B + self.Sh
-
 
 # ORT gains of the authors' code for C_f = 42000, C_r = 81000, V_x = 15 m/s (SPEC.md §6).
 AUTHORS_G = (-3.46476, -0.742157, 1.13262, 4.63213)

@@ -1,0 +1,101 @@
+"""Tyre kernels: slips (6), Pacejka magic formula (7), combined-slip friction (8), load transfer (27)-(28),
+friction-limited rear force bounds (30). Pure JAX; any argument may be batched with vmap.
+
+Sign conventions (SPEC.md §3): s_x = (V_x - wR)/(wR) is negative when the wheel drives, and the friction
+force f_k = -(s_k/s) mu f_z points against the slip, so a driving wheel pushes the car forward.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+SLIP_EPS = 1e-6  # s = sqrt(sx^2 + sy^2 + eps^2): forces exactly 0 at zero slip, finite gradients
+SPEED_EPS = 0.1  # eq. (6) denominator regularisation max(wR, 0.1 m/s) [m/s]
+
+
+def slips(v_x, v_y, omega_r, speed_eps=SPEED_EPS):
+    """Longitudinal, lateral and combined slip of eq. (6), denominator max(wR, speed_eps)."""
+    den = jnp.maximum(omega_r, speed_eps)
+    s_x = (v_x - omega_r) / den
+    s_y = v_y / den
+    return s_x, s_y, combined_slip(s_x, s_y)
+
+
+def combined_slip(s_x, s_y):
+    """s = sqrt(s_x^2 + s_y^2), smoothed by SLIP_EPS so s > 0 and d s finite at zero slip."""
+    return jnp.sqrt(s_x * s_x + s_y * s_y + SLIP_EPS**2)
+
+
+def _mf_core(x, tyre):
+    bx = tyre.B * x
+    return tyre.D * jnp.sin(tyre.C * jnp.arctan(bx - tyre.E * (bx - jnp.arctan(bx))))
+
+
+def peak_slip(tyre, iters=12):
+    """Slip s* at the peak of eq. (7): tan(pi/2C)/B + S_h when E = 0, Newton on the E-term otherwise."""
+    t = jnp.tan(jnp.pi / (2.0 * tyre.C))
+    # solve u - E (u - atan u) = t for u = B s (monotone for E <= 1); u = t when E = 0
+    u = t * jnp.ones_like(jnp.asarray(tyre.E, dtype=jnp.result_type(float)))
+
+    def newton(u):
+        g = u - tyre.E * (u - jnp.arctan(u)) - t
+        dg = 1.0 - tyre.E * (1.0 - 1.0 / (1.0 + u * u))
+        return u - g / dg
+
+    for _ in range(iters):
+        u = newton(u)
+    return u / tyre.B + tyre.Sh
+
+
+def magic_formula(s, tyre, beyond_peak: str = "literal"):
+    """Friction coefficient mu(s) of eq. (7) [fix: atan(B S_E)]; "saturate" holds mu at its peak past s*."""
+    if beyond_peak not in ("literal", "saturate"):
+        raise ValueError(f"beyond_peak must be 'literal' or 'saturate', got {beyond_peak!r}")
+    se = s - tyre.Sh
+    if beyond_peak == "saturate":
+        se = jnp.minimum(se, peak_slip(tyre) - tyre.Sh)
+    return _mf_core(se, tyre) + tyre.Sv
+
+
+def friction_forces(s_x, s_y, f_z, tyre, beyond_peak: str = "literal"):
+    """Combined-slip friction forces (f_x, f_y) = -(s_k/s) mu(s) f_z of eq. (8)."""
+    s = combined_slip(s_x, s_y)
+    mu = magic_formula(s, tyre, beyond_peak)
+    scale = -mu * f_z / s
+    return scale * s_x, scale * s_y
+
+
+def cornering_stiffness(vehicle, tyre):
+    """Axle cornering stiffnesses C_f, C_r = B C D f_z (slope of eq. 7 at 0, static loads) [N/rad]."""
+    bcd = tyre.B * tyre.C * tyre.D
+    return bcd * vehicle.fz_front, bcd * vehicle.fz_rear
+
+
+def rear_normal_load(mu_rx, vehicle):
+    """Rear load with longitudinal transfer, eq. (27) solved with f_Rx = mu_Rx f_Rz: m g l_f/(L - h mu_Rx)."""
+    m_g = vehicle.mass * vehicle.gravity
+    return m_g * vehicle.lf / (vehicle.wheelbase - vehicle.cg_height * mu_rx)
+
+
+def rear_force_from_mu(mu_rx, vehicle):
+    """Rear longitudinal force for a given mu_Rx, eq. (28): m g l_f / (L/mu_Rx - h)."""
+    return mu_rx * rear_normal_load(mu_rx, vehicle)
+
+
+def rear_force_bounds(beta, vehicle, tyre):
+    """(f_upper, f_lower) of eq. (30): extreme rear forces with total slip |s| <= s* along s_y = (1+s_x) tan b.
+
+    Valid for |tan beta| < s*; beyond it the slip line leaves the circle on the braking side, so tan beta is
+    clipped to s* there (f_lower -> 0) and the bounds keep their signs (f_upper >= 0 >= f_lower).
+    """
+    s_star = peak_slip(tyre)
+    mu_star = tyre.D
+    t2 = jnp.minimum(jnp.tan(beta) ** 2, s_star**2)
+    sec2 = 1.0 + t2
+    q = jnp.sqrt(jnp.maximum(sec2 * s_star**2 - t2, 0.0))
+    m_g_lf = vehicle.mass * vehicle.gravity * vehicle.lf
+    L = vehicle.wheelbase
+    h = vehicle.cg_height
+    up = m_g_lf * mu_star * (q + t2) / (L * s_star * sec2 - h * mu_star * (q + t2))
+    lo = -m_g_lf * mu_star * (q - t2) / (L * s_star * sec2 + h * mu_star * (q - t2))
+    return jnp.maximum(up, 0.0), jnp.minimum(lo, 0.0)
