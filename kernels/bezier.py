@@ -1,0 +1,449 @@
+"""Bézier lane-change planning (Section IV, SPEC.md §4): evaluation, curvature, Algorithms 1 and 2, Thms 4.1-4.3.
+
+Pure JAX: every function is jit/vmap-able; sizes (sample counts, Bézier order) and flags (algorithm,
+variant) are static Python values, everything else may be traced.
+
+Frames
+------
+* **Global frame** (what callers see): (X, Y) right-handed, heading ψ measured counter-clockwise from +X,
+  so ψ = 0 drives along +X and +Y is to the left. Curvature κ = dψ/ds, positive when turning left.
+  A lane change starts at ``start = (X0, Y0, ψ0)`` and ends at
+  ``(X0, Y0) + L·(cos ψ0, sin ψ0) + side·W·(−sin ψ0, cos ψ0)``: ``side = +1`` is a *left* lane change,
+  ``side = −1`` a right one; L is the longitudinal length of the manoeuvre.
+* **Paper frame** (internal only, Figs. 5-7): y along the lane, x lateral (+x to the right of travel).
+  Control points are built there exactly as in the paper and mapped to the lane frame by
+  (x, y) → (u, v) = (y, −x) (u along the lane, v to the left), then rigidly to the global frame.
+
+Paths are lists of Bézier *pieces*: an array ``(n_pieces, order + 1, 2)`` of global control points, each
+piece parameterised on t ∈ [0, 1]. Algorithm 1 gives 2 quadratic pieces, Algorithm 2 gives 4 quartic pieces
+(the Fig. 7 reflections of the two halves of the base quartic, split by de Casteljau at t = ½).
+
+Corrections of the printed paper used here (each checked by brute force in tests/test_bezier.py):
+Theorem 4.1 ``tan ψ* = (√(8T²+9) − 3)/(4T)``; Algorithm 1 ``|P0M| = W/(4 sin φ)``, ``L = W/(2 tan φ)``;
+eq. (17) and eq. (21) as in SPEC.md; Algorithm 2 ``variant="corrected"`` uses the true tangent at t = ½.
+"""
+
+from __future__ import annotations
+
+from math import comb
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+SQRT3 = 3.0**0.5
+ALG1_KAPPA_W_LIMIT = 6.0 * SQRT3  # sup over φ of W·κ*(φ) for Algorithm 1 (φ → π/2)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Generic Bézier curves
+# ----------------------------------------------------------------------------------------------------------
+def bernstein(order: int, t):
+    """Bernstein basis B_i^n(t), i = 0..n (eq. 13), stacked on the last axis."""
+    t = jnp.asarray(t)
+    return jnp.stack([comb(order, i) * t**i * (1.0 - t) ** (order - i) for i in range(order + 1)], axis=-1)
+
+
+def derivative_points(ctrl):
+    """Control points of the derivative curve: n·(P_{i+1} − P_i) (order n−1)."""
+    n = ctrl.shape[-2] - 1
+    return n * (ctrl[..., 1:, :] - ctrl[..., :-1, :])
+
+
+def bezier_point(ctrl, t):
+    """γ(t) = Σ B_i^n(t) P_i (eqs. 10, 13) for control points ctrl (n+1, dim) and scalar/array t."""
+    ctrl = jnp.asarray(ctrl)
+    if ctrl.shape[0] == 1:
+        return jnp.broadcast_to(ctrl[0], jnp.shape(t) + ctrl.shape[1:])
+    return bernstein(ctrl.shape[0] - 1, t) @ ctrl
+
+
+def bezier_derivatives(ctrl, t, k: int = 2):
+    """(γ, γ', ..., γ^(k)) at t; derivatives of order > n are zero."""
+    ctrl = jnp.asarray(ctrl)
+    out = [bezier_point(ctrl, t)]
+    c = ctrl
+    for _ in range(k):
+        if c.shape[0] > 1:
+            c = derivative_points(c)
+            out.append(bezier_point(c, t))
+        else:
+            out.append(jnp.zeros_like(out[0]))
+    return tuple(out)
+
+
+def cross2(a, b):
+    """z-component of the planar cross product a × b."""
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def signed_curvature(d1, d2):
+    """κ = (γ' × γ'')/|γ'|³ (eq. 11/15 without the absolute value; positive = turning left)."""
+    sp = jnp.sqrt(jnp.sum(d1 * d1, axis=-1))
+    return cross2(d1, d2) / jnp.maximum(sp, 1e-30) ** 3
+
+
+def bezier_curvature(ctrl, t):
+    """Signed curvature of a planar Bézier curve at t."""
+    _, d1, d2 = bezier_derivatives(ctrl, t, 2)
+    return signed_curvature(d1, d2)
+
+
+def bezier_heading(ctrl, t):
+    """Tangent direction atan2(γ'_y, γ'_x) at t (wrapped to (−π, π])."""
+    d1 = bezier_derivatives(ctrl, t, 1)[1]
+    return jnp.arctan2(d1[..., 1], d1[..., 0])
+
+
+_GL_X = (-0.9061798459386640, -0.5384693101056831, 0.0, 0.5384693101056831, 0.9061798459386640)
+_GL_W = (0.2369268850561891, 0.4786286704993665, 0.5688888888888889, 0.4786286704993665, 0.2369268850561891)
+
+
+def _gauss_legendre(a, b):
+    """5-point Gauss-Legendre nodes and weights on [a, b] (broadcast over a, b)."""
+    x = jnp.asarray(_GL_X)
+    w = jnp.asarray(_GL_W)
+    a = jnp.asarray(a)[..., None]
+    b = jnp.asarray(b)[..., None]
+    return 0.5 * (a + b) + 0.5 * (b - a) * x, 0.5 * (b - a) * w
+
+
+def arc_length(ctrl, t0=0.0, t1=1.0, n_sub: int = 16):
+    """∫_{t0}^{t1} |γ'(t)| dt by composite 5-point Gauss-Legendre over n_sub sub-intervals."""
+    edges = t0 + (t1 - t0) * jnp.linspace(0.0, 1.0, n_sub + 1)
+    nodes, w = _gauss_legendre(edges[:-1], edges[1:])
+    d1 = bezier_derivatives(ctrl, nodes, 1)[1]
+    return jnp.sum(w * jnp.sqrt(jnp.sum(d1 * d1, axis=-1)))
+
+
+def de_casteljau_split(ctrl, t=0.5):
+    """Split a Bézier curve at t: control points of the pieces on [0, t] and [t, 1]."""
+    pts = jnp.asarray(ctrl)
+    left, right = [pts[0]], [pts[-1]]
+    while pts.shape[0] > 1:
+        pts = (1.0 - t) * pts[:-1] + t * pts[1:]
+        left.append(pts[0])
+        right.append(pts[-1])
+    return jnp.stack(left), jnp.stack(right[::-1])
+
+
+def rotate(points, angle):
+    """Rotate points (..., 2) counter-clockwise by angle about the origin."""
+    c, s = jnp.cos(angle), jnp.sin(angle)
+    return jnp.stack([c * points[..., 0] - s * points[..., 1], s * points[..., 0] + c * points[..., 1]], -1)
+
+
+def paper_to_global(points, start):
+    """Paper frame (x lateral to the right, y along the lane) → lane frame (u, v) = (y, −x) → global frame."""
+    start = jnp.asarray(start)
+    lane = jnp.stack([points[..., 1], -points[..., 0]], axis=-1)
+    return start[:2] + rotate(lane, start[2])
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Theorem 4.1 and Algorithm 1: joint quadratic Bézier curves
+# ----------------------------------------------------------------------------------------------------------
+def theorem41_psi(phi):
+    """ψ = ∠NMP1* of Thm 4.1 [fix]: tan ψ = (√(8T²+9) − 3)/(4T), T = tan φ (stable form 2T/(√(8T²+9)+3))."""
+    T = jnp.tan(phi)
+    return jnp.arctan(2.0 * T / (jnp.sqrt(8.0 * T * T + 9.0) + 3.0))
+
+
+def theorem41_kappa(phi, width):
+    """Minimal maximum curvature κ* = 3 tan ψ / (|P0M| cos ψ), |P0M| = W/(4 sin φ) (eq. 12 [fix])."""
+    psi = theorem41_psi(phi)
+    return 12.0 * jnp.sin(phi) * jnp.tan(psi) / (width * jnp.cos(psi))
+
+
+def theorem41_p1(width, L):
+    """Optimal P1* = (0, L/2 + (W/4) tan(φ − ψ)) on segment AN for P0 = 0, P2 = (W/2, L) (Thm 4.1, paper frame)."""
+    phi = jnp.arctan(width / (2.0 * L))
+    psi = theorem41_psi(phi)
+    return jnp.stack([jnp.zeros_like(L), L / 2.0 + 0.25 * width * jnp.tan(phi - psi)])
+
+
+def algorithm1_phi(width, kappa_max, n_bisect: int = 40, n_newton: int = 3):
+    """Solve κ*(φ) = κ̄_max for φ ∈ (0, π/2) (Alg. 1 step 1): fixed bisection, then Newton steps (differentiable).
+
+    Returns NaN when κ̄_max·W ≥ 6√3 (no joint-quadratic path exists) or the inputs are not positive.
+    """
+    width = jnp.asarray(width, dtype=jnp.result_type(float))
+    kappa_max = jnp.asarray(kappa_max, dtype=width.dtype)
+    target = jnp.clip(width * kappa_max, 1e-12, ALG1_KAPPA_W_LIMIT * (1 - 1e-6))
+    g = lambda phi: theorem41_kappa(phi, 1.0) - target  # W·κ*(φ) − W·κ̄, increasing in φ
+
+    def body(_, lohi):
+        lo, hi = lohi
+        mid = 0.5 * (lo + hi)
+        up = g(mid) > 0
+        return jnp.where(up, lo, mid), jnp.where(up, mid, hi)
+
+    lo, hi = jax.lax.fori_loop(0, n_bisect, body, (jnp.zeros_like(target), jnp.full_like(target, jnp.pi / 2)))
+    phi = jax.lax.stop_gradient(0.5 * (lo + hi))
+    dg = jax.grad(lambda p: g(p))
+    for _ in range(n_newton):
+        phi = jnp.clip(phi - g(phi) / dg(phi), 1e-9, jnp.pi / 2 - 1e-9)
+    ok = (width > 0) & (kappa_max > 0) & (width * kappa_max < ALG1_KAPPA_W_LIMIT)
+    return jnp.where(ok, phi, jnp.nan)
+
+
+class Alg1Plan(NamedTuple):
+    """Algorithm 1 output: 2 quadratic pieces (global frame) and the parameters of Fig. 5."""
+
+    pieces: jax.Array  # (2, 3, 2)
+    phi: jax.Array  # ∠P2P0D
+    psi: jax.Array  # ∠NMP1*
+    L: jax.Array  # distance along the lane from P0 to the joint P2 (total longitudinal length 2L)
+    P1: jax.Array  # (2,) optimal P1* in the paper frame
+
+
+def algorithm1(width, kappa_max, side=1.0, start=(0.0, 0.0, 0.0)):
+    """Algorithm 1 [fix]: joint quadratic Bézier lane change with max curvature κ̄_max (Thm 4.1, eq. 12)."""
+    width = jnp.asarray(width, dtype=jnp.result_type(float))
+    phi = algorithm1_phi(width, kappa_max)
+    psi = theorem41_psi(phi)
+    L = width / (2.0 * jnp.tan(phi))
+    sp = -jnp.sign(jnp.asarray(side, width.dtype))  # paper-frame lateral sign (+x is right of travel)
+    P0 = jnp.zeros(2, width.dtype)
+    P1 = jnp.stack([jnp.zeros_like(L), L / 2.0 + 0.25 * width * jnp.tan(phi - psi)])
+    P2 = jnp.stack([sp * width / 2.0, L])
+    first = jnp.stack([P0, P1, P2])
+    end = jnp.stack([sp * width, 2.0 * L])
+    second = end - first[::-1]  # point reflection through P2, traversed forward (Alg. 1 step 5)
+    pieces = paper_to_global(jnp.stack([first, second]), jnp.asarray(start, width.dtype))
+    return Alg1Plan(pieces, phi, psi, L, P1)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Fourth-order symmetric Bézier: Theorems 4.2, 4.3 and Algorithm 2
+# ----------------------------------------------------------------------------------------------------------
+def symmetric_quartic(p0, delta, p4):
+    """Control points of the symmetric quartic: P1 = P0+Δ, P2 = (P0+P4)/2, P3 = P4−Δ (eq. 14)."""
+    p0, delta, p4 = jnp.asarray(p0), jnp.asarray(delta), jnp.asarray(p4)
+    return jnp.stack([p0, p0 + delta, 0.5 * (p0 + p4), p4 - delta, p4])
+
+
+def theorem42_F(x, delta, q):
+    """F(x) = 16[90|Γ|²x² − (27|Γ|² − 24Δ·Γ)x − (2|Δ|² + 9Δ·Γ)], sign of dκ/dt on t ∈ [0, ½] (eq. 17 [fix])."""
+    G = 0.5 * q - 2.0 * delta
+    gg, dg, dd = jnp.dot(G, G), jnp.dot(delta, G), jnp.dot(delta, delta)
+    return 16.0 * (90.0 * gg * x**2 - (27.0 * gg - 24.0 * dg) * x - (2.0 * dd + 9.0 * dg))
+
+
+def theorem42_max_curvature(delta, q):
+    """Closed-form max |κ| of the symmetric quartic (Thm 4.2, eqs. 15, 19): κ(0) if |Δ| ≤ 9L/32, else κ(t*).
+
+    delta = Δ = P1 − P0, q = Q = P4 − P0; L = projection of Q on Δ. Returns (kappa_max, t_star, monotone).
+    """
+    delta, q = jnp.asarray(delta), jnp.asarray(q)
+    nd = jnp.sqrt(jnp.dot(delta, delta))
+    L = jnp.dot(q, delta) / nd
+    monotone = nd <= 9.0 * L / 32.0
+    G = 0.5 * q - 2.0 * delta
+    gg, dg, dd = jnp.dot(G, G), jnp.dot(delta, G), jnp.dot(delta, delta)
+    a, b, c = 90.0 * gg, 27.0 * gg - 24.0 * dg, 2.0 * dd + 9.0 * dg
+    x_star = (b - jnp.sqrt(jnp.maximum(b * b + 4.0 * a * c, 0.0))) / (2.0 * a)  # smaller root (eq. 19)
+    x_star = jnp.clip(x_star, 0.0, 0.25)
+    t_root = 0.5 * (1.0 - jnp.sqrt(jnp.maximum(1.0 - 4.0 * x_star, 0.0)))
+    t_star = jnp.where(monotone, 0.0, t_root)
+    x = t_star * (1.0 - t_star)
+    d1 = 4.0 * delta + 12.0 * x * G
+    k = 24.0 * (1.0 - 2.0 * t_star) * jnp.abs(cross2(delta, q)) / jnp.sqrt(jnp.dot(d1, d1)) ** 3
+    k0 = 3.0 * jnp.abs(cross2(delta, q)) / (8.0 * nd**3)
+    return jnp.where(monotone, k0, k), t_star, monotone
+
+
+def jerk_energy(ctrl):
+    """∫₀¹ |γ'''|² dt = 48|Q0|² + 144|Q1|² for a quartic (eq. 21 [fix]); Q0 = P0−4P1+6P2−4P3+P4, Q1 = −P0+2P1−2P3+P4."""
+    P = jnp.asarray(ctrl)
+    Q0 = P[0] - 4 * P[1] + 6 * P[2] - 4 * P[3] + P[4]
+    Q1 = -P[0] + 2 * P[1] - 2 * P[3] + P[4]
+    return 48.0 * jnp.dot(Q0, Q0) + 144.0 * jnp.dot(Q1, Q1)
+
+
+def theorem43_delta(p0, p4, direction):
+    """Minimum-jerk Δ* along the unit start direction: |Δ*| = L/4, L = (P4−P0)·direction (Thm 4.3)."""
+    u = jnp.asarray(direction) / jnp.linalg.norm(jnp.asarray(direction))
+    return 0.25 * jnp.dot(jnp.asarray(p4) - jnp.asarray(p0), u) * u
+
+
+class Alg2Plan(NamedTuple):
+    """Algorithm 2 output: 4 quartic pieces (global frame) and the parameters of step 1-3."""
+
+    pieces: jax.Array  # (4, 5, 2)
+    K: jax.Array  # L / W
+    L: jax.Array  # longitudinal length of the whole manoeuvre
+    d: jax.Array  # lateral extent of the base quartic
+    ell: jax.Array  # longitudinal extent of the base quartic
+    theta: jax.Array  # rotation: the path is rotated by ∓(π/2 − θ)
+    base: jax.Array  # (5, 2) base quartic P0..P4 in the paper frame
+
+
+def algorithm2_params(width, kappa_max, variant: str = "corrected"):
+    """Algorithm 2 steps 1-3: (K, L, d, ℓ, θ) for lane width W and max curvature κ̄_max (SPEC §4)."""
+    width = jnp.asarray(width, dtype=jnp.result_type(float))
+    kappa_max = jnp.asarray(kappa_max, dtype=width.dtype)
+    c = {"corrected": 256.0, "paper": 144.0}[variant]
+    a = c / (width * kappa_max) ** 2
+    K = jnp.sqrt(0.5 * a / (jnp.sqrt(1.0 + a) + 1.0))  # √((√(1+a) − 1)/2), cancellation-free
+    s = jnp.sqrt(1.0 + K * K)
+    if variant == "corrected":
+        d = s * width / (3.0 * K)
+        ell = 1.5 * K * d
+    else:
+        d = s * width / (4.0 * K)
+        ell = 2.0 * K * d
+    theta = jnp.arctan(K)  # = atan(ℓ/(2d)) for "paper", atan(2ℓ/(3d)) for "corrected"
+    return K, K * width, d, ell, theta
+
+
+def algorithm2(width, kappa_max, side=1.0, start=(0.0, 0.0, 0.0), variant: str = "corrected"):
+    """Algorithm 2: symmetric quartic with Δ = (0, ℓ/4) (Thm 4.3), Fig. 7 end reflections, translation, rotation."""
+    width = jnp.asarray(width, dtype=jnp.result_type(float))
+    K, L, d, ell, theta = algorithm2_params(width, kappa_max, variant)
+    sp = -jnp.sign(jnp.asarray(side, width.dtype))  # paper "±": +1 = towards +x (right of travel)
+    zero = jnp.zeros_like(d)
+    base = symmetric_quartic(jnp.stack([zero, zero]), jnp.stack([zero, ell / 4.0]), jnp.stack([sp * d, ell]))
+    h1, h2 = de_casteljau_split(base, 0.5)
+    refl0 = jnp.array([1.0, -1.0])  # (x, y) → (x, −y): axis through P0 along i (step 8)
+    piece_a = h1[::-1] * refl0  # γ̂(0.5 − 2τ) mirrored, τ ∈ [0, ¼)
+    piece_d = h2[::-1] * refl0 + jnp.stack([zero, 2.0 * ell])  # (x, 2ℓ − y), τ ∈ (¾, 1]
+    zeta = jnp.stack([piece_a, h1, h2, piece_d])
+    zeta = zeta + jnp.stack([-sp * d / 2.0, ell / 2.0])  # step 9 (A = origin of the paper frame)
+    zeta = rotate(zeta, -sp * (jnp.pi / 2.0 - theta))  # step 10, about A
+    pieces = paper_to_global(zeta, jnp.asarray(start, width.dtype))
+    return Alg2Plan(pieces, K, L, d, ell, theta, base)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Path tables and projection
+# ----------------------------------------------------------------------------------------------------------
+class PathTable(NamedTuple):
+    """A path sampled on a fixed grid (pytree; arrays of shape (N,) unless noted), global frame.
+
+    x, y: position; heading: tangent angle (continuous/unwrapped); curvature: signed κ (left > 0);
+    s: arc length from the table's first sample; start/end: (3,) poses (x, y, ψ) of the manoeuvre's first and
+    last point; s_begin/s_end: arc length at which the manoeuvre (the Bézier part) begins and ends;
+    length: total arc length s[-1] (lead-in + manoeuvre + lead-out).
+    """
+
+    x: jax.Array
+    y: jax.Array
+    heading: jax.Array
+    curvature: jax.Array
+    s: jax.Array
+    start: jax.Array
+    end: jax.Array
+    s_begin: jax.Array
+    s_end: jax.Array
+    length: jax.Array
+
+
+def _unwrap(a):
+    d = jnp.diff(a)
+    d = (d + jnp.pi) % (2 * jnp.pi) - jnp.pi
+    return jnp.concatenate([a[:1], a[0] + jnp.cumsum(d)])
+
+
+def path_table(pieces, n: int = 2001, lead_in=0.0, lead_out=0.0, n_lead: int = 8):
+    """Sample Bézier pieces (P, order+1, 2) on n points (uniform in the piece parameter; samples fall on the
+    joints when (n − 1) is a multiple of P) plus n_lead straight samples of length lead_in before and lead_out
+    after along the end tangents. Table length N = n + 2·n_lead."""
+    pieces = jnp.asarray(pieces)
+    P = pieces.shape[0]
+    u = jnp.linspace(0.0, float(P), n)
+    idx = jnp.minimum(jnp.floor(u).astype(jnp.int32), P - 1)
+    t = u - idx
+    pos, d1, d2 = jax.vmap(lambda c, tt: bezier_derivatives(c, tt, 2))(pieces[idx], t)
+    kap = signed_curvature(d1, d2)
+    head = _unwrap(jnp.arctan2(d1[:, 1], d1[:, 0]))
+    # arc length between consecutive samples (Gauss-Legendre on each interval, within its piece)
+    mid_idx = jnp.minimum(jnp.floor(0.5 * (u[:-1] + u[1:])).astype(jnp.int32), P - 1)
+    ta, tb = u[:-1] - mid_idx, u[1:] - mid_idx
+    nodes, w = _gauss_legendre(ta, tb)
+    dn = jax.vmap(lambda c, tt: bezier_derivatives(c, tt, 1)[1])(pieces[mid_idx], nodes)
+    ds = jnp.sum(w * jnp.sqrt(jnp.sum(dn * dn, axis=-1)), axis=-1)
+    s_curve = jnp.concatenate([jnp.zeros(1, ds.dtype), jnp.cumsum(ds)])
+    lead_in = jnp.asarray(lead_in, pos.dtype)
+    lead_out = jnp.asarray(lead_out, pos.dtype)
+    h0, h1 = head[0], head[-1]
+    e0 = jnp.stack([jnp.cos(h0), jnp.sin(h0)])
+    e1 = jnp.stack([jnp.cos(h1), jnp.sin(h1)])
+    f_in = jnp.arange(n_lead, 0, -1, dtype=pos.dtype) / max(n_lead, 1)  # 1 .. 1/n_lead (start excluded)
+    f_out = jnp.arange(1, n_lead + 1, dtype=pos.dtype) / max(n_lead, 1)
+    pin = pos[0] - (lead_in * f_in)[:, None] * e0
+    pout = pos[-1] + (lead_out * f_out)[:, None] * e1
+    xy = jnp.concatenate([pin, pos, pout])
+    heading = jnp.concatenate([jnp.full(n_lead, h0), head, jnp.full(n_lead, h1)])
+    curvature = jnp.concatenate([jnp.zeros(n_lead, kap.dtype), kap, jnp.zeros(n_lead, kap.dtype)])
+    s = jnp.concatenate([lead_in * (1.0 - f_in), lead_in + s_curve, lead_in + s_curve[-1] + lead_out * f_out])
+    start = jnp.concatenate([pos[0], h0[None]])
+    end = jnp.concatenate([pos[-1], h1[None]])
+    return PathTable(xy[:, 0], xy[:, 1], heading, curvature, s, start, end, lead_in,
+                     lead_in + s_curve[-1], s[-1])
+
+
+def lane_change(width, kappa_max, algorithm: str = "quartic", variant: str = "corrected", side=1.0,
+                start=(0.0, 0.0, 0.0)):
+    """Plan one lane change: Algorithm 2 (algorithm="quartic") or Algorithm 1 ("quadratic")."""
+    if algorithm == "quartic":
+        return algorithm2(width, kappa_max, side, start, variant)
+    if algorithm == "quadratic":
+        if variant != "corrected":
+            raise ValueError("Algorithm 1 is only implemented in its corrected form")
+        return algorithm1(width, kappa_max, side, start)
+    raise ValueError(f"unknown algorithm {algorithm!r}")
+
+
+def lane_change_table(width, kappa_max, *, algorithm: str = "quartic", variant: str = "corrected", side=1.0,
+                      start=(0.0, 0.0, 0.0), n: int = 2001, lead_in=0.0, lead_out=0.0, n_lead: int = 8):
+    """Plan a lane change and sample it: PathTable of n + 2·n_lead points (no input validation; NaN if infeasible)."""
+    plan = lane_change(width, kappa_max, algorithm, variant, side, start)
+    return path_table(plan.pieces, n=n, lead_in=lead_in, lead_out=lead_out, n_lead=n_lead)
+
+
+class Projection(NamedTuple):
+    """Nearest point of a path to a query point."""
+
+    s: jax.Array  # arc length of the foot point (extrapolated < 0 / > length beyond the table's ends)
+    lateral_error: jax.Array  # signed distance, positive when the point is LEFT of the path
+    heading: jax.Array  # path heading ψ_t at the foot point
+    curvature: jax.Array  # path curvature ρ_ref at the foot point
+    index: jax.Array  # table segment [index, index+1] holding the foot point
+
+
+def project(table: PathTable, point) -> Projection:
+    """Project a point onto the table's polyline (exact nearest point over all segments, linear interpolation
+    of s/heading/curvature inside the segment; straight extrapolation past both ends)."""
+    p = jnp.asarray(point)
+    xy = jnp.stack([table.x, table.y], axis=-1)
+    A, B = xy[:-1], xy[1:]
+    AB = B - A
+    len2 = jnp.sum(AB * AB, axis=-1)
+    safe = jnp.maximum(len2, 1e-24)
+    lam = jnp.clip(jnp.sum((p - A) * AB, axis=-1) / safe, 0.0, 1.0)
+    lam = jnp.where(len2 > 1e-24, lam, 0.0)
+    foot = A + lam[:, None] * AB
+    dist2 = jnp.sum((p - foot) ** 2, axis=-1)
+    # rays past the ends, along the end headings
+    e0 = jnp.stack([jnp.cos(table.heading[0]), jnp.sin(table.heading[0])])
+    e1 = jnp.stack([jnp.cos(table.heading[-1]), jnp.sin(table.heading[-1])])
+    a0 = jnp.minimum(jnp.dot(p - xy[0], e0), 0.0)
+    a1 = jnp.maximum(jnp.dot(p - xy[-1], e1), 0.0)
+    r0, r1 = xy[0] + a0 * e0, xy[-1] + a1 * e1
+    d0, d1 = jnp.sum((p - r0) ** 2), jnp.sum((p - r1) ** 2)
+    k = jnp.argmin(dist2)
+    seg_dir = jnp.where(len2[k] > 1e-24, AB[k] / jnp.sqrt(safe[k]),
+                        jnp.stack([jnp.cos(table.heading[k]), jnp.sin(table.heading[k])]))
+    lk = lam[k]
+    lerp = lambda v: v[k] + lk * (v[k + 1] - v[k])
+    cand = (lerp(table.s), cross2(seg_dir, p - foot[k]), lerp(table.heading), lerp(table.curvature))
+    best = jnp.minimum(dist2[k], jnp.minimum(d0, d1))
+    use0 = (d0 <= best) & (d0 < dist2[k]) & (a0 < 0)
+    use1 = (d1 <= best) & (d1 < dist2[k]) & (a1 > 0) & ~use0
+    s = jnp.where(use0, a0, jnp.where(use1, table.s[-1] + a1, cand[0]))
+    lat = jnp.where(use0, cross2(e0, p - r0), jnp.where(use1, cross2(e1, p - r1), cand[1]))
+    head = jnp.where(use0, table.heading[0], jnp.where(use1, table.heading[-1], cand[2]))
+    kap = jnp.where(use0 | use1, 0.0, cand[3])
+    index = jnp.where(use0, 0, jnp.where(use1, xy.shape[0] - 2, k))
+    return Projection(s, lat, head, kap, index)
