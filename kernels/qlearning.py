@@ -1,0 +1,180 @@
+"""Batched tabular Q-learning on the traffic MDP (SPEC §1) and exact value iteration on the expected-state model.
+
+One learner = one Q table (3, 320, 5) fed by N parallel rollouts. Simultaneous updates of the same (s, a)
+are combined by averaging: all N transitions of a step read the same Q, the TD targets of the k visitors
+of (s, a) are summed with a scatter-add and divided by k, and one α-step is taken toward the mean:
+``Q ← Q + α (mean target − Q)``. It is deterministic and independent of the order of the rollouts in the
+batch (up to float rounding of the sum); with N = 1 it is textbook Q-learning. Independent learners (seeds,
+weights, hyper-parameters) are batched by ``vmap`` over ``LearnerState`` and ``MDPParams``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import traffic as T
+
+N_SA = 3 * T.N_STATES * T.N_ACTIONS
+
+
+class EnvState(NamedTuple):
+    occ: jax.Array  # uint32 window bitmask
+    lane: jax.Array  # int32 HV lane
+    t: jax.Array  # int32 step within the episode
+    phase: jax.Array  # int32 curvature phase
+
+
+class LearnerState(NamedTuple):
+    q: jax.Array  # (3, 320, 5) float32
+    visits: jax.Array  # (3, 320, 5) int32 update counts
+    env: EnvState  # leaves with leading axis N
+    seeds: jax.Array  # (N,) uint32 per-rollout PRNG seeds
+    step: jax.Array  # int32 global step counter (transitions = step · N)
+    episodes: jax.Array  # int32 finished episodes
+
+
+def init_learner(key, n_envs: int, params, n_lanes: int) -> LearnerState:
+    """Zero Q table and N freshly reset rollouts; all randomness derives from ``key``."""
+    s0 = jax.random.bits(key, (), jnp.uint32)
+    seeds = T.hash32(s0 ^ T.hash32(jnp.arange(1, n_envs + 1, dtype=jnp.uint32)))
+    words = jax.vmap(lambda sd: T.rand_words(sd ^ jnp.uint32(0xA511E9B3), 0, T.n_words(n_lanes)))(seeds)
+    occ, lane, phase = jax.vmap(lambda w: T.reset(w, params.init_density, n_lanes, params.kappa_period))(words)
+    env = EnvState(occ, lane, jnp.zeros(n_envs, jnp.int32), phase)
+    z = jnp.zeros((3, T.N_STATES, T.N_ACTIONS))
+    return LearnerState(z.astype(jnp.float32), z.astype(jnp.int32), env, seeds, jnp.int32(0), jnp.int32(0))
+
+
+def epsilon_greedy(qs, u_explore, u_pick, epsilon):
+    """ε-greedy [code]: w.p. 1-ε uniform among argmax actions, w.p. ε uniform among the others."""
+    greedy = qs >= jnp.max(qs)
+    others = ~greedy
+    explore = (u_explore < jnp.round(epsilon * 65536.0)) & jnp.any(others)
+    m = jnp.where(explore, others, greedy)
+    k = T._uniform_int(u_pick, jnp.sum(m))
+    return jnp.argmax(jnp.cumsum(m) > k).astype(jnp.int32)
+
+
+def rollout_step(q, env: EnvState, seed, step, params, n_lanes: int, bootstrap: str = "expected"):
+    """One transition of one rollout → (flat (κ,s,a) index, TD target, next EnvState, episode done)."""
+    words = T.rand_words(seed, step, T.n_words(n_lanes))
+    u = T._halves(words)
+    kappa = T.kappa_mode(env.t, env.phase, params.kappa_period)
+    fam = T.family(env.lane, n_lanes)
+    b = T.neighbour_bits(env.occ, env.lane, n_lanes)
+    s = T.encode(b, fam)
+    a = epsilon_greedy(q[kappa, s], u[0], u[1], params.epsilon)
+    phi = T.features(b, fam, a, kappa, env.lane)
+    r = jnp.dot(params.weights.astype(jnp.float32), phi)
+    bad = phi[8] > 0
+    occ2, lane2 = T.env_step(env.occ, env.lane, a, words, params.tv_probs, n_lanes)
+    t2 = env.t + 1
+    if bootstrap == "expected":
+        bn, ln = T.expected_next(b, env.lane, a, n_lanes)
+        sn, kn = T.encode(bn, T.family(ln, n_lanes)), kappa
+    elif bootstrap == "sampled":
+        sn, kn = T.state_index(occ2, lane2, n_lanes), T.kappa_mode(t2, env.phase, params.kappa_period)
+    else:
+        raise ValueError(f"bootstrap must be 'expected' or 'sampled', got {bootstrap!r}")
+    target = r + params.gamma * jnp.where(bad, 0.0, jnp.max(q[kn, sn]))
+    done = bad | (t2 >= params.episode_len)
+    ro, rl, rp = T.reset(words, params.init_density, n_lanes, params.kappa_period)
+    nxt = EnvState(jnp.where(done, ro, occ2), jnp.where(done, rl, lane2), jnp.where(done, 0, t2),
+                   jnp.where(done, rp, env.phase))
+    sa = (kappa * T.N_STATES + s) * T.N_ACTIONS + a
+    return sa, target.astype(jnp.float32), nxt, done
+
+
+def combine_updates(q, sa, target, alpha):
+    """Average the TD targets of all simultaneous visitors of each (κ,s,a), then one α-step → (q', counts)."""
+    qf = q.reshape(-1)
+    tsum = jnp.zeros(N_SA, jnp.float32).at[sa].add(target)
+    cnt = jnp.zeros(N_SA, jnp.int32).at[sa].add(1)
+    mean = tsum / jnp.maximum(cnt, 1).astype(jnp.float32)
+    qf = jnp.where(cnt > 0, qf + alpha * (mean - qf), qf)
+    return qf.reshape(q.shape), cnt.reshape(q.shape)
+
+
+def learner_step(state: LearnerState, params, n_lanes: int, bootstrap: str = "expected") -> LearnerState:
+    """One synchronous step of all N rollouts and the combined Q update."""
+    sa, target, env, done = jax.vmap(rollout_step, in_axes=(None, 0, 0, None, None, None, None))(
+        state.q, state.env, state.seeds, state.step, params, n_lanes, bootstrap)
+    q, cnt = combine_updates(state.q, sa, target, params.alpha)
+    return LearnerState(q, state.visits + cnt, env, state.seeds, state.step + 1,
+                        state.episodes + jnp.sum(done.astype(jnp.int32)))
+
+
+def train_steps(state: LearnerState, params, n_steps: int, n_lanes: int, bootstrap: str = "expected"):
+    """``n_steps`` learner steps as one lax.scan (jit with n_steps, n_lanes, bootstrap static)."""
+    def body(st, _):
+        return learner_step(st, params, n_lanes, bootstrap), None
+
+    return jax.lax.scan(body, state, None, length=n_steps)[0]
+
+
+def greedy_policy(q, visits=None):
+    """Greedy action per (κ, s) (first argmax), -1 where the state was never visited."""
+    a = jnp.argmax(q, axis=-1).astype(jnp.int32)
+    if visits is None:
+        return a
+    return jnp.where(jnp.sum(visits, axis=-1) > 0, a, -1)
+
+
+# -------------------------------------------------------------------------------- exact solution
+
+def expected_model(n_lanes: int):
+    """Deterministic expected-state model over (lane, b): next state index, unsafe flag, family → arrays.
+
+    Returns (next_lane, next_b, bad, fam) each (n_lanes, 256, 5) plus masked b (n_lanes, 256).
+    """
+    lanes = jnp.arange(n_lanes)[:, None, None]
+    b = jnp.arange(256)[None, :, None]
+    a = jnp.arange(T.N_ACTIONS)[None, None, :]
+    fam = T.family(lanes, n_lanes)
+    left_mask = 0b01101011  # cells existing in the left-edge family: FC FR R BC BR
+    right_mask = 0b11010110  # FL FC L BL BC
+    b = jnp.where(fam == 0, b & left_mask, jnp.where(fam == 2, b & right_mask, b))
+    b = jnp.broadcast_to(b, (n_lanes, 256, T.N_ACTIONS))
+    bn, ln = T.expected_next(b, jnp.broadcast_to(lanes, b.shape), a, n_lanes)
+    bad = T.unsafe(b, fam, a)
+    return ln, bn, bad, jnp.broadcast_to(fam, b.shape), b
+
+
+def value_iteration(weights, gamma, n_lanes: int, iters: int = 200):
+    """Exact optimal Q(κ, lane, b, a) of the expected-state model (SPEC §1 "Exact solution").
+
+    The dtype follows ``weights`` (pass float64 under ``jax.experimental.enable_x64`` for 1e-9 accuracy).
+    """
+    w = jnp.asarray(weights)
+    ln, bn, bad, fam, b = expected_model(n_lanes)
+    a = jnp.arange(T.N_ACTIONS)[None, None, :]
+    r = jnp.stack([jnp.tensordot(T.features(b, fam, a, k).transpose(1, 2, 3, 0).astype(w.dtype), w, 1)
+                   for k in range(3)])  # (3, n, 256, 5)
+    keep = (~bad).astype(w.dtype)
+
+    def body(q, _):
+        v = jnp.max(q, axis=-1)  # (3, n, 256)
+        return r + gamma * keep * v[:, ln, bn], None
+
+    return jax.lax.scan(body, jnp.zeros_like(r), None, length=iters)[0]
+
+
+def project_exact(q_lane, n_lanes: int, rtol: float = 1e-6):
+    """(3, n, 256, 5) → (q (3,320,5) from a representative lane, optimal-action mask (3,320,5), reachable (320,)).
+
+    Internal states take Q from the middle internal lane; an action is optimal for an internal index only
+    if it is optimal in every internal lane (for n = 5 the greedy actions of lanes 1–3 agree).
+    """
+    b, fam = T.decode(jnp.arange(T.N_STATES))
+    tol = rtol * jnp.maximum(1.0, jnp.max(jnp.abs(q_lane)))
+    opt = q_lane >= jnp.max(q_lane, axis=-1, keepdims=True) - tol  # (3, n, 256, 5)
+    internal = list(range(1, n_lanes - 1))
+    mid = internal[len(internal) // 2] if internal else 0
+    lane_of = jnp.where(fam == 0, 0, jnp.where(fam == 2, n_lanes - 1, mid))
+    q = q_lane[:, lane_of, b]
+    o_int = jnp.all(opt[:, jnp.asarray(internal)], axis=1) if internal else jnp.ones_like(opt[:, 0])
+    o = jnp.where((fam == 1)[None, :, None], o_int[:, b], opt[:, lane_of, b])
+    reachable = (fam != 1) | bool(internal)
+    return q, o, jnp.broadcast_to(reachable, (T.N_STATES,))
