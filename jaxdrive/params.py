@@ -161,6 +161,15 @@ class ControllerParams(_Validated):
     accel_max: float = 5.0  # [m/s^2], SPEC.md §8
     accel_min: float = -12.0  # [m/s^2]
     control_period: float = 0.01  # controller zero-order hold [s]
+    accel_increment: float = 2.0  # "accelerate" raises the target speed by this much [m/s]
+    brake_factor: float = 0.8  # "brake" lowers the target speed to this fraction, SPEC.md §8
+    # LQR weights of the ORT feedback G (32): J = int x'Qx + r delta^2, x = [beta, r, dy, dpsi]
+    lqr_q_beta: float = 0.0
+    lqr_q_r: float = 0.0
+    lqr_q_dy: float = 1.0
+    lqr_q_dpsi: float = 1.0
+    lqr_r: float = 1.0
+    steer_max: float = 0.6  # steering saturation |delta| <= steer_max [rad] (not in the paper) [choice]
 
     def _validate(self, v):
         self._need(v, "gap_gain", lambda x: x > 0, "> 0 (eq. 22 error dynamics stable)")
@@ -168,3 +177,10 @@ class ControllerParams(_Validated):
         self._need(v, "accel_max", lambda x: x > 0, "> 0 m/s^2")
         self._need(v, "accel_min", lambda x: x < 0, "< 0 m/s^2")
         self._need(v, "control_period", lambda x: x > 0, "> 0 s")
+        self._need(v, "accel_increment", lambda x: x >= 0, ">= 0 m/s")
+        self._need(v, "brake_factor", lambda x: (x > 0) & (x <= 1), "in (0, 1]")
+        for name in ("lqr_q_beta", "lqr_q_r", "lqr_q_dy", "lqr_q_dpsi"):
+            self._need(v, name, lambda x: x >= 0, ">= 0 (LQR state weight)")
+        self._need(v, "lqr_q_dy", lambda x: x > 0, "> 0 (dy must be weighted for the LQR to regulate it)")
+        self._need(v, "lqr_r", lambda x: x > 0, "> 0 (LQR input weight)")
+        self._need(v, "steer_max", lambda x: (x > 0) & (x < 1.5), "in (0, 1.5) rad")

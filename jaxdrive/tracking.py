@@ -1,0 +1,291 @@
+"""Closed-loop lane-change tracking (SPEC.md §5-§6): ORT gain design with validation, path tables,
+one compiled batched runner and its metrics. Host layer over kernels/control.py.
+
+Gains: G is designed by LQR (scipy Riccati solve, weights in ControllerParams) at each run's own speed
+and H from the regulator equations (33); they stay fixed for the run (the speed controller holds V).
+``design_gains(speeds)`` returns a gain-schedule table instead, which the rollout interpolates in V_x.
+Integration: RK4 at a fixed step dt; the controller runs every ControllerParams.control_period
+(rounded to a whole number of steps) with a zero-order hold.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from jaxdrive.errors import ParameterError, check_range
+from jaxdrive.params import ControllerParams, TyreParams, VehicleParams
+
+SPEED_RANGE = (1.0, 40.0)  # speeds the CLI and the gain design accept [m/s]
+MODES = ("full", "rolling")
+VARIANTS = ("corrected", "paper")
+BEYOND_PEAK = ("literal", "saturate")
+LEAD_IN = 5.0  # straight before the manoeuvre [m]
+LEAD_OUT = 30.0  # straight after it [m]
+SETTLE_TIME = 3.0  # driving time after the manoeuvre's end [s]
+
+
+def check_speed(v, name="speed"):
+    return check_range(name, v, SPEED_RANGE[0], SPEED_RANGE[1])
+
+
+def _defaults(vehicle, tyre, ctrl):
+    return vehicle or VehicleParams(), tyre or TyreParams(), ctrl or ControllerParams()
+
+
+def lateral_matrices(v, vehicle=None, tyre=None, cf=None, cr=None):
+    """NumPy (A, B, E, C) of eq. (31) at speed v (float64)."""
+    import jax
+
+    from jaxdrive.kernels import control
+
+    vehicle, tyre, _ = _defaults(vehicle, tyre, None)
+    with jax.enable_x64(True):
+        return tuple(np.asarray(m, dtype=float) for m in control.lateral_model(float(v), vehicle, tyre, cf, cr))
+
+
+def lqr_gain(A, B, Q, R):
+    """Continuous LQR feedback in the paper's sign: delta = G x with G = -R^-1 B' P (CARE)."""
+    import scipy.linalg
+
+    B2 = np.asarray(B, float).reshape(-1, 1)
+    P = scipy.linalg.solve_continuous_are(np.asarray(A, float), B2, np.asarray(Q, float), np.array([[float(R)]]))
+    return -(B2.T @ P).ravel() / float(R)
+
+
+def check_gain(G, v, vehicle=None, tyre=None, cf=None, cr=None, margin=1e-6):
+    """Raise ParameterError unless A + B G of eq. (32) is Hurwitz at speed v; returns its spectral abscissa."""
+    G = np.asarray(G, float).ravel()
+    if G.shape != (4,) or not np.all(np.isfinite(G)):
+        raise ParameterError("G", "4 finite numbers [beta, r, dy, dpsi]", G.tolist())
+    A, B, _, _ = lateral_matrices(v, vehicle, tyre, cf, cr)
+    ab = float(np.max(np.linalg.eigvals(A + np.outer(B, G)).real))
+    if not ab < -margin:
+        raise ParameterError("G", f"such that A + B G is Hurwitz at V = {v:g} m/s (max Re eig = {ab:.4g})",
+                             G.tolist())
+    return ab
+
+
+def feedforward(G, v, vehicle=None, tyre=None, cf=None, cr=None):
+    """H, Pi, Gamma of the regulator equations (33) at speed v (host, float64)."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxdrive.kernels import control
+
+    A, B, E, C = lateral_matrices(v, vehicle, tyre, cf, cr)
+    with jax.enable_x64(True):
+        H, Pi, Gam = control.ort_feedforward(jnp.asarray(A), jnp.asarray(B), jnp.asarray(E), jnp.asarray(C),
+                                             jnp.asarray(np.asarray(G, float)))
+        return float(H), np.asarray(Pi), float(Gam)
+
+
+def ort_feedback_gain(v, vehicle=None, tyre=None, ctrl=None, cf=None, cr=None):
+    """LQR feedback G (32) at speed v with the ControllerParams weights, validated Hurwitz."""
+    vehicle, tyre, ctrl = _defaults(vehicle, tyre, ctrl)
+    v = check_speed(v)
+    A, B, _, _ = lateral_matrices(v, vehicle, tyre, cf, cr)
+    Q = np.diag([ctrl.lqr_q_beta, ctrl.lqr_q_r, ctrl.lqr_q_dy, ctrl.lqr_q_dpsi]).astype(float)
+    G = lqr_gain(A, B, Q, ctrl.lqr_r)
+    check_gain(G, v, vehicle, tyre, cf, cr)
+    return G
+
+
+def design_gains(speeds, vehicle=None, tyre=None, ctrl=None, cf=None, cr=None, G=None):
+    """Gain table (kernels.control.Gains) over a speed grid: LQR G(V) (or the given G), H(V) from (33)."""
+    import jax.numpy as jnp
+
+    from jaxdrive.kernels import control
+
+    speeds = np.atleast_1d(np.asarray(speeds, float))
+    if speeds.ndim != 1 or speeds.size == 0 or np.any(np.diff(speeds) <= 0):
+        raise ParameterError("speeds", "a non-empty increasing grid", speeds.tolist())
+    Gs, Hs = [], []
+    for v in speeds:
+        check_speed(v)
+        g = ort_feedback_gain(v, vehicle, tyre, ctrl, cf, cr) if G is None else np.asarray(G, float).ravel()
+        check_gain(g, v, vehicle, tyre, cf, cr)
+        Gs.append(g)
+        Hs.append(feedforward(g, v, vehicle, tyre, cf, cr)[0])
+    return control.Gains(jnp.asarray(speeds, jnp.float32), jnp.asarray(np.array(Gs), jnp.float32),
+                         jnp.asarray(np.array(Hs), jnp.float32))
+
+
+def stack_gains(gains_list):
+    """Batch of per-run Gains (same grid size) stacked along a leading axis for vmap."""
+    import jax
+    import jax.numpy as jnp
+
+    return jax.tree.map(lambda *a: jnp.stack(a), *gains_list)
+
+
+# ------------------------------------------------------------------------------------------------ paths
+
+
+def check_path_args(width, kappa_max, variant="corrected"):
+    check_range("width", width, 0.0, None, lo_open=True)
+    check_range("kappa_max", kappa_max, 0.0, None, lo_open=True)
+    if variant not in VARIANTS:
+        raise ParameterError("variant", f"one of {VARIANTS}", variant)
+
+
+def lane_change_path(width, kappa_max, variant="corrected", side=1.0, n=2001, lead_in=LEAD_IN, lead_out=LEAD_OUT):
+    """Algorithm-2 path table from kernels.bezier (start (0,0,0): drive along +X, side=+1 changes left)."""
+    from jaxdrive.kernels import bezier
+
+    check_path_args(width, kappa_max, variant)
+    tab = bezier.lane_change_table(float(width), float(kappa_max), algorithm="quartic", variant=variant,
+                                   side=float(side), start=(0.0, 0.0, 0.0), n=n, lead_in=lead_in, lead_out=lead_out)
+    if not np.all(np.isfinite(np.asarray(tab.x))):
+        raise ParameterError("kappa_max", "a feasible curvature bound for this width", kappa_max)
+    return tab
+
+
+# ---------------------------------------------------------------------------------------------- runner
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Static settings of one compiled closed-loop run."""
+
+    dt: float
+    sub_steps: int
+    record_every: int
+    n_records: int
+    mode: str = "full"
+    beyond_peak: str = "literal"
+    window: int = 16
+    record: bool = True
+
+    @property
+    def duration(self):
+        return self.dt * self.sub_steps * self.record_every * self.n_records
+
+
+def max_stable_dt(v, vehicle=None, tyre=None, mode="full"):
+    """RK4 step bound: wheel mode |lambda| ~ R_w^2 B C D f_z / (I_w V) (SPEC.md §3), |lambda dt| <= 1.4."""
+    if mode == "rolling":
+        return 0.01
+    vehicle, tyre, _ = _defaults(vehicle, tyre, None)
+    lam = vehicle.wheel_radius**2 * tyre.B * tyre.C * tyre.D * float(vehicle.fz_rear) / (vehicle.wheel_inertia * v)
+    return 1.4 / lam
+
+
+def make_config(duration, v_min, mode="full", dt=None, ctrl=None, vehicle=None, tyre=None, record_every=1,
+                beyond_peak="literal", record=True):
+    """RunConfig: dt <= 1 ms (full) / 5 ms (rolling) and the stiffness bound; control period whole steps."""
+    _, _, ctrl = _defaults(vehicle, tyre, ctrl)
+    if mode not in MODES:
+        raise ParameterError("mode", f"one of {MODES}", mode)
+    if beyond_peak not in BEYOND_PEAK:
+        raise ParameterError("beyond_peak", f"one of {BEYOND_PEAK}", beyond_peak)
+    check_range("duration", duration, 0.0, None, lo_open=True)
+    period = float(ctrl.control_period)
+    if dt is None:
+        dt = min(1e-3 if mode == "full" else 5e-3, max_stable_dt(v_min, vehicle, tyre, mode))
+    dt = check_range("dt", dt, 0.0, period, lo_open=True)
+    sub = max(1, int(math.ceil(period / dt - 1e-9)))
+    dt = period / sub
+    n_rec = max(1, int(math.ceil(duration / (period * record_every))))
+    return RunConfig(dt, sub, record_every, n_rec, mode, beyond_peak, record=record)
+
+
+@functools.lru_cache(maxsize=32)
+def compiled_runner(cfg: RunConfig):
+    """jit(vmap) of the closed loop for a batch of (x0, table, gains, v_ref); params broadcast."""
+    import jax
+
+    from jaxdrive.kernels import control
+
+    def one(x0, table, gains, v_ref, vehicle, tyre, ctrl):
+        return control.lane_change_closed_loop(
+            x0, table, gains, v_ref, vehicle, tyre, ctrl, dt=cfg.dt, n_records=cfg.n_records,
+            record_every=cfg.record_every, sub_steps=cfg.sub_steps, mode=cfg.mode, beyond_peak=cfg.beyond_peak,
+            window=cfg.window, record=cfg.record)
+
+    return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0, None, None, None)))
+
+
+def initial_states(speeds, vehicle):
+    import jax.numpy as jnp
+
+    from jaxdrive.kernels import vehicle as veh
+
+    sp = jnp.asarray(np.asarray(speeds, np.float32))
+    return jnp.moveaxis(veh.initial_state(sp, vehicle=vehicle), 0, -1)
+
+
+def track_batch(speeds, kappas, *, width=4.0, variant="corrected", mode="full", beyond_peak="literal",
+                dt=None, duration=None, vehicle=None, tyre=None, ctrl=None, gains=None, side=1.0, n=2001,
+                record=True, record_every=1):
+    """Closed-loop lane changes for paired (speed, kappa_max) lists; one compiled call for the batch.
+
+    Returns dict with "metrics" (kernels.control.Metrics of numpy arrays), "trajectory" (or None),
+    "gains" (per-run G, H numpy), "tables" (the path tables), "config" (RunConfig).
+    """
+    import jax
+    import jax.numpy as jnp
+
+    vehicle, tyre, ctrl = _defaults(vehicle, tyre, ctrl)
+    speeds = np.atleast_1d(np.asarray(speeds, float))
+    kappas = np.atleast_1d(np.asarray(kappas, float))
+    if speeds.shape != kappas.shape:
+        raise ParameterError("speeds", f"the same length as kappas ({kappas.size})", speeds.size)
+    for v in speeds:
+        check_speed(v)
+    tables = [lane_change_path(width, k, variant, side, n) for k in kappas]
+    if gains is None:
+        gl = [design_gains([v], vehicle, tyre, ctrl) for v in speeds]
+    elif isinstance(gains, list | tuple):
+        gl = list(gains)
+    else:
+        gl = [gains] * speeds.size
+    if duration is None:
+        duration = max(float(t.s_end) / v for t, v in zip(tables, speeds)) + SETTLE_TIME
+    cfg = make_config(duration, float(speeds.min()), mode, dt, ctrl, vehicle, tyre, record_every, beyond_peak,
+                      record)
+    fn = compiled_runner(cfg)
+    tab = jax.tree.map(lambda *a: jnp.stack(a), *tables)
+    metrics, traj = fn(initial_states(speeds, vehicle), tab, stack_gains(gl), jnp.asarray(speeds, jnp.float32),
+                       vehicle, tyre, ctrl)
+    to_np = lambda t: None if t is None else type(t)(*(np.asarray(a) for a in t))
+    return {"metrics": to_np(metrics), "trajectory": to_np(traj), "gains": gl, "tables": tables, "config": cfg}
+
+
+def kappa_limit(v, tyre=None, vehicle=None):
+    """Friction-limited path curvature kappa_max = mu_max g / V^2 (Section VI)."""
+    tyre = tyre or TyreParams()
+    g = (vehicle or VehicleParams()).gravity
+    return float(tyre.D) * float(g) / float(v) ** 2
+
+
+def summary(result, i=0):
+    """JSON-ready dict of run i of a track_batch result."""
+    m = result["metrics"]
+    g = result["gains"][i]
+    v_ref = float(np.asarray(result["gains"][i].v)[0])
+    G = np.asarray(g.G)[0] if np.asarray(g.G).shape[0] == 1 else np.asarray(g.G)
+    H = float(np.asarray(g.H)[0]) if np.asarray(g.H).shape[0] == 1 else np.asarray(g.H)
+    cfg = result["config"]
+    return {
+        "max_lateral_error": float(m.max_lateral_error[i]),
+        "rms_lateral_error": float(m.rms_lateral_error[i]),
+        "max_preview_error": float(m.max_preview_error[i]),
+        "max_steer": float(m.max_steer[i]),
+        "max_steer_deg": float(np.degrees(m.max_steer[i])),
+        "max_lateral_accel": float(m.max_lateral_accel[i]),
+        "final_lane_offset": float(m.final_lane_offset[i]),
+        "final_heading_error_deg": float(np.degrees(m.final_heading_error[i])),
+        "final_speed": float(m.final_speed[i]),
+        "completed": bool(m.completed[i]),
+        "G": np.asarray(G).tolist(),
+        "H": H if isinstance(H, float) else H.tolist(),
+        "gain_speed": v_ref,
+        "mode": cfg.mode,
+        "dt": cfg.dt,
+        "control_period": cfg.dt * cfg.sub_steps,
+        "duration": cfg.duration,
+    }

@@ -1,0 +1,254 @@
+"""Speed control (22)-(26), preview tracking errors (31), ORT lane-switching control (32)-(33) and a
+closed-loop lane-change rollout. Pure JAX: write for one vehicle, batch with vmap.
+
+Sign convention of eq. (22): the paper prints e1 = Y_A - Y_B - dL, e2 = V_A - V_B and
+dV_B/dt = dV_A/dt - lambda1 e1 - lambda2 e2 with lambda's "chosen so the error dynamics are stable",
+i.e. lambda1, lambda2 < 0. ControllerParams stores positive gains gap_gain = k1 = -lambda1 and
+speed_gain = k2 = -lambda2, so dV_B/dt = dV_A/dt + k1 e1 + k2 e2 and the error dynamics
+de2/dt = -k1 e1 - k2 e2 are stable for k1, k2 > 0.
+
+Lateral errors (SPEC.md §6, Fig. 9): M is the CG's projection on the path (heading psi_t, curvature
+rho_ref), dpsi = psi_t - psi, and dy is minus the signed left offset of the preview point A = CG +
+l_s (cos psi, sin psi) from the path tangent at M: dy = -(e_cg + l_s sin(psi - psi_t)). Differentiating
+it gives eq. (31) at first order. dy > 0 means the path is to the left of A.
+
+Gain scheduling: gains are a table over a speed grid (``Gains``); G(V) and H(V) are linearly
+interpolated at the current V_x inside the rollout (a single grid point = fixed gains per run).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import tire
+from . import vehicle as veh
+
+# ----------------------------------------------------------------------------------------------- speed
+
+
+def gap_accel(y_b, v_b, y_a, v_a, a_a, gap, ctrl):
+    """Distance-keeping command of eq. (22): dV_B = dV_A + k1 (Y_A - Y_B - dL) + k2 (V_A - V_B)."""
+    e1 = y_a - y_b - gap
+    e2 = v_a - v_b
+    return a_a + ctrl.gap_gain * e1 + ctrl.speed_gain * e2
+
+
+def speed_accel(v_b, v_target, ctrl, a_target=0.0):
+    """Constant-speed set-point (maintain / accelerate / brake), eq. (22) with no gap term."""
+    return a_target + ctrl.speed_gain * (v_target - v_b)
+
+
+def speed_target(action, v_set, ctrl, v_front=float("inf")):
+    """Set-point of the three speed maneuvers: 0 maintain v_set, 1 accelerate (capped by v_front), 2 brake."""
+    up = jnp.minimum(v_set + ctrl.accel_increment, jnp.maximum(v_front, v_set))
+    return jnp.where(action == 1, up, jnp.where(action == 2, ctrl.brake_factor * v_set, v_set))
+
+
+def accel_bounds(beta, vehicle, tyre, ctrl):
+    """(a_min, a_max): friction bounds of eq. (30) divided by m, intersected with the accel limits."""
+    f_up, f_lo = tire.rear_force_bounds(beta, vehicle, tyre)
+    return jnp.maximum(f_lo / vehicle.mass, ctrl.accel_min), jnp.minimum(f_up / vehicle.mass, ctrl.accel_max)
+
+
+def saturate_accel(a_cmd, beta, vehicle, tyre, ctrl):
+    """sat(dV_B) of eq. (24), bounds of eq. (30) and the acceleration limits."""
+    lo, hi = accel_bounds(beta, vehicle, tyre, ctrl)
+    return jnp.clip(a_cmd, lo, hi)
+
+
+def wheel_torque(a_sat, vehicle):
+    """Rear wheel torque of eq. (26): T_R = sat(dV_B) (R_w m + I_w / R_w)."""
+    return a_sat * (vehicle.wheel_radius * vehicle.mass + vehicle.wheel_inertia / vehicle.wheel_radius)
+
+
+# ------------------------------------------------------------------------------------------- lateral
+
+
+def lateral_model(v_x, vehicle, tyre=None, cf=None, cr=None):
+    """(A, B, E, C) of eqs. (9) + (31): x = [beta, r, dy, dpsi], u = delta, w = rho_ref, y = dy."""
+    a2, b2 = veh.linear_model(v_x, vehicle, tyre, cf, cr)
+    ls = vehicle.preview
+    v = v_x + 0.0 * a2[0, 0]
+    z = 0.0 * v
+    row_dy = jnp.stack([-v, -ls + z, z, v])
+    row_dpsi = jnp.stack([z, -1.0 + z, z, z])
+    top = jnp.concatenate([a2, jnp.zeros((2, 2), a2.dtype) + z], axis=1)
+    A = jnp.concatenate([top, row_dy[None], row_dpsi[None]], axis=0)
+    B = jnp.concatenate([b2, jnp.stack([z, z])])
+    E = jnp.stack([z, z, v * ls, v])
+    C = jnp.array([0.0, 0.0, 1.0, 0.0], dtype=A.dtype)
+    return A, B, E, C
+
+
+def ort_feedforward(A, B, E, C, G):
+    """Regulator equations (33): [A B; C 0][Pi; Gamma] = [-E; 0], H = Gamma - G Pi; returns (H, Pi, Gamma)."""
+    n = A.shape[0]
+    M = jnp.block([[A, B[:, None]], [C[None, :], jnp.zeros((1, 1), A.dtype)]])
+    rhs = jnp.concatenate([-E, jnp.zeros((1,), A.dtype)])
+    sol = jnp.linalg.solve(M, rhs)
+    Pi, Gamma = sol[:n], sol[n]
+    return Gamma - G @ Pi, Pi, Gamma
+
+
+def closed_loop_matrix(A, B, G):
+    """A + B G of the ORT feedback (32)."""
+    return A + B[:, None] * G[None, :]
+
+
+class Gains(NamedTuple):
+    """ORT gains (32) on a speed grid: v [K], G [K, 4], H [K]; interpolated linearly in V_x, clamped."""
+
+    v: jax.Array
+    G: jax.Array
+    H: jax.Array
+
+
+def gains_at(gains, v_x):
+    """(G(V), H(V)) by linear interpolation of the gain table (gain scheduling over speed)."""
+    G = jax.vmap(lambda col: jnp.interp(v_x, gains.v, col), in_axes=1)(gains.G)
+    return G, jnp.interp(v_x, gains.v, gains.H)
+
+
+def ort_steer(x_err, rho, G, H):
+    """ORT steering law (32): delta = G x + H rho_ref, x = [beta, r, dy, dpsi]."""
+    return G @ x_err + H * rho
+
+
+# ----------------------------------------------------------------------------------------- path table
+
+
+class PathTable(NamedTuple):
+    """Reference path on a fine grid (same fields as bezier.PathTable): x, y, heading, curvature, s."""
+
+    x: jax.Array
+    y: jax.Array
+    heading: jax.Array
+    curvature: jax.Array
+    s: jax.Array
+
+
+def wrap_angle(a):
+    """Angle wrapped to (-pi, pi]."""
+    return jnp.arctan2(jnp.sin(a), jnp.cos(a))
+
+
+def project_near(table, point, index, window: int = 16):
+    """Projection of point on the path searching +-window grid points around index (warm start).
+
+    Returns (s, e, heading, curvature, index): e is the signed offset of the point, positive to the left
+    of the path; s, heading and curvature are interpolated on the nearest segment. Differentiable in
+    point for a fixed nearest index.
+    """
+    n = table.x.shape[0]
+    offs = jnp.arange(-window, window + 1)
+    cand = jnp.clip(index + offs, 0, n - 1)
+    d2 = (table.x[cand] - point[0]) ** 2 + (table.y[cand] - point[1]) ** 2
+    j = cand[jnp.argmin(d2)]
+    jn = jnp.minimum(j + 1, n - 1)
+    fwd = (point[0] - table.x[j]) * (table.x[jn] - table.x[j]) + (point[1] - table.y[j]) * (table.y[jn] - table.y[j])
+    k = jnp.clip(jnp.where(fwd < 0, j - 1, j), 0, n - 2)
+    dx, dy = table.x[k + 1] - table.x[k], table.y[k + 1] - table.y[k]
+    l2 = dx * dx + dy * dy
+    px, py = point[0] - table.x[k], point[1] - table.y[k]
+    t = jnp.clip((px * dx + py * dy) / l2, 0.0, 1.0)
+    e = (dx * py - dy * px) / jnp.sqrt(l2)
+    lerp = lambda f: f[k] + t * (f[k + 1] - f[k])
+    return lerp(table.s), e, lerp(table.heading), lerp(table.curvature), j
+
+
+def preview_errors(x, table, index, preview, window: int = 16):
+    """ORT error state of eq. (31) from the vehicle state: ([beta, r, dy, dpsi], rho_ref, e_cg, s, index)."""
+    s, e, h_t, rho, j = project_near(table, x[jnp.array([veh.X, veh.Y])], index, window)
+    dpsi = wrap_angle(h_t - x[veh.PSI])
+    dy = -(e - preview * jnp.sin(dpsi))
+    beta = jnp.arctan2(x[veh.VY], jnp.maximum(x[veh.VX], tire.SPEED_EPS))
+    return jnp.stack([beta, x[veh.R], dy, dpsi]), rho, e, s, j
+
+
+# ------------------------------------------------------------------------------------------ closed loop
+
+
+class Metrics(NamedTuple):
+    """Closed-loop lane-change metrics (per vehicle)."""
+
+    max_lateral_error: jax.Array  # max |e_cg| over the run [m]
+    rms_lateral_error: jax.Array  # RMS of e_cg at the controller instants [m]
+    max_preview_error: jax.Array  # max |dy| (preview point) [m]
+    max_steer: jax.Array  # max |delta| [rad]
+    max_lateral_accel: jax.Array  # max |dV_y/dt + V_x r| [m/s^2]
+    final_lane_offset: jax.Array  # signed offset of the CG from the target-lane line at the end [m]
+    final_heading_error: jax.Array  # psi - lane heading at the end [rad]
+    final_speed: jax.Array  # V_x at the end [m/s]
+    completed: jax.Array  # |final_lane_offset| < 0.1 m and |final_heading_error| < 3 deg
+
+
+class Trajectory(NamedTuple):
+    """Decimated closed-loop trajectory: one row per recorded controller instant."""
+
+    t: jax.Array
+    X: jax.Array
+    Y: jax.Array
+    psi: jax.Array
+    v_x: jax.Array
+    delta: jax.Array
+    torque: jax.Array
+    lateral_error: jax.Array
+    preview_error: jax.Array
+    s: jax.Array
+
+
+def lane_change_closed_loop(x0, table, gains, v_ref, vehicle, tyre, ctrl, *, dt, n_records, record_every,
+                            sub_steps, mode="full", beyond_peak="literal", window=16, record=True):
+    """Closed-loop tracking of a path table: ORT steering (32) + speed hold (22)-(26), RK4 at dt.
+
+    The controller runs every sub_steps RK4 steps (zero-order hold); the run lasts
+    n_records * record_every * sub_steps steps. Returns (Metrics, Trajectory or None).
+    """
+    f = lambda x_, u_: veh.single_track(x_, u_, vehicle, tyre, mode=mode, beyond_peak=beyond_peak)
+    ls = vehicle.preview
+    n_ctrl = n_records * record_every
+
+    def control(x, idx):
+        err, rho, e, s, j = preview_errors(x, table, idx, ls, window)
+        G, H = gains_at(gains, x[veh.VX])
+        delta = jnp.clip(ort_steer(err, rho, G, H), -ctrl.steer_max, ctrl.steer_max)
+        a = saturate_accel(speed_accel(x[veh.VX], v_ref, ctrl), err[0], vehicle, tyre, ctrl)
+        u = jnp.stack([delta, wheel_torque(a, vehicle)])
+        return u, err, e, s, j
+
+    def ctrl_step(carry, _):
+        x, idx, acc = carry
+        u, err, e, s, j = control(x, idx)
+        dx = f(x, u)
+        a_y = dx[veh.VY] + x[veh.VX] * x[veh.R]
+        x1 = jax.lax.scan(lambda xx, _: (veh.rk4(f, xx, u, dt), None), x, None, length=sub_steps)[0]
+        mx_e, se2, mx_dy, mx_d, mx_ay = acc
+        acc = (jnp.maximum(mx_e, jnp.abs(e)), se2 + e * e, jnp.maximum(mx_dy, jnp.abs(err[2])),
+               jnp.maximum(mx_d, jnp.abs(u[0])), jnp.maximum(mx_ay, jnp.abs(a_y)))
+        rec = (x[veh.X], x[veh.Y], x[veh.PSI], x[veh.VX], u[0], u[1], e, err[2], s)
+        return (x1, j, acc), rec
+
+    def rec_step(carry, k):
+        carry, recs = jax.lax.scan(ctrl_step, carry, None, length=record_every)
+        return carry, (jax.tree.map(lambda r: r[0], recs) if record else None)
+
+    z = jnp.zeros((), x0.dtype)
+    idx0 = project_near(table, x0[jnp.array([veh.X, veh.Y])], jnp.zeros((), jnp.int32),
+                        window=table.x.shape[0])[4]
+    carry0 = (x0, idx0.astype(jnp.int32), (z, z, z, z, z))
+    (xT, _, acc), recs = jax.lax.scan(rec_step, carry0, jnp.arange(n_records))
+    mx_e, se2, mx_dy, mx_d, mx_ay = acc
+    # target lane: the line through the last table point along the last heading
+    h_end = table.heading[-1]
+    px, py = xT[veh.X] - table.x[-1], xT[veh.Y] - table.y[-1]
+    off = jnp.cos(h_end) * py - jnp.sin(h_end) * px
+    herr = wrap_angle(xT[veh.PSI] - h_end)
+    done = (jnp.abs(off) < 0.1) & (jnp.abs(herr) < jnp.deg2rad(3.0)) & jnp.all(jnp.isfinite(xT))
+    metrics = Metrics(mx_e, jnp.sqrt(se2 / n_ctrl), mx_dy, mx_d, mx_ay, off, herr, xT[veh.VX], done)
+    if not record:
+        return metrics, None
+    t = jnp.arange(n_records) * (record_every * sub_steps) * dt
+    return metrics, Trajectory(t, *recs)
