@@ -337,6 +337,8 @@ class PathTable(NamedTuple):
     s_begin: jax.Array
     s_end: jax.Array
     length: jax.Array
+    i_begin: jax.Array
+    i_end: jax.Array
 
 
 def _unwrap(a):
@@ -380,7 +382,8 @@ def path_table(pieces, n: int = 2001, lead_in=0.0, lead_out=0.0, n_lead: int = 8
     start = jnp.concatenate([pos[0], h0[None]])
     end = jnp.concatenate([pos[-1], h1[None]])
     return PathTable(xy[:, 0], xy[:, 1], heading, curvature, s, start, end, lead_in,
-                     lead_in + s_curve[-1], s[-1])
+                     lead_in + s_curve[-1], s[-1],
+                     jnp.asarray(n_lead, jnp.int32), jnp.asarray(n_lead + n - 1, jnp.int32))
 
 
 def lane_change(width, kappa_max, algorithm: str = "quartic", variant: str = "corrected", side=1.0,

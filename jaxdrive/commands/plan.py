@@ -1,0 +1,96 @@
+"""`jaxdrive plan`: plan one Bézier lane change (Algorithm 1 or 2) and report what the dense path measures."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+
+HELP = "plan a Bézier lane change (Algorithm 1 'quadratic' or Algorithm 2 'quartic') and measure it"
+
+
+def add_arguments(p):
+    p.add_argument("--algorithm", choices=["quartic", "quadratic"], default="quartic",
+                   help="quartic = Algorithm 2 (4th-order, C2), quadratic = Algorithm 1 (joint quadratic)")
+    p.add_argument("--width", "-W", type=float, default=4.0, help="lane width W in m (default 4)")
+    p.add_argument("--kappa-max", "-k", type=float, default=0.1, help="maximum curvature in 1/m (default 0.1)")
+    p.add_argument("--variant", choices=["corrected", "paper"], default="corrected",
+                   help="Algorithm 2: corrected tangent (default) or as printed in the paper")
+    p.add_argument("--side", choices=["left", "right"], default="left", help="lane change direction")
+    p.add_argument("--start", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "PSI"),
+                   help="start pose: position in m, heading in rad (default 0 0 0)")
+    p.add_argument("--n", type=int, default=4001, help="samples on the dense path (default 4001)")
+    p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
+    p.add_argument("--plot", metavar="FILE.png", help="write a figure of the path and its curvature")
+
+
+def run(args) -> int:
+    from jaxdrive.cli import UsageError
+
+    if args.n < 5:
+        raise UsageError("--n must be at least 5")
+    from jaxdrive import path as jp
+    from jaxdrive.io import save_figure
+
+    side = 1.0 if args.side == "left" else -1.0
+    start = tuple(float(v) for v in args.start)
+    jp.validate(args.width, args.kappa_max, args.algorithm, args.variant, side, start)
+    plan = jp.plan_lane_change(args.width, args.kappa_max, algorithm=args.algorithm, variant=args.variant,
+                               side=side, start=start)
+    table = jp.table_jit(plan.pieces, n=args.n)
+    meas = jp.summary(table, start)
+    out = {
+        "algorithm": args.algorithm, "variant": args.variant, "side": args.side, "width": args.width,
+        "kappa_max_target": args.kappa_max, "start": list(start), **meas,
+        "parameters": jp.plan_parameters(plan),
+        "control_points": [[[float(c) for c in p] for p in piece] for piece in plan.pieces.tolist()],
+    }
+    if args.plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        import numpy as np
+
+        fig, (a1, a2) = plt.subplots(2, 1, figsize=(7, 6))
+        a1.plot(np.asarray(table.x), np.asarray(table.y), "b-", label="path")
+        cp = np.asarray(plan.pieces).reshape(-1, 2)
+        a1.plot(cp[:, 0], cp[:, 1], "o--", color="0.6", ms=3, lw=0.8, label="control points")
+        a1.set_aspect("equal", adjustable="datalim")
+        a1.set_xlabel("X [m]")
+        a1.set_ylabel("Y [m]")
+        a1.legend(fontsize=8)
+        a1.set_title(f"{args.algorithm} ({args.variant}), W={args.width:g} m, "
+                     f"κ̄max={args.kappa_max:g} 1/m, {args.side}")
+        a2.plot(np.asarray(table.s), np.asarray(table.curvature), "r-")
+        a2.axhline(args.kappa_max, color="k", ls=":", lw=0.8)
+        a2.axhline(-args.kappa_max, color="k", ls=":", lw=0.8)
+        a2.set_xlabel("arc length s [m]")
+        a2.set_ylabel("curvature [1/m]")
+        fig.tight_layout()
+        save_figure(fig, args.plot)
+        plt.close(fig)
+        out["plot"] = args.plot
+    if args.json:
+        print(json.dumps(out))
+    else:
+        name = "Algorithm 2 (4th-order Bézier)" if args.algorithm == "quartic" else \
+            "Algorithm 1 (joint quadratic Bézier)"
+        params = ", ".join(f"{k}={v:.6g}" for k, v in out["parameters"].items() if not isinstance(v, list))
+        lines = [
+            f"{name}, variant {args.variant}, {args.side} lane change",
+            f"  input:  W = {args.width:g} m, kappa_max = {args.kappa_max:g} 1/m, start = {start}",
+            f"  params: {params}",
+            f"  max |curvature| on the dense path: {meas['max_curvature']:.6g} 1/m",
+            f"  longitudinal length: {meas['longitudinal_length']:.4f} m, lateral offset: "
+            f"{meas['lateral_offset']:+.4f} m, arc length: {meas['arc_length']:.4f} m",
+            f"  heading error vs lane: start {meas['start_heading_error_deg']:+.4f} deg, "
+            f"end {meas['end_heading_error_deg']:+.4f} deg",
+            f"  curvature at the ends: start {meas['start_curvature']:+.4g}, end {meas['end_curvature']:+.4g} 1/m",
+        ]
+        if args.plot:
+            lines.append(f"  plot written to {args.plot}")
+        print("\n".join(lines))
+        if not math.isclose(meas["max_curvature"], args.kappa_max, rel_tol=1e-3):
+            print("warning: measured max curvature differs from the target", file=sys.stderr)
+    return 0
