@@ -201,7 +201,7 @@ class Trajectory(NamedTuple):
 
 
 def lane_change_closed_loop(x0, table, gains, v_ref, vehicle, tyre, ctrl, *, dt, n_records, record_every,
-                            sub_steps, mode="full", beyond_peak="literal", window=16, record=True):
+                            sub_steps, mode="full", beyond_peak="literal", window=16, record=True, unroll=1):
     """Closed-loop tracking of a path table: ORT steering (32) + speed hold (22)-(26), RK4 at dt.
 
     The controller runs every sub_steps RK4 steps (zero-order hold); the run lasts
@@ -224,7 +224,7 @@ def lane_change_closed_loop(x0, table, gains, v_ref, vehicle, tyre, ctrl, *, dt,
         u, err, e, s, j = control(x, idx)
         dx = f(x, u)
         a_y = dx[veh.VY] + x[veh.VX] * x[veh.R]
-        x1 = jax.lax.scan(lambda xx, _: (veh.rk4(f, xx, u, dt), None), x, None, length=sub_steps)[0]
+        x1 = jax.lax.scan(lambda xx, _: (veh.rk4(f, xx, u, dt), None), x, None, length=sub_steps, unroll=unroll)[0]
         mx_e, se2, mx_dy, mx_d, mx_ay = acc
         acc = (jnp.maximum(mx_e, jnp.abs(e)), se2 + e * e, jnp.maximum(mx_dy, jnp.abs(err[2])),
                jnp.maximum(mx_d, jnp.abs(u[0])), jnp.maximum(mx_ay, jnp.abs(a_y)))

@@ -47,28 +47,43 @@ def init_learner(key, n_envs: int, params, n_lanes: int) -> LearnerState:
     return LearnerState(z.astype(jnp.float32), z.astype(jnp.int32), env, seeds, jnp.int32(0), jnp.int32(0))
 
 
-def epsilon_greedy(qs, u_explore, u_pick, epsilon):
-    """ε-greedy [code]: w.p. 1-ε uniform among argmax actions, w.p. ε uniform among the others."""
-    greedy = qs >= jnp.max(qs)
-    others = ~greedy
-    explore = (u_explore < jnp.round(epsilon * 65536.0)) & jnp.any(others)
-    m = jnp.where(explore, others, greedy)
-    k = T._uniform_int(u_pick, jnp.sum(m))
-    return jnp.argmax(jnp.cumsum(m) > k).astype(jnp.int32)
+def greedy_mask(q):
+    """Bit i set where action i is an argmax of q[..., :] (exact ties) → int32 (...)."""
+    qmax = jnp.max(q, axis=-1, keepdims=True)
+    return jnp.sum((q >= qmax).astype(jnp.int32) << jnp.arange(T.N_ACTIONS), axis=-1).astype(jnp.int32)
 
 
-def rollout_step(q, env: EnvState, seed, step, params, n_lanes: int, bootstrap: str = "expected"):
-    """One transition of one rollout → (flat (κ,s,a) index, TD target, next EnvState, episode done)."""
+def epsilon_greedy(gmask, u_explore, u_pick, epsilon):
+    """ε-greedy [code]: w.p. 1-ε uniform among argmax actions (bits of ``gmask``), w.p. ε among the others."""
+    greedy = [((gmask >> i) & 1) == 1 for i in range(T.N_ACTIONS)]
+    n_greedy = sum(g.astype(jnp.int32) for g in greedy)
+    explore = (u_explore < jnp.round(epsilon * 65536.0).astype(jnp.int32)) & (n_greedy < T.N_ACTIONS)
+    m = [jnp.where(explore, ~g, g) for g in greedy]
+    k = T._uniform_int(u_pick, jnp.where(explore, T.N_ACTIONS - n_greedy, n_greedy))
+    a = jnp.int32(T.N_ACTIONS - 1)
+    run = jnp.int32(0)
+    found = jnp.bool_(False)
+    for i in range(T.N_ACTIONS):  # index of the k-th allowed action
+        run = run + m[i].astype(jnp.int32)
+        hit = ~found & (run > k)
+        a = jnp.where(hit, i, a)
+        found = found | hit
+    return a.astype(jnp.int32)
+
+
+def rollout_step(tables, env: EnvState, seed, step, params, n_lanes: int, bootstrap: str = "expected"):
+    """One transition of one rollout → (flat (κ,s,a) index, TD target, next EnvState, episode done).
+
+    ``tables`` = (V, G): V (960,) = max_a Q, G (960,) greedy-action bitmask, both from the Q of this step.
+    """
+    v_tab, g_tab = tables
     words = T.rand_words(seed, step, T.n_words(n_lanes))
-    u = T._halves(words)
     kappa = T.kappa_mode(env.t, env.phase, params.kappa_period)
     fam = T.family(env.lane, n_lanes)
     b = T.neighbour_bits(env.occ, env.lane, n_lanes)
     s = T.encode(b, fam)
-    a = epsilon_greedy(q[kappa, s], u[0], u[1], params.epsilon)
-    phi = T.features(b, fam, a, kappa, env.lane)
-    r = jnp.dot(params.weights.astype(jnp.float32), phi)
-    bad = phi[8] > 0
+    a = epsilon_greedy(g_tab[kappa * T.N_STATES + s], T._u16(words, 0), T._u16(words, 1), params.epsilon)
+    r, bad = T.reward_scalar(b, fam, a, kappa, env.lane, params.weights)
     occ2, lane2 = T.env_step(env.occ, env.lane, a, words, params.tv_probs, n_lanes)
     t2 = env.t + 1
     if bootstrap == "expected":
@@ -78,7 +93,7 @@ def rollout_step(q, env: EnvState, seed, step, params, n_lanes: int, bootstrap: 
         sn, kn = T.state_index(occ2, lane2, n_lanes), T.kappa_mode(t2, env.phase, params.kappa_period)
     else:
         raise ValueError(f"bootstrap must be 'expected' or 'sampled', got {bootstrap!r}")
-    target = r + params.gamma * jnp.where(bad, 0.0, jnp.max(q[kn, sn]))
+    target = r + params.gamma * jnp.where(bad, 0.0, v_tab[kn * T.N_STATES + sn])
     done = bad | (t2 >= params.episode_len)
     ro, rl, rp = T.reset(words, params.init_density, n_lanes, params.kappa_period)
     nxt = EnvState(jnp.where(done, ro, occ2), jnp.where(done, rl, lane2), jnp.where(done, 0, t2),
@@ -99,8 +114,10 @@ def combine_updates(q, sa, target, alpha):
 
 def learner_step(state: LearnerState, params, n_lanes: int, bootstrap: str = "expected") -> LearnerState:
     """One synchronous step of all N rollouts and the combined Q update."""
+    qf = state.q.reshape(-1, T.N_ACTIONS)
+    tables = (jnp.max(qf, axis=-1), greedy_mask(qf))
     sa, target, env, done = jax.vmap(rollout_step, in_axes=(None, 0, 0, None, None, None, None))(
-        state.q, state.env, state.seeds, state.step, params, n_lanes, bootstrap)
+        tables, state.env, state.seeds, state.step, params, n_lanes, bootstrap)
     q, cnt = combine_updates(state.q, sa, target, params.alpha)
     return LearnerState(q, state.visits + cnt, env, state.seeds, state.step + 1,
                         state.episodes + jnp.sum(done.astype(jnp.int32)))

@@ -7,10 +7,44 @@ force f_k = -(s_k/s) mu f_z points against the slip, so a driving wheel pushes t
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 SLIP_EPS = 1e-6  # s = sqrt(sx^2 + sy^2 + eps^2): forces exactly 0 at zero slip, finite gradients
 SPEED_EPS = 0.1  # eq. (6) denominator regularisation max(wR, 0.1 m/s) [m/s]
+
+# Cephes atan (double precision rational approximation, 1 ulp in float64) in plain arithmetic. XLA:CPU's
+# atan/atan2 round differently in its vectorised and scalar loops, so row i of a batch of 7 differed from
+# row i of a batch of 64 by an ulp; + - * / and where are lane-independent, which makes results bit-identical
+# for any batch size.
+_T3P8 = 2.41421356237309504880  # tan(3 pi / 8)
+_MOREBITS = 6.123233995736765886130e-17
+_AP = (-8.750608600031904122785e-1, -1.615753718733365076637e1, -7.500855792314704667340e1,
+       -1.228866684490136173410e2, -6.485021904942025371773e1)
+_AQ = (2.485846490142306297962e1, 1.650270098316988542046e2, 4.328810604912902668951e2,
+       4.853903996359136964868e2, 1.945506571482613964425e2)
+
+
+@jax.custom_jvp
+def atan(x):
+    """arctan(x) with batch-size-independent rounding (Cephes atan), derivative 1/(1+x^2)."""
+    a = jnp.abs(x)
+    big = a > _T3P8
+    mid = (a > 0.66) & ~big
+    t = jnp.where(big, -1.0 / jnp.where(big, a, 1.0), jnp.where(mid, (a - 1.0) / (a + 1.0), a))
+    y0 = jnp.where(big, jnp.pi / 2, jnp.where(mid, jnp.pi / 4, 0.0))
+    corr = jnp.where(big, _MOREBITS, jnp.where(mid, 0.5 * _MOREBITS, 0.0))
+    z = t * t
+    p = (((_AP[0] * z + _AP[1]) * z + _AP[2]) * z + _AP[3]) * z + _AP[4]
+    q = ((((z + _AQ[0]) * z + _AQ[1]) * z + _AQ[2]) * z + _AQ[3]) * z + _AQ[4]
+    r = y0 + (t * (z * p / q) + t + corr)
+    return jnp.where(x < 0, -r, r)
+
+
+@atan.defjvp
+def _atan_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    return atan(x), dx / (1.0 + x * x)
 
 
 def slips(v_x, v_y, omega_r, speed_eps=SPEED_EPS):
@@ -28,7 +62,7 @@ def combined_slip(s_x, s_y):
 
 def _mf_core(x, tyre):
     bx = tyre.B * x
-    return tyre.D * jnp.sin(tyre.C * jnp.arctan(bx - tyre.E * (bx - jnp.arctan(bx))))
+    return tyre.D * jnp.sin(tyre.C * atan(bx - tyre.E * (bx - atan(bx))))
 
 
 def peak_slip(tyre, iters=12):
@@ -38,7 +72,7 @@ def peak_slip(tyre, iters=12):
     u = t * jnp.ones_like(jnp.asarray(tyre.E, dtype=jnp.result_type(float)))
 
     def newton(u):
-        g = u - tyre.E * (u - jnp.arctan(u)) - t
+        g = u - tyre.E * (u - atan(u)) - t
         dg = 1.0 - tyre.E * (1.0 - 1.0 / (1.0 + u * u))
         return u - g / dg
 

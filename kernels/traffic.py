@@ -97,13 +97,6 @@ def n_words(n_lanes: int) -> int:
     return 3 + n_lanes + (N_ROWS * n_lanes + 1) // 2
 
 
-def _halves(words):
-    """Split uint32 words into int32 16-bit uniforms (lo, hi interleaved)."""
-    lo = (words & _u32(0xFFFF)).astype(jnp.int32)
-    hi = (words >> 16).astype(jnp.int32)
-    return jnp.stack([lo, hi], axis=-1).reshape(-1)
-
-
 def _uniform_int(u16, m):
     """U{0..m-1} from a 16-bit uniform (bias ≤ m/65536)."""
     return (u16 * m) >> 16
@@ -211,6 +204,18 @@ def features(b, fam, a, kappa, lane=None):
     return jnp.stack(parts).astype(jnp.float32)
 
 
+def reward_scalar(b, fam, a, kappa, lane, weights):
+    """(R = wᵀΦ(s, a, κ), accident flag) with scalar arithmetic (the fast path of ``features``)."""
+    w = jnp.asarray(weights, jnp.float32)
+    bad = unsafe(b, fam, a)
+    fc = _nb(b, "FC")
+    front_target = jnp.where(a == LEFT, _nb(b, "FL"), _nb(b, "FR"))
+    overtake = (kappa != STRAIGHT) & (a == inner_action(kappa)) & ~bad & (front_target != fc)
+    w_act = jnp.select([a == ACCELERATE, a == BRAKE, a == MAINTAIN, a == LEFT], [w[0], w[1], w[2], w[3]], w[4])
+    r = (w_act + w[5] * (lane == 0) + w[6] * overtake + w[7] * ((fc == 1) & ~bad) + w[8] * bad)
+    return r, bad
+
+
 def reward(b, fam, a, kappa, weights):
     """R = wᵀΦ(s, a, κ) (Table III)."""
     return jnp.dot(jnp.asarray(weights, jnp.float32), features(b, fam, a, kappa))
@@ -233,126 +238,153 @@ def expected_next(b, lane, a, n_lanes: int):
 
 
 # ------------------------------------------------------------------------------------------- dynamics
+# Written with Python loops over lanes on per-environment scalars, so that under vmap every array is (N,)
+# and XLA fuses the whole step into a few elementwise loops (small trailing axes were 4× slower).
 
-def _row_mask(r, n_lanes):
-    return ((1 << n_lanes) - 1) << (r * n_lanes)
+
+def _u16(words, i: int):
+    """The i-th 16-bit uniform (int32) of a step's words (lo half of word i//2 first)."""
+    w = words[i // 2]
+    return ((w >> 16) if i % 2 else (w & _u32(0xFFFF))).astype(jnp.int32)
 
 
-def _select_k(occ, row: int, prio, k, n_lanes: int):
+def _select_k(occ, row: int, prios, k, n_lanes: int):
     """Bits of a uniform random k-subset of the vacant cells of ``row`` (priorities = random order)."""
-    lanes = jnp.arange(n_lanes)
-    cells = (row * n_lanes + lanes).astype(jnp.uint32)
-    vac = ((occ >> cells) & _u32(1)) == 0
-    key = prio * 8 + lanes  # unique keys
-    rank = jnp.sum(vac[None, :] & (key[None, :] < key[:, None]), axis=1)
-    chosen = vac & (rank < k)
-    return jnp.sum(jnp.where(chosen, _u32(1) << cells, _u32(0)), dtype=jnp.uint32)
+    cells = [row * n_lanes + ln for ln in range(n_lanes)]
+    vac = [((occ >> _u32(c)) & _u32(1)) == 0 for c in cells]
+    key = [prios[ln] * 8 + ln for ln in range(n_lanes)]  # unique keys
+    out = _u32(0)
+    for ln in range(n_lanes):
+        rank = sum((vac[m] & (key[m] < key[ln])).astype(jnp.int32) for m in range(n_lanes) if m != ln)
+        out = out | jnp.where(vac[ln] & (rank < k), _u32(1 << cells[ln]), _u32(0))
+    return out
 
 
-def _popcount_row(occ, row, n_lanes):
-    cells = (row * n_lanes + jnp.arange(n_lanes)).astype(jnp.uint32)
-    return jnp.sum(((occ >> cells) & _u32(1)).astype(jnp.int32))
+def _popcount_row(occ, row: int, n_lanes: int):
+    return sum(((occ >> _u32(row * n_lanes + ln)) & _u32(1)).astype(jnp.int32) for ln in range(n_lanes))
 
 
-def hv_move_and_spawn(occ, lane, a, u, n_lanes: int):
+def _spawn_priorities(words, row: int, n_lanes: int):
+    base = 6 + (0 if row == 0 else n_lanes)
+    return [_u16(words, base + ln) for ln in range(n_lanes)]
+
+
+def hv_move_and_spawn(occ, lane, a, words, n_lanes: int):
     """Steps 2–3: move the HV (shift / lane change), spawn a new row, then edge-spawn rows 0 and 4.
 
-    ``u`` are the step's 16-bit uniforms (see ``n_words``). Returns (occ_after_step2, occ_after_step3, lane').
+    Returns (occ after step 2, occ after step 3, lane'); ``words`` from ``rand_words`` (u16 slots 2–4 spawn
+    counts, 6.. row priorities). Row 0 reuses its priorities for both spawns: the edge spawn then takes the next
+    lanes of the same random order, which is again a uniform subset of the remaining vacant cells.
     """
     n = n_lanes
     win = _u32((1 << (N_ROWS * n)) - 1)
-    k_spawn, k_e0, k_e4 = u[2], u[3], u[4]
-    prio0 = u[6:6 + n]
-    prio4 = u[6 + n:6 + 2 * n]
-    shifted = jnp.where(a == ACCELERATE, (occ << n) & win, jnp.where(a == BRAKE, occ >> n, occ))
-    k = _uniform_int(k_spawn, n)
+    occ = _u32(occ)
+    prio0 = _spawn_priorities(words, 0, n)
+    prio4 = _spawn_priorities(words, 4, n)
+    shifted = jnp.where(a == ACCELERATE, (occ << _u32(n)) & win, jnp.where(a == BRAKE, occ >> _u32(n), occ))
+    k = _uniform_int(_u16(words, 2), n)
     sp0 = _select_k(shifted, 0, prio0, k, n)
     sp4 = _select_k(shifted, 4, prio4, k, n)
     occ2 = shifted | jnp.where(a == ACCELERATE, sp0, _u32(0)) | jnp.where(a == BRAKE, sp4, _u32(0))
     lane2 = jnp.clip(lane + jnp.where(a == LEFT, -1, jnp.where(a == RIGHT, 1, 0)), 0, n - 1).astype(jnp.int32)
     v0 = n - _popcount_row(occ2, 0, n)
     v4 = n - _popcount_row(occ2, 4, n)
-    e0 = _select_k(occ2, 0, prio0, _uniform_int(k_e0, jnp.maximum(v0 - 1, 0) + 1) * (v0 > 0), n)
-    e4 = _select_k(occ2, 4, prio4, _uniform_int(k_e4, jnp.maximum(v4 - 1, 0) + 1) * (v4 > 0), n)
+    e0 = _select_k(occ2, 0, prio0, _uniform_int(_u16(words, 3), jnp.maximum(v0, 1)), n)
+    e4 = _select_k(occ2, 4, prio4, _uniform_int(_u16(words, 4), jnp.maximum(v4, 1)), n)
     return occ2, occ2 | e0 | e4, lane2
 
 
-def tv_moves(occ, pending, lane, u_order, u_cells, tv_probs, n_lanes: int):
-    """Step 4: each TV in ``pending`` moves once (no-accident rule exact) → (occ', move code per cell, rank).
+def _tv_cell_slot(n_lanes: int):
+    return 6 + 2 * n_lanes
 
-    Move codes per cell (5·n,): -1 no pending TV, else 0 maintain, 1 accelerate (row up, exits at row 0),
-    2 brake (row down, exits at row 4), 3 left, 4 right. ``rank`` (5·n,) is the cell's class position 0..4
-    in the processing order (classes are processed in increasing rank).
+
+def tv_moves(occ, pending, lane, words, tv_probs, n_lanes: int):
+    """Step 4: each TV in ``pending`` moves once (no-accident rule exact) → (occ', codes, rank).
+
+    ``codes`` (5·n,) per cell: -1 no pending TV, else 0 maintain, 1 accelerate (row up, leaves at row 0),
+    2 brake (row down, leaves at row 4), 3 left, 4 right. ``rank`` (5·n,): the cell's colour class position
+    0..4 in the processing order. A move is allowed into a cell that is empty, not the HV's, not vacated
+    earlier in the step and on the road; probabilities are ``tv_probs`` restricted and renormalised.
     """
     n = n_lanes
     p = jnp.asarray(tv_probs, jnp.float32)
-    v = _uniform_int(u_order, 20)
+    v = _uniform_int(_u16(words, 5), 20)
     lat = jnp.where(v % 2 == 0, 2, 3)  # L = +2 or -2 (≡ 3 mod 5)
     shift = (v // 2) % 5
     rev = v >= 10
+    occ = _u32(occ)
+    pending = _u32(pending)
     hv = hv_bit(lane, n)
     vac = _u32(0)
-    lanes = jnp.arange(n)
-    codes = jnp.full((N_ROWS * n,), -1, jnp.int32)
-    rank = jnp.zeros((N_ROWS * n,), jnp.int32)
+    one = _u32(1)
+    codes = [None] * (N_ROWS * n)
+    rank_of = [None] * (N_ROWS * n)
+    cell_of = []
+    base = _tv_cell_slot(n)
     for k in range(N_ROWS):
         kk = jnp.where(rev, N_ROWS - 1 - k, k)
-        r = jnp.mod(kk - lat * lanes - shift, N_ROWS)
-        c = r * n + lanes
-        has = _bit(pending, c) == 1
         blocked = occ | vac | hv
-        up_ok = (r == 0) | (_bit(blocked, c - n, r > 0) == 0)
-        dn_ok = (r == N_ROWS - 1) | (_bit(blocked, c + n, r < N_ROWS - 1) == 0)
-        lf_ok = (lanes > 0) & (_bit(blocked, c - 1, lanes > 0) == 0)
-        rt_ok = (lanes < n - 1) & (_bit(blocked, c + 1, lanes < n - 1) == 0)
-        c1 = p[0] + p[1] * up_ok
-        c2 = c1 + p[2] * dn_ok
-        c3 = c2 + p[3] * lf_ok
-        tot = c3 + p[4] * rt_ok
-        x = (u_cells[k * n:(k + 1) * n].astype(jnp.float32) + 0.5) * (tot / 65536.0)
-        m_up = has & up_ok & (x >= p[0]) & (x < c1)
-        m_dn = has & dn_ok & (x >= c1) & (x < c2)
-        m_lf = has & lf_ok & (x >= c2) & (x < c3)
-        m_rt = has & rt_ok & (x >= c3)
-        moved = m_up | m_dn | m_lf | m_rt
-        cu = c.astype(jnp.uint32)
-        one = _u32(1)
-        bit = one << cu
-        tgt = (jnp.where(m_up & (r > 0), one << jnp.maximum(c - n, 0).astype(jnp.uint32), 0)
-               | jnp.where(m_dn & (r < N_ROWS - 1), one << jnp.minimum(c + n, 31).astype(jnp.uint32), 0)
-               | jnp.where(m_lf, one << jnp.maximum(c - 1, 0).astype(jnp.uint32), 0)
-               | jnp.where(m_rt, one << jnp.minimum(c + 1, 31).astype(jnp.uint32), 0)).astype(jnp.uint32)
-        moved_mask = jnp.sum(jnp.where(moved, bit, _u32(0)), dtype=jnp.uint32)
-        add_mask = jnp.sum(tgt, dtype=jnp.uint32)
+        moved_mask = _u32(0)
+        add_mask = _u32(0)
+        for ln in range(n):
+            r = jnp.mod(kk - lat * ln - shift, N_ROWS)
+            c = r * n + ln
+            cu = c.astype(jnp.uint32)
+            has = ((pending >> cu) & one) == 1
+            up_ok = (r == 0) | (((blocked >> jnp.maximum(c - n, 0).astype(jnp.uint32)) & one) == 0)
+            dn_ok = (r == N_ROWS - 1) | (((blocked >> jnp.minimum(c + n, 31).astype(jnp.uint32)) & one) == 0)
+            lf_ok = (((blocked >> jnp.maximum(c - 1, 0).astype(jnp.uint32)) & one) == 0) if ln > 0 else False
+            rt_ok = (((blocked >> (cu + one)) & one) == 0) if ln < n - 1 else False
+            c1 = p[0] + p[1] * up_ok
+            c2 = c1 + p[2] * dn_ok
+            c3 = c2 + p[3] * lf_ok
+            tot = c3 + p[4] * rt_ok
+            x = (_u16(words, base + k * n + ln).astype(jnp.float32) + 0.5) * (tot * (1.0 / 65536.0))
+            m_up = has & up_ok & (x >= p[0]) & (x < c1)
+            m_dn = has & dn_ok & (x >= c1) & (x < c2)
+            m_lf = has & lf_ok & (x >= c2) & (x < c3)
+            m_rt = has & rt_ok & (x >= c3)
+            bit = one << cu
+            moved_mask = moved_mask | jnp.where(m_up | m_dn | m_lf | m_rt, bit, _u32(0))
+            add = jnp.where(m_up & (r > 0), bit >> _u32(n), _u32(0)) | jnp.where(
+                m_dn & (r < N_ROWS - 1), bit << _u32(n), _u32(0))
+            if ln > 0:
+                add = add | jnp.where(m_lf, bit >> one, _u32(0))
+            if ln < n - 1:
+                add = add | jnp.where(m_rt, bit << one, _u32(0))
+            add_mask = add_mask | add
+            code = jnp.where(m_up, 1, jnp.where(m_dn, 2, jnp.where(m_lf, 3, jnp.where(m_rt, 4, 0))))
+            cell_of.append((c, jnp.where(has, code, -1), k))
         occ = (occ & ~moved_mask) | add_mask
         vac = vac | moved_mask
-        code = jnp.where(m_up, 1, jnp.where(m_dn, 2, jnp.where(m_lf, 3, jnp.where(m_rt, 4, 0))))
-        codes = codes.at[c].set(jnp.where(has, code, -1))
-        rank = rank.at[c].set(k)
-    return occ, codes, rank
+    cells = jnp.stack([c for c, _, _ in cell_of])
+    codes = jnp.zeros(N_ROWS * n, jnp.int32).at[cells].set(jnp.stack([x for _, x, _ in cell_of]))
+    rank_of = jnp.zeros(N_ROWS * n, jnp.int32).at[cells].set(jnp.asarray([k for _, _, k in cell_of]))
+    return occ, codes, rank_of
 
 
 def env_step(occ, lane, a, words, tv_probs, n_lanes: int):
     """Steps 2–4 of SPEC §1 for a (safe) HV action → (occ', lane'); ``words`` from ``rand_words``."""
-    u = _halves(words)
-    occ2, occ3, lane2 = hv_move_and_spawn(occ, lane, a, u, n_lanes)
-    occ4, _, _ = tv_moves(occ3, occ2, lane2, u[5], u[6 + 2 * n_lanes:], tv_probs, n_lanes)
+    occ2, occ3, lane2 = hv_move_and_spawn(occ, lane, a, words, n_lanes)
+    occ4, _, _ = tv_moves(occ3, occ2, lane2, words, tv_probs, n_lanes)
     return occ4, lane2
 
 
 def reset(words, init_density, n_lanes: int, period=5):
     """Initial state [choice]: random lane, each window cell occupied w.p. ``init_density``, random phase.
 
-    Uses the step's TV-move and spawn words (the step they drive is discarded when an episode resets).
+    Uses the step's spawn and TV-move words (the step they drive is discarded when an episode resets).
     """
-    u = _halves(words)
     n = n_lanes
-    lane = _uniform_int(u[2], n).astype(jnp.int32)
-    phase = _uniform_int(u[3], 3 * period).astype(jnp.int32)
-    cells = jnp.arange(N_ROWS * n, dtype=jnp.uint32)
-    occupied = u[6 + 2 * n:6 + 2 * n + N_ROWS * n] < jnp.round(init_density * 65536.0).astype(jnp.int32)
-    occ = jnp.sum(jnp.where(occupied, _u32(1) << cells, _u32(0)), dtype=jnp.uint32) & ~hv_bit(lane, n)
-    return occ, lane, phase
+    lane = _uniform_int(_u16(words, 2), n).astype(jnp.int32)
+    phase = _uniform_int(_u16(words, 3), 3 * period).astype(jnp.int32)
+    thr = jnp.round(init_density * 65536.0).astype(jnp.int32)
+    base = _tv_cell_slot(n)
+    occ = _u32(0)
+    for c in range(N_ROWS * n):
+        occ = occ | jnp.where(_u16(words, base + c) < thr, _u32(1 << c), _u32(0))
+    return occ & ~hv_bit(lane, n), lane, phase
+
 
 
 # --------------------------------------------------------------------------------- behaviour predicates

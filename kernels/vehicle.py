@@ -73,7 +73,7 @@ def tyre_forces(x, u, vehicle, tyre, *, mode="full", beyond_peak="literal", load
         f_rx = mu_rx * f_rz
         f_ry = -mu * s_y / s * f_rz
     else:
-        beta = jnp.arctan2(vy, jnp.maximum(vx, tire.SPEED_EPS))
+        beta = tire.atan(vy / jnp.maximum(vx, tire.SPEED_EPS))
         f_up, f_lo = tire.rear_force_bounds(beta, vehicle, tyre)
         f_cmd = torque / (vehicle.wheel_radius + vehicle.wheel_inertia / (vehicle.mass * vehicle.wheel_radius))
         f_rx = jnp.clip(f_cmd, f_lo, f_up)

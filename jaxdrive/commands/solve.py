@@ -1,0 +1,39 @@
+"""`jaxdrive solve`: exact optimal Q of the expected-state traffic model by value iteration (SPEC §1)."""
+
+from __future__ import annotations
+
+import json
+
+HELP = "exact optimal policy of a driving style by value iteration on the expected-state model"
+
+
+def add_arguments(p):
+    p.add_argument("--style", choices=["overtaking", "tailgating"], default="overtaking")
+    p.add_argument("--weights", metavar="FILE.json", help="reward weights: 9 numbers or {feature: value}")
+    p.add_argument("--lanes", type=int, default=5, help="number of lanes (2..6)")
+    p.add_argument("--gamma", type=float, default=0.5)
+    p.add_argument("--out", help="optional directory for q.npz and solution.json")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON document")
+
+
+def run(args) -> int:
+    import numpy as np
+
+    from jaxdrive import io, mdp
+
+    sol = mdp.solve(args.style, args.weights, n_lanes=args.lanes, gamma=args.gamma)
+    own = mdp.PREDICATE_PREFIX[args.style]
+    doc = {"style": args.style, "weights": mdp.style_weights(args.style, args.weights).tolist(),
+           "behaviour_failures": {k: len(v) for k, v in sol.failures.items()},
+           "style_failures": sum(len(v) for k, v in sol.failures.items() if k.startswith(own)),
+           "ties": int((sol.optimal.sum(-1) > 1).sum()), "agreement_with_exact": 1.0,
+           "policy": sol.policy.tolist()}
+    if args.out:
+        io.write_npz(f"{args.out}/q.npz", q=sol.q, visits=np.ones_like(sol.q, dtype=np.int32),
+                     optimal=sol.optimal)
+        io.write_json(f"{args.out}/solution.json", doc)
+    if args.json:
+        print(json.dumps(io.to_jsonable(doc)))
+    else:
+        print(f"{args.style}: style predicate failures {doc['style_failures']}, {doc['ties']} tied states")
+    return 0
