@@ -117,7 +117,7 @@ def bits_to_window(occ, n_lanes: int):
 
 
 def hv_bit(lane, n_lanes: int):
-    return _u32(1) << (HV_ROW * n_lanes + lane).astype(jnp.uint32)
+    return _u32(1) << (HV_ROW * n_lanes + jnp.asarray(lane, jnp.int32)).astype(jnp.uint32)
 
 
 # ------------------------------------------------------------------------------------------ state index
