@@ -83,6 +83,7 @@ class SimConfig:
     mode: str = "rolling"  # vehicle model, "rolling" | "full"
     beyond_peak: str = "literal"
     record: bool = False  # keep per-block snapshots for rendering
+    integrator: str = "rk4"  # "rk4" (kernels.vehicle.rk4_step) | "heun" (2-stage, half the cost)
     policy: Any = None  # optional callable(key, q, kappa_mode, index, bits) -> action; default greedy Q
 
     def __post_init__(self):
@@ -90,6 +91,8 @@ class SimConfig:
             raise ParameterError("n_vehicles", "an integer >= 2 (HV + at least one TV slot)", self.n_vehicles)
         if self.mode not in veh.MODES:
             raise ParameterError("mode", f"one of {veh.MODES}", self.mode)
+        if self.integrator not in ("rk4", "heun"):
+            raise ParameterError("integrator", "'rk4' or 'heun'", self.integrator)
         if self.beyond_peak not in ("literal", "saturate"):
             raise ParameterError("beyond_peak", "'literal' or 'saturate'", self.beyond_peak)
         hi = 0.02 if self.mode == "rolling" else 0.002
@@ -483,6 +486,16 @@ def _frenet(state, road):
     return s, d, th
 
 
+def _integrate(x, u, vp, tyre, cfg: SimConfig):
+    """One step of the single-track model (5), (25): RK4 (kernel) or Heun's 2-stage method."""
+    if cfg.integrator == "rk4":
+        return veh.rk4_step(x, u, cfg.dt, vp, tyre, mode=cfg.mode, beyond_peak=cfg.beyond_peak)
+    f = lambda x_: veh.single_track(x_, u, vp, tyre, mode=cfg.mode, beyond_peak=cfg.beyond_peak)
+    k1 = f(x)
+    k2 = f(x + cfg.dt * k1)
+    return x + 0.5 * cfg.dt * (k1 + k2)
+
+
 def _physics(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, leader, n_steps):
     """n_steps physics steps with fixed maneuvers and leaders; returns (x, acc)."""
     vtype = state.vtype
@@ -541,8 +554,7 @@ def _physics(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, 
         a_sat = ctl.saturate_accel(a_cmd, beta, lane_vp, params.tyre, ctrl)
         torque = ctl.wheel_torque(a_sat, vp)
         u_in = jnp.stack([delta, torque], -1)
-        xn = jax.vmap(lambda xi, ui, vpi: veh.rk4_step(xi, ui, cfg.dt, vpi, params.tyre, mode=cfg.mode,
-                                                       beyond_peak=cfg.beyond_peak))(x, u_in, vp)
+        xn = jax.vmap(lambda xi, ui, vpi: _integrate(xi, ui, vpi, params.tyre, cfg))(x, u_in, vp)
         xn = jnp.where(state.valid[:, None], xn, x)
         return (xn, a_sat), None
 
@@ -799,7 +811,10 @@ def simulate(key, scene: Scene, params: SimParams, road: rd.Road, q, cfg: SimCon
 @functools.lru_cache(maxsize=16)
 def compiled(cfg: SimConfig, n_decisions: int, batched: bool):
     """jit(simulate) or jit(vmap(simulate)) over (key, scene) with shared params/road/q."""
-    f = lambda key, scene, params, road, q: simulate(key, scene, params, road, q, cfg, n_decisions)
+    import chex
+
+    f = chex.assert_max_traces(lambda key, scene, params, road, q: simulate(key, scene, params, road, q, cfg,
+                                                                            n_decisions), n=1)
     if batched:
         f = jax.vmap(f, in_axes=(0, 0, None, None, None))
     return jax.jit(f)

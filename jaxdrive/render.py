@@ -1,0 +1,193 @@
+"""Top-down rendering of simulator records (sim.Record of one scene): PNG frames and animated GIFs.
+
+Road (edges solid, lane lines dashed), vehicles as oriented boxes coloured by type (HV green), turn
+signals (amber dot on the front corner of the signalled side), brake lights (red bar at the rear), and
+optionally the HV's 3x3 dynamic cells (eq. 3; red = occupied). matplotlib (Agg) + Pillow.
+"""
+
+from __future__ import annotations
+
+import io as _io
+
+import numpy as np
+
+from jaxdrive import road as rd
+
+TYPE_COLOURS = ("#3b6fd6", "#8c6d46", "#9b4fc2")  # sedan, truck, motorcycle
+HV_COLOUR = "#22a845"
+TYPE_LABELS = ("sedan", "truck", "motorcycle")
+CELL_ORDER = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))  # FL FC FR L R BL BC BR
+
+
+def _np(rec):
+    import jax
+
+    return jax.tree.map(np.asarray, rec)
+
+
+def _road_lines(road, s0, s1, n=120):
+    import jax.numpy as jnp
+
+    s = jnp.linspace(s0, s1, n)
+    half = 0.5 * road.n_lanes * road.lane_width
+    lines = []
+    for k in range(road.n_lanes + 1):
+        d = half - k * road.lane_width
+        X, Y, _ = rd.frenet_to_global(road, s, jnp.full_like(s, d))
+        lines.append((np.asarray(X), np.asarray(Y), k in (0, road.n_lanes)))
+    return lines
+
+
+def _box(x, y, psi, length, width):
+    c, s = np.cos(psi), np.sin(psi)
+    pts = np.array([[0.5, 0.5], [0.5, -0.5], [-0.5, -0.5], [-0.5, 0.5]]) * [length, width]
+    return np.stack([x + pts[:, 0] * c - pts[:, 1] * s, y + pts[:, 0] * s + pts[:, 1] * c], -1)
+
+
+def draw_frame(ax, rec, k, road, params, view=(-60.0, 90.0), cells=True, cell_dt_headway=None, title=None):
+    """Draw block k of a single-scene record on a matplotlib axis (HV-centred window view)."""
+    import jax.numpy as jnp
+    from matplotlib.patches import Polygon
+
+    length = np.asarray(params.types["length"])
+    width = np.asarray(params.types["width"])
+    s_hv = float(rec.s[k, 0])
+    for X, Y, edge in _road_lines(road, s_hv + view[0] - 20, s_hv + view[1] + 20):
+        ax.plot(X, Y, color="k" if edge else "0.6", lw=1.6 if edge else 0.8, ls="-" if edge else (0, (6, 6)),
+                zorder=1)
+    if cells:
+        headway = float(params.hv_headway) if cell_dt_headway is None else cell_dt_headway
+        L = headway * float(rec.v[k, 0]) + float(length[int(rec.vtype[k, 0])])
+        lane = int(rd.lane_of(road, jnp.asarray(rec.d[k, 0])))
+        bits = int(rec.hv_bits[k])
+        for n, (dr, dl) in enumerate(CELL_ORDER):
+            ln = lane + dl
+            if not 0 <= ln < road.n_lanes:
+                continue
+            sc = s_hv - dr * L
+            dc = float(rd.lane_center(road, ln))
+            ss = np.array([sc - L / 2, sc + L / 2, sc + L / 2, sc - L / 2])
+            dd = np.array([dc - road.lane_width / 2, dc - road.lane_width / 2, dc + road.lane_width / 2,
+                           dc + road.lane_width / 2])
+            X, Y, _ = rd.frenet_to_global(road, jnp.asarray(ss), jnp.asarray(dd))
+            occ = (bits >> (7 - n)) & 1
+            ax.add_patch(Polygon(np.stack([np.asarray(X), np.asarray(Y)], -1), closed=True,
+                                 facecolor="#e23b3b" if occ else "#6fcf97", alpha=0.18, edgecolor="none", zorder=2))
+    for j in range(rec.valid.shape[1]):
+        if not rec.valid[k, j]:
+            continue
+        ds = float(rec.s[k, j]) - s_hv
+        if not view[0] - 15 < ds < view[1] + 15:
+            continue
+        t = int(rec.vtype[k, j])
+        x, y, psi = (float(a) for a in rec.pose[k, j])
+        Lj, Wj = float(length[t]), float(width[t])
+        colour = HV_COLOUR if j == 0 else TYPE_COLOURS[t]
+        ax.add_patch(Polygon(_box(x, y, psi, Lj, Wj), closed=True, facecolor=colour, edgecolor="k", lw=0.6,
+                             zorder=4))
+        c, s = np.cos(psi), np.sin(psi)
+        if rec.brake[k, j]:
+            bx, by = x - 0.5 * Lj * c, y - 0.5 * Lj * s
+            ax.plot([bx + 0.4 * Wj * s, bx - 0.4 * Wj * s], [by - 0.4 * Wj * c, by + 0.4 * Wj * c], color="red",
+                    lw=2.5, zorder=5, solid_capstyle="butt")
+        sig = int(rec.signal[k, j])
+        if sig != 0:
+            fx = x + 0.45 * Lj * c - sig * 0.5 * Wj * s
+            fy = y + 0.45 * Lj * s + sig * 0.5 * Wj * c
+            ax.plot([fx], [fy], "o", color="#ffb000", ms=4.5, mec="k", mew=0.4, zorder=6)
+    X0, Y0, th0 = rd.frenet_to_global(road, jnp.asarray(s_hv + 0.5 * (view[0] + view[1])), jnp.asarray(0.0))
+    span = view[1] - view[0]
+    half_w = 0.5 * road.n_lanes * road.lane_width + 3.0
+    ax.set_xlim(float(X0) - span / 2, float(X0) + span / 2)
+    ax.set_ylim(float(Y0) - half_w, float(Y0) + half_w)
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.set_title(title or f"t = {float(rec.t[k]):.1f} s   HV {float(rec.v[k, 0]):.1f} m/s", fontsize=9)
+
+
+def _legend(ax):
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    handles = [Patch(facecolor=HV_COLOUR, edgecolor="k", label="HV")]
+    handles += [Patch(facecolor=c, edgecolor="k", label=lab) for c, lab in zip(TYPE_COLOURS, TYPE_LABELS)]
+    handles += [Line2D([], [], marker="o", ls="", color="#ffb000", mec="k", label="turn signal"),
+                Line2D([], [], color="red", lw=2.5, label="brake light"),
+                Patch(facecolor="#e23b3b", alpha=0.3, label="occupied cell"),
+                Patch(facecolor="#6fcf97", alpha=0.3, label="free cell")]
+    ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.02), ncol=8, fontsize=7, frameon=False)
+
+
+def frame_figure(rec, k, road, params, cells=True, size=(10.0, 2.2), dpi=100, title=None):
+    """A matplotlib Figure of block k with a legend."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    rec = _np(rec)
+    fig, ax = plt.subplots(figsize=size, dpi=dpi)
+    draw_frame(ax, rec, k, road, params, cells=cells, title=title)
+    _legend(ax)
+    fig.subplots_adjust(left=0.01, right=0.99, top=0.88, bottom=0.16)
+    return fig
+
+
+def frame_rgb(rec, k, road, params, cells=True, size=(10.0, 2.2), dpi=100):
+    """RGB uint8 array (H, W, 3) of block k."""
+    import matplotlib.pyplot as plt
+
+    fig = frame_figure(rec, k, road, params, cells=cells, size=size, dpi=dpi)
+    fig.canvas.draw()
+    img = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    plt.close(fig)
+    return img
+
+
+def save_png(path, rec, k, road, params, cells=True, size=(10.0, 2.2), dpi=100):
+    """Write block k as a PNG (atomic); returns the image shape."""
+    from PIL import Image
+
+    from jaxdrive import io
+
+    img = frame_rgb(rec, k, road, params, cells=cells, size=size, dpi=dpi)
+    buf = _io.BytesIO()
+    Image.fromarray(img).save(buf, format="PNG")
+    io.write_bytes(path, buf.getvalue())
+    return img.shape
+
+
+def save_gif(path, rec, road, params, every=5, cells=True, size=(10.0, 2.2), dpi=80, fps=10):
+    """Animated GIF of every ``every``-th block; returns the number of frames."""
+    from PIL import Image
+
+    from jaxdrive import io
+
+    rec = _np(rec)
+    frames = [Image.fromarray(frame_rgb(rec, k, road, params, cells=cells, size=size, dpi=dpi))
+              for k in range(0, rec.t.shape[0], every)]
+    buf = _io.BytesIO()
+    frames[0].save(buf, format="GIF", save_all=True, append_images=frames[1:], duration=int(1000 / fps), loop=0)
+    io.write_bytes(path, buf.getvalue())
+    return len(frames)
+
+
+def strip_png(path, rec, road, params, blocks, cells=True, dpi=90, title=None):
+    """Several blocks stacked vertically in one PNG (a Fig. 14 row)."""
+    import matplotlib.pyplot as plt
+
+    from jaxdrive import io
+
+    rec = _np(rec)
+    n = len(blocks)
+    fig, axes = plt.subplots(n, 1, figsize=(10.0, 1.45 * n + 0.7), dpi=dpi)
+    axes = np.atleast_1d(axes)
+    for ax, k in zip(axes, blocks):
+        draw_frame(ax, rec, k, road, params, cells=cells)
+    _legend(axes[-1])
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    io.save_figure(fig, path, dpi=dpi)
+    plt.close(fig)
