@@ -4,10 +4,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jaxdrive.kernels import qlearning as QL
 
 from jaxdrive import mdp
-from jaxdrive.kernels import qlearning as QL
-from jaxdrive.kernels import traffic as T
 
 NAMES = ["FL", "FC", "FR", "L", "R", "BL", "BC", "BR"]
 OFFS = {"FL": (-1, -1), "FC": (-1, 0), "FR": (-1, 1), "L": (0, -1), "R": (0, 1), "BL": (1, -1), "BC": (1, 0),

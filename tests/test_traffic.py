@@ -6,9 +6,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy import stats
-
 from jaxdrive.kernels import traffic as T
+from scipy import stats
 
 NAMES = ["FL", "FC", "FR", "L", "R", "BL", "BC", "BR"]
 OFFS = {"FL": (-1, -1), "FC": (-1, 0), "FR": (-1, 1), "L": (0, -1), "R": (0, 1), "BL": (1, -1), "BC": (1, 0),
@@ -203,7 +202,7 @@ def test_random_steps_invariants_and_tv_frequencies():
                     continue
                 assert code >= 0 and g[r][l] == 1
 
-                def free(rr, ll):
+                def free(rr, ll, g=g, vacated=vacated, hv=hv):
                     return 0 <= ll < n and g[rr][ll] == 0 and (rr, ll) not in vacated and (rr, ll) != hv
 
                 allowed = [True, r == 0 or free(r - 1, l), r == 4 or free(r + 1, l), free(r, l - 1), free(r, l + 1)]

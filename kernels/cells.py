@@ -1,0 +1,150 @@
+"""Dynamic cells (Section II-D, SPEC §2): continuous vehicle states → the HV's 3×3 occupancy and MDP state.
+
+Conventions (single scene; batch scenes with ``vmap``):
+
+* ``s`` position along the road (m, forward positive), ``d`` lateral position (m, from the left road edge,
+  positive to the right): lane i spans ``[i·W, (i+1)·W)`` with W the lane width; lanes 0..n-1 left to right.
+* ``Vehicles`` holds arrays of shape (M,) (TVs, padded, with a validity ``mask``) or scalars (the HV):
+  s, d, v (speed m/s), length ℓ, width, signal (-1 left, 0 none, +1 right; also set while executing a lane
+  change), brake (1 when the brake light is lit).
+* HV grid cell length eq. (3) ``L_HV = ΔT_HV·V_HV + ℓ_HV``; rows are [s_HV + L/2, s_HV + 3L/2) front,
+  [s_HV − L/2, s_HV + L/2) beside, [s_HV − 3L/2, s_HV − L/2) back; columns HV lane −1, 0, +1.
+* TV dynamic cell eq. (4) ``L_TV = ΔT_TV·V_TV + ℓ_TV + |ΔV|·Δt``, ΔV = V_TV − V_HV, centred at
+  ``s_TV + ½·ΔV·Δt`` (a slower TV's cell moves backward) [code]. A lit brake light extends the cell backward
+  by the braking closing distance ``½·a_brake·Δt²`` [choice: the extra gap a follower loses in one decision
+  interval when the TV brakes at a_brake]. Laterally the cell covers every lane the body overlaps, plus the
+  signalled lane [code].
+
+Public signatures::
+
+    occupancy(hv, tvs, mask, lane_width, n_lanes, params) -> (occ (3, 3) bool, state_index int32)
+    tv_footprint(tvs, hv_v, lane_width, n_lanes, params) -> (s_lo, s_hi, lane_lo, lane_hi)   # per TV
+    tv_safe_moves(i, hv, tvs, mask, lane_width, n_lanes, params) -> (5,) bool   # maintain, acc, brake, L, R
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import traffic as T
+
+
+class Vehicles(NamedTuple):
+    s: jax.Array
+    d: jax.Array
+    v: jax.Array
+    length: jax.Array
+    width: jax.Array
+    signal: jax.Array
+    brake: jax.Array
+
+
+class CellParams(NamedTuple):
+    """Traced dynamic-cell parameters (defaults [code]: ΔT 1.2 s HV, 0.7 s TVs; Δt = 1 s decision interval)."""
+
+    dT_hv: jax.Array = 1.2
+    dT_tv: jax.Array = 0.7
+    dt: jax.Array = 1.0
+    a_brake: jax.Array = 4.0  # [choice] braking deceleration behind a lit brake light (m/s²)
+    a_accel: jax.Array = 2.0  # [choice] acceleration used for a TV's "accelerate" footprint (m/s²)
+
+
+def hv_cell_length(v_hv, length_hv, params):
+    """Eq. (3): L_HV = ΔT·V_HV + ℓ_HV."""
+    return params.dT_hv * v_hv + length_hv
+
+
+def tv_cell_length(v_tv, v_hv, length_tv, params):
+    """Eq. (4): L_TV = ΔT·V_TV + ℓ_TV + |ΔV|·Δt."""
+    return params.dT_tv * v_tv + length_tv + jnp.abs(v_tv - v_hv) * params.dt
+
+
+def lane_of(d, lane_width, n_lanes: int):
+    """Lane index containing lateral position d (clipped to the road)."""
+    return jnp.clip(jnp.floor(d / lane_width), 0, n_lanes - 1).astype(jnp.int32)
+
+
+def tv_footprint(tvs: Vehicles, hv_v, lane_width, n_lanes: int, params):
+    """TV dynamic cell (SPEC §2) → (s_lo, s_hi, lane_lo, lane_hi) with lanes inclusive."""
+    L = tv_cell_length(tvs.v, hv_v, tvs.length, params)
+    centre = tvs.s + 0.5 * (tvs.v - hv_v) * params.dt
+    s_lo = centre - 0.5 * L - jnp.where(tvs.brake > 0, 0.5 * params.a_brake * params.dt ** 2, 0.0)
+    s_hi = centre + 0.5 * L
+    eps = 1e-6 * lane_width
+    lo = lane_of(tvs.d - 0.5 * tvs.width + eps, lane_width, n_lanes)
+    hi = lane_of(tvs.d + 0.5 * tvs.width - eps, lane_width, n_lanes)
+    sig = jnp.sign(tvs.signal).astype(jnp.int32)
+    lo = jnp.clip(jnp.minimum(lo, lo + sig), 0, n_lanes - 1)
+    hi = jnp.clip(jnp.maximum(hi, hi + sig), 0, n_lanes - 1)
+    return s_lo, s_hi, lo, hi
+
+
+def hv_grid(hv: Vehicles, lane_width, n_lanes: int, params):
+    """The HV's 3×3 grid → (row s_lo (3,), row s_hi (3,), column lanes (3,), column exists (3,))."""
+    L = hv_cell_length(hv.v, hv.length, params)
+    off = jnp.asarray([1.0, 0.0, -1.0])
+    lane = lane_of(hv.d, lane_width, n_lanes)
+    cols = lane + jnp.arange(-1, 2)
+    return hv.s + (off - 0.5) * L, hv.s + (off + 0.5) * L, cols, (cols >= 0) & (cols < n_lanes)
+
+
+def occupancy(hv: Vehicles, tvs: Vehicles, mask, lane_width, n_lanes: int, params):
+    """Occupancy of the HV's 3×3 block by TV dynamic cells and the MDP state index (SPEC §1–§2).
+
+    occ[r, c]: r = 0 front, 1 beside, 2 back; c = 0 left, 1 HV lane, 2 right; cells beyond the road are
+    False; occ[1, 1] flags a TV cell overlapping the HV's own cell (the state index ignores it).
+    """
+    r_lo, r_hi, cols, exists = hv_grid(hv, lane_width, n_lanes, params)
+    s_lo, s_hi, lo, hi = tv_footprint(tvs, hv.v, lane_width, n_lanes, params)
+    over_s = (s_lo[:, None] < r_hi[None, :]) & (s_hi[:, None] > r_lo[None, :])  # (M, 3 rows)
+    over_l = (lo[:, None] <= cols[None, :]) & (hi[:, None] >= cols[None, :])  # (M, 3 cols)
+    hit = over_s[:, :, None] & over_l[:, None, :] & (mask > 0)[:, None, None]
+    occ = jnp.any(hit, axis=0) & exists[None, :]
+    return occ, state_index_from_occupancy(occ, cols[1], n_lanes)
+
+
+def state_index_from_occupancy(occ, lane, n_lanes: int):
+    """3×3 occupancy (HV cell ignored) + HV lane → state index 0..319."""
+    o = occ.astype(jnp.int32).reshape(-1)
+    order = [0, 1, 2, 3, 5, 6, 7, 8]  # FL FC FR L R BL BC BR
+    b = sum(o[k] << (7 - i) for i, k in enumerate(order))
+    return T.encode(b, T.family(lane, n_lanes))
+
+
+def tv_move_footprint(i, action, tvs: Vehicles, hv_v, lane_width, n_lanes: int, params):
+    """Footprint TV i claims for ``action`` over one decision interval [choice].
+
+    maintain: its dynamic cell; accelerate: extended forward by ½·a_accel·Δt²; brake: extended backward by
+    ½·a_brake·Δt² (brake light lit); left/right: also the target lane (signalling). Off-road lane change → None
+    is signalled by returning lane bounds outside the road.
+    """
+    one = jax.tree.map(lambda x: x[i], tvs)
+    one = one._replace(brake=jnp.where(action == T.BRAKE, 1, one.brake),
+                       signal=jnp.where(action == T.LEFT, -1, jnp.where(action == T.RIGHT, 1, one.signal)))
+    s_lo, s_hi, lo, hi = tv_footprint(one, hv_v, lane_width, n_lanes, params)
+    s_hi = s_hi + jnp.where(action == T.ACCELERATE, 0.5 * params.a_accel * params.dt ** 2, 0.0)
+    lane = lane_of(one.d, lane_width, n_lanes)
+    off_road = ((action == T.LEFT) & (lane == 0)) | ((action == T.RIGHT) & (lane == n_lanes - 1))
+    return s_lo, s_hi, lo, hi, off_road
+
+
+def tv_safe_moves(i, hv: Vehicles, tvs: Vehicles, mask, lane_width, n_lanes: int, params):
+    """Which of TV i's 5 moves keep its claimed footprint clear of every other vehicle's cell (assumption 6).
+
+    Other TVs' cells are their dynamic cells (eq. 4); the HV's cell is [s_HV ± L_HV/2] in its lane (eq. 3).
+    """
+    s_lo, s_hi, lo, hi = tv_footprint(tvs, hv.v, lane_width, n_lanes, params)
+    others = (mask > 0) & (jnp.arange(tvs.s.shape[0]) != i)
+    L_hv = hv_cell_length(hv.v, hv.length, params)
+    hv_lane = lane_of(hv.d, lane_width, n_lanes)
+
+    def safe(a):
+        a_lo, a_hi, a_l, a_h, off = tv_move_footprint(i, a, tvs, hv.v, lane_width, n_lanes, params)
+        clash = others & (a_lo < s_hi) & (a_hi > s_lo) & (a_l <= hi) & (a_h >= lo)
+        hv_clash = (a_lo < hv.s + 0.5 * L_hv) & (a_hi > hv.s - 0.5 * L_hv) & (a_l <= hv_lane) & (a_h >= hv_lane)
+        return ~off & ~jnp.any(clash) & ~hv_clash
+
+    return jax.vmap(safe)(jnp.arange(T.N_ACTIONS))
