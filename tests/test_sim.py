@@ -1,0 +1,215 @@
+"""Continuous simulator: Fig. 14 stories, dense-traffic safety, jit/vmap parity, determinism, no re-tracing,
+SAT collisions vs brute force, dynamic cells by hand, and clear errors."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxdrive import road as rd
+from jaxdrive import scenarios, sim
+from jaxdrive.errors import ParameterError
+
+N, SECS, B = 8, 20, 32
+
+
+@pytest.fixture(scope="module")
+def setup():
+    fig_a = scenarios.get("fig14-overtake", n_vehicles=N)
+    fig_b = scenarios.get("fig14-brake", n_vehicles=N)
+    road = fig_a.road  # 3 lanes, straight: one static road for every test here (one compile)
+    q = sim.overtaking_q(road.n_lanes)
+    cfg = sim.SimConfig(n_vehicles=N)
+    f = sim.compiled(cfg, SECS, True)
+    dense_params = sim.make_params(road.lane_width)  # spawning, random TVs
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(B))
+    dense = jax.jit(jax.vmap(lambda k: sim.random_scene(k, N, dense_params, road)))(keys)
+    return dict(fig_a=fig_a, fig_b=fig_b, road=road, q=q, cfg=cfg, f=f, dense_params=dense_params, keys=keys,
+                dense=dense)
+
+
+def _tile(scene, n):
+    return jax.tree.map(lambda a: jnp.broadcast_to(a, (n,) + a.shape), scene)
+
+
+@pytest.fixture(scope="module")
+def fig_runs(setup):
+    out = {}
+    for name in ("fig_a", "fig_b"):
+        sc = setup[name]
+        st, _ = setup["f"](setup["keys"], _tile(sc.make_scene(None), B), sc.params, setup["road"], setup["q"])
+        out[name] = jax.tree.map(lambda a: np.asarray(a[0]), st)
+    return out
+
+
+@pytest.fixture(scope="module")
+def dense_run(setup):
+    st, _ = setup["f"](setup["keys"], setup["dense"], setup["dense_params"], setup["road"], setup["q"])
+    return st
+
+
+def _frenet(road, st):
+    s, d, _ = rd.global_to_frenet(road, jnp.asarray(st.x[:, 4]), jnp.asarray(st.x[:, 5]))
+    return np.asarray(s), np.asarray(d)
+
+
+def test_fig14_overtake_passes_both_trucks(setup, fig_runs):
+    st = fig_runs["fig_a"]
+    m = st.metrics
+    assert int(m.collisions) == 0 and int(m.lane_changes) == 0
+    s, d = _frenet(setup["road"], st)
+    assert s[0] > s[1] + 50 and s[0] > s[2] + 50  # both trucks (slots 1, 2) well behind
+    assert abs(st.x[0, 0] - float(setup["fig_a"].params.hv_v_max)) < 0.3  # settled at its high speed
+    assert abs(d[0]) < 0.05  # kept its lane
+
+
+def test_fig14_brake_left_accelerate_keep_gap(setup, fig_runs):
+    st = fig_runs["fig_b"]
+    m = st.metrics
+    road = setup["road"]
+    s, d = _frenet(road, st)
+    assert int(m.collisions) == 0
+    assert int(m.lane_changes) == 1 and int(st.lane[0]) == 0  # one change, to the left lane
+    assert s[0] > s[1] + 20  # passed the yellow TV (slot 1)
+    assert int(st.leader[0]) == 3  # now following the newly detected TV (slot 3)
+    gap = s[3] - s[0] - 4.5
+    v_hv, v_lead = st.x[0, 0], st.x[3, 0]
+    assert float(m.min_gap) >= float(setup["fig_b"].params.standstill_gap)
+    assert v_hv < 26.0 and abs(v_hv - v_lead) < 3.5  # braked down from ~30 m/s to the leader's speed
+    assert gap > 0.6 * (2.0 + 1.2 * v_hv)  # near the desired gap of eq. (22), not tailgating
+    assert float(m.distance) > 20.0 * SECS  # it accelerated (started at 20 m/s)
+
+
+def test_dense_traffic_no_tv_caused_collisions(setup, dense_run):
+    m = jax.tree.map(np.asarray, dense_run.metrics)
+    seeds = np.arange(B)
+    bad_tv = seeds[m.tv_caused > 0].tolist()
+    bad_hv = seeds[m.hv_caused > 0].tolist()
+    assert bad_tv == [], f"TV-caused collisions in scenes {bad_tv}"
+    assert bad_hv == [], f"HV-caused collisions in scenes {bad_hv}"  # the cells + gap control guarantee 0
+    assert int(m.collisions.sum()) == 0
+    assert int(m.off_road.sum()) == 0 and int(m.lane_departures.sum()) == 0
+    assert int(m.tv_lane_changes.sum()) > 0  # the traffic was actually moving around
+    assert np.all(np.isfinite(np.asarray(dense_run.x)))
+
+
+def test_jit_and_jit_vmap_agree_and_no_retrace(setup, dense_run):
+    g = sim.compiled(setup["cfg"], SECS, False)
+    i = 3
+    scene = jax.tree.map(lambda a: a[i], setup["dense"])
+    st1, _ = g(setup["keys"][i], scene, setup["dense_params"], setup["road"], setup["q"])
+    np.testing.assert_allclose(np.asarray(st1.x), np.asarray(dense_run.x[i]), atol=1e-3, rtol=1e-4)
+    assert np.array_equal(np.asarray(st1.valid), np.asarray(dense_run.valid[i]))
+    assert int(st1.metrics.lane_changes) == int(dense_run.metrics.lane_changes[i])
+    # the batched function served fig14 and dense params (value-only changes) with one trace
+    assert setup["f"]._cache_size() == 1
+
+
+def test_same_seed_same_trajectory(setup, dense_run):
+    st, _ = setup["f"](setup["keys"], setup["dense"], setup["dense_params"], setup["road"], setup["q"])
+    assert np.array_equal(np.asarray(st.x), np.asarray(dense_run.x))
+    assert np.array_equal(np.asarray(st.metrics.tv_lane_changes), np.asarray(dense_run.metrics.tv_lane_changes))
+
+
+def _overlap_brute(b1, b2, n=120):
+    """Boxes (x, y, psi, L, W) overlap iff a grid point of box 1 lies inside box 2 (dense sampling)."""
+    x, y, p, L, W = b1
+    u, v = np.meshgrid(np.linspace(-L / 2, L / 2, n), np.linspace(-W / 2, W / 2, n // 3))
+    px = x + u * np.cos(p) - v * np.sin(p)
+    py = y + u * np.sin(p) + v * np.cos(p)
+    x2, y2, p2, L2, W2 = b2
+    du, dv = px - x2, py - y2
+    lu = du * np.cos(p2) + dv * np.sin(p2)
+    lv = -du * np.sin(p2) + dv * np.cos(p2)
+    return bool(np.any((np.abs(lu) <= L2 / 2) & (np.abs(lv) <= W2 / 2)))
+
+
+def test_sat_overlap_vs_brute_force():
+    rng = np.random.default_rng(1)
+    agree = 0
+    boxes = [[(rng.uniform(-4, 4), rng.uniform(-2, 2), rng.uniform(-np.pi, np.pi), rng.uniform(1, 8),
+               rng.uniform(0.5, 2.5)) for _ in range(2)] for _ in range(60)]
+    arr = [jnp.asarray([[bb[k] for bb in b] for b in boxes]) for k in range(5)]
+    sat = np.asarray(jax.jit(jax.vmap(sim.sat_overlap))(*arr))[:, 0, 1]
+    for b, got in zip(boxes, sat):
+        got = bool(got)
+        ref = _overlap_brute(b[0], b[1]) or _overlap_brute(b[1], b[0])
+        # sampling can miss a sliver overlap; accept only SAT-positive, sampling-negative slivers
+        if got != ref:
+            assert got and not ref
+        else:
+            agree += 1
+    assert agree >= 55
+
+
+def test_occupancy_by_hand():
+    # ego lane 1 at s=0, v=20, headway 1.2, length 4.5 -> L = 28.5; rows: front (14.25, 42.75), middle, back
+    s = jnp.asarray([0.0, 30.0, 2.0, -30.0, 100.0])
+    v = jnp.asarray([20.0, 20.0, 20.0, 20.0, 20.0])
+    length = jnp.full(5, 4.5)
+    headway = jnp.asarray([1.2, 0.7, 0.7, 0.7, 0.7])
+    lanes = jnp.asarray([[1, 1, 1], [1, 1, 1], [0, 0, 0], [2, 2, 2], [0, 0, 0]])
+    valid = jnp.ones(5, bool)
+    b = int(sim.occupancy(0, s, v, length, headway, lanes, jnp.zeros(5), valid, 3, 1, 1.0))
+    names = [n for k, n in enumerate(("FL", "FC", "FR", "L", "R", "BL", "BC", "BR")) if (b >> (7 - k)) & 1]
+    assert names == ["FC", "L", "BR"]  # slot 4 (100 m ahead) is outside the 3x3 block
+    # a faster TV far behind in lane 2 reaches into BR / R through |dV| dt (eq. 4)
+    v2 = v.at[3].set(40.0)
+    b2 = int(sim.occupancy(0, s, v2, length, headway, lanes, jnp.zeros(5), valid, 3, 1, 1.0))
+    assert (b2 >> 3) & 1 == 1  # R
+
+
+def test_errors():
+    with pytest.raises(ParameterError):
+        sim.SimConfig(dt=0.05)
+    with pytest.raises(ParameterError):
+        sim.SimConfig(mode="full", dt=0.01)
+    with pytest.raises(ParameterError):
+        sim.SimConfig(mode="bogus")
+    with pytest.raises(ParameterError):
+        sim.SimConfig(block_period=0.015)
+    with pytest.raises(ParameterError):
+        sim.make_params(kappa_margin=1.5)
+    with pytest.raises(ParameterError):
+        sim.make_params(spawn_min=300.0)
+    with pytest.raises(ParameterError):
+        scenarios.get("no-such-scenario")
+    with pytest.raises(ParameterError):
+        sim.check_q(np.zeros((3, 320, 4)))
+    with pytest.raises(ParameterError):
+        sim.check_q(np.full((3, 320, 5), np.nan))
+
+
+def test_cli_errors(tmp_path, capsys):
+    from jaxdrive.cli import main
+
+    assert main(["simulate", "--scenario", "nope"]) == 2
+    assert "scenario" in capsys.readouterr().err
+    assert main(["simulate", "--policy", str(tmp_path / "missing")]) == 2
+    assert "not found" in capsys.readouterr().err
+    bad = tmp_path / "bad.npy"
+    bad.write_bytes(b"not a numpy file")
+    assert main(["simulate", "--policy", str(bad)]) == 2
+    assert "cannot read policy" in capsys.readouterr().err
+    wrong = tmp_path / "wrong.npy"
+    np.save(wrong, np.zeros((3, 10, 5)))
+    assert main(["simulate", "--policy", str(wrong)]) == 2
+    assert main(["simulate", "--scenes", "0"]) == 2
+    assert main(["simulate", "--seconds", "-3"]) == 2
+
+
+@pytest.mark.slow
+def test_dense_traffic_1000_scenes_60s():
+    sc = scenarios.get("dense", n_vehicles=16)
+    q = sim.overtaking_q(sc.road.n_lanes)
+    f = sim.compiled(sim.SimConfig(n_vehicles=16), 60, True)
+    seeds = np.arange(1000)
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds))
+    scenes = jax.jit(jax.vmap(sc.make_scene))(keys)
+    tot = None
+    for lo in range(0, 1000, 250):
+        st, _ = f(keys[lo:lo + 250], jax.tree.map(lambda a, lo=lo: a[lo:lo + 250], scenes), sc.params, sc.road, q)
+        m = jax.tree.map(np.asarray, st.metrics)
+        tot = m if tot is None else jax.tree.map(lambda a, b: np.concatenate([a, b]), tot, m)
+    assert seeds[tot.tv_caused > 0].tolist() == []
+    assert seeds[tot.hv_caused > 0].tolist() == [], "HV-caused collisions"
