@@ -1,0 +1,180 @@
+"""Benchmark: vehicle RK4 steps per second, JAX (jit+vmap, and sharded over 2 CPU devices) vs NumPy vectorised.
+
+One "vehicle RK4 step" = one classical RK4 step (4 evaluations of eqs. 5a-5c, 25, tyres 6-8, load transfer 27)
+of one vehicle. Modes: "full" (wheel-speed state, dt = 1 ms) and "rolling" (zero-slip wheel, dt = 5 ms).
+N vehicles x 1000 steps, constant per-vehicle inputs. The NumPy model below is written independently of
+kernels/ (same equations) and is timed over fewer steps at large N (per-step throughput is reported).
+
+    python experiments/bench/dynamics.py [--quick] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+_flags = os.environ.get("XLA_FLAGS", "")
+if "xla_force_host_platform_device_count" not in _flags:
+    os.environ["XLA_FLAGS"] = (_flags + " --xla_force_host_platform_device_count=2").strip()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from jax.sharding import Mesh, NamedSharding  # noqa: E402
+from jax.sharding import PartitionSpec as P  # noqa: E402
+from jaxdrive.kernels import vehicle as V  # noqa: E402
+
+from jaxdrive.benchmark import emit, result, time_call  # noqa: E402
+from jaxdrive.params import TyreParams, VehicleParams  # noqa: E402
+
+MODES = {"full": 0.001, "rolling": 0.005}
+METRIC = "vehicle RK4 steps"
+
+
+# ----------------------------------------------------------------------------- NumPy reference model
+
+
+def _np_mu(s, ty):
+    bx = ty.B * s
+    return ty.D * np.sin(ty.C * np.arctan(bx - ty.E * (bx - np.arctan(bx))))
+
+
+def np_derivs(x, u, veh, ty, mode):
+    """Single-track model, state rows [vx, vy, r, omega, X, Y, psi] x N, inputs [delta, torque] x N."""
+    vx, vy, r, om, _, _, psi = x
+    delta, torque = u
+    m, g, lf, lr, L, h, rw = veh.mass, veh.gravity, veh.lf, veh.lr, veh.wheelbase, veh.cg_height, veh.wheel_radius
+    v_ry = vy - lr * r
+    if mode == "full":
+        wr = om * rw
+        den = np.maximum(wr, 0.1)
+        sx, sy = (vx - wr) / den, v_ry / den
+        s = np.sqrt(sx * sx + sy * sy + 1e-12)
+        mu = _np_mu(s, ty)
+        mu_rx = -mu * sx / s
+        f_rz = m * g * lf / (L - h * mu_rx)
+        f_rx, f_ry = mu_rx * f_rz, -mu * sy / s * f_rz
+    else:
+        tb = vy / np.maximum(vx, 0.1)
+        s_star = np.tan(np.pi / (2 * ty.C)) / ty.B
+        t2 = np.minimum(tb * tb, s_star**2)
+        q = np.sqrt(np.maximum((1 + t2) * s_star**2 - t2, 0.0))
+        up = m * g * lf * ty.D * (q + t2) / (L * s_star * (1 + t2) - h * ty.D * (q + t2))
+        lo = -m * g * lf * ty.D * (q - t2) / (L * s_star * (1 + t2) + h * ty.D * (q - t2))
+        f_rx = np.clip(torque / (rw + veh.wheel_inertia / (m * rw)), np.minimum(lo, 0), np.maximum(up, 0))
+        f_rz = (m * g * lf + h * f_rx) / L
+        sy = v_ry / np.maximum(vx, 0.1)
+        s = np.sqrt(sy * sy + 1e-12)
+        f_ry = -_np_mu(s, ty) * sy / s * f_rz
+    c, sn = np.cos(delta), np.sin(delta)
+    v_lat = vy + lf * r
+    s_fy = (-vx * sn + v_lat * c) / np.maximum(vx * c + v_lat * sn, 0.1)
+    s_f = np.sqrt(s_fy * s_fy + 1e-12)
+    f_fy = -_np_mu(s_f, ty) * s_fy / s_f * (m * g - f_rz)
+    dvx = (-f_fy * sn + f_rx) / m + vy * r
+    dvy = (f_fy * c + f_ry) / m - vx * r
+    dr = (f_fy * c * lf - f_ry * lr) / veh.yaw_inertia
+    dom = (torque - f_rx * rw) / veh.wheel_inertia if mode == "full" else dvx / rw
+    cp, sp = np.cos(psi), np.sin(psi)
+    return np.stack([dvx, dvy, dr, dom, vx * cp - vy * sp, vx * sp + vy * cp, r])
+
+
+def np_rollout(x, u, dt, steps, veh, ty, mode):
+    for _ in range(steps):
+        k1 = np_derivs(x, u, veh, ty, mode)
+        k2 = np_derivs(x + 0.5 * dt * k1, u, veh, ty, mode)
+        k3 = np_derivs(x + 0.5 * dt * k2, u, veh, ty, mode)
+        k4 = np_derivs(x + dt * k3, u, veh, ty, mode)
+        x = x + (dt / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
+
+
+# ----------------------------------------------------------------------------- JAX
+
+
+def make_jax(steps, dt, veh, ty, mode):
+    def one(x0, u):
+        return jax.lax.scan(lambda x, _: (V.rk4_step(x, u, dt, veh, ty, mode=mode), None), x0, None, length=steps)[0]
+
+    return jax.jit(jax.vmap(one))
+
+
+def inputs(n, seed=0):
+    rng = np.random.default_rng(seed)
+    v = rng.uniform(5.0, 25.0, n).astype(np.float32)
+    x0 = np.zeros((n, 7), np.float32)
+    x0[:, 0], x0[:, 3] = v, v / VehicleParams().wheel_radius
+    u = np.stack([rng.uniform(-0.05, 0.05, n), rng.uniform(-100.0, 200.0, n)], -1).astype(np.float32)
+    return x0, u
+
+
+def bench(sizes, steps, np_budget_steps, repeats):
+    veh, ty = VehicleParams(), TyreParams()
+    cpus = jax.devices("cpu")
+    mesh = Mesh(np.array(cpus[:2]), ("batch",)) if len(cpus) >= 2 else None
+    results = []
+    for mode, dt in MODES.items():
+        fn = make_jax(steps, dt, veh, ty, mode)
+        for n in sizes:
+            x0, u = inputs(n)
+            xj, uj = jnp.asarray(x0), jnp.asarray(u)
+            t = time_call(fn, xj, uj, repeats=repeats)
+            out = np.asarray(fn(xj, uj))
+            results.append(result("jax", n, n * steps / t, mode=mode, dt=dt, steps=steps))
+            # numpy: fewer steps at large N; check it against JAX over the same number of steps
+            ns = int(min(steps, max(5, np_budget_steps // n)))
+            t0 = time.perf_counter()
+            xn = np_rollout(x0.T.astype(np.float64), u.T.astype(np.float64), dt, ns, veh, ty, mode)
+            tn = time.perf_counter() - t0
+            ref = np.asarray(make_jax(ns, dt, veh, ty, mode)(xj, uj)) if ns != steps else out
+            err = float(np.abs(xn.T[:, :4] - ref[:, :4]).max())
+            results.append(result("numpy", n, n * ns / tn, mode=mode, dt=dt, steps=ns, max_abs_diff_vs_jax=err))
+            if mesh is not None and n % 2 == 0:
+                sh = NamedSharding(mesh, P("batch"))
+                xs, us = jax.device_put(xj, sh), jax.device_put(uj, sh)
+                ts = time_call(fn, xs, us, repeats=repeats)
+                outs = fn(xs, us)
+                diff = np.abs(np.asarray(outs) - out)
+                # per-shard code is compiled separately: equal to float32 rounding, not always bit-for-bit
+                assert np.all(diff <= 1e-5 * np.maximum(np.abs(out), 1.0)), float(diff.max())
+                results.append(result("jax-sharded", n, n * steps / ts, mode=mode, dt=dt, steps=steps, devices=2,
+                                      shards=len(outs.sharding.device_set), bit_equal_to_unsharded=bool(
+                                          np.array_equal(np.asarray(outs), out)), max_abs_diff=float(diff.max())))
+            print(f"[{mode} dt={dt}s n={n}] done", file=sys.stderr)
+    return results
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="small sizes (smoke test)")
+    ap.add_argument("--json", action="store_true", help="print one JSON line")
+    args = ap.parse_args(argv)
+    if args.quick:
+        sizes, steps, budget, repeats = (1, 256), 100, 256 * 20, 2
+    else:
+        sizes, steps, budget, repeats = (1, 1024, 65536), 1000, 65536 * 20, 3
+    res = bench(sizes, steps, budget, repeats)
+    pick = lambda impl: max((r for r in res if r["impl"] == impl and r["mode"] == "full"), key=lambda r: r["n"],
+                            default=None)
+    j, nmp, sh = pick("jax"), pick("numpy"), pick("jax-sharded")
+    out = sys.stderr if args.json else sys.stdout
+    for mode in MODES:
+        for n in sizes:
+            row = {r["impl"]: r for r in res if r["mode"] == mode and r["n"] == n}
+            ratio = row["jax"]["per_s"] / row["numpy"]["per_s"]
+            shs = f", sharded/jax = {row['jax-sharded']['per_s'] / row['jax']['per_s']:.2f}x" \
+                if "jax-sharded" in row else ""
+            print(f"{mode:>7} dt={MODES[mode] * 1e3:g} ms n={n:<6d} jax {row['jax']['per_s']:.3e}/s  numpy "
+                  f"{row['numpy']['per_s']:.3e}/s ({row['numpy']['steps']} steps)  jax/numpy = {ratio:.1f}x{shs}",
+                  file=out)
+    emit(METRIC, res, args.json, jax_steps_per_s=j["per_s"], numpy_steps_per_s=nmp["per_s"],
+         ratio=j["per_s"] / nmp["per_s"], sharded_steps_per_s=sh["per_s"] if sh else None,
+         headline=f"full mode, dt=1 ms, n={j['n']}, {j['steps']} steps (numpy over {nmp['steps']} steps)",
+         modes={"full": "dt=1 ms, wheel-speed state (eq. 25)", "rolling": "dt=5 ms, zero-slip rolling wheel"})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
