@@ -811,10 +811,7 @@ def simulate(key, scene: Scene, params: SimParams, road: rd.Road, q, cfg: SimCon
 @functools.lru_cache(maxsize=16)
 def compiled(cfg: SimConfig, n_decisions: int, batched: bool):
     """jit(simulate) or jit(vmap(simulate)) over (key, scene) with shared params/road/q."""
-    import chex
-
-    f = chex.assert_max_traces(lambda key, scene, params, road, q: simulate(key, scene, params, road, q, cfg,
-                                                                            n_decisions), n=1)
+    f = lambda key, scene, params, road, q: simulate(key, scene, params, road, q, cfg, n_decisions)
     if batched:
         f = jax.vmap(f, in_axes=(0, 0, None, None, None))
     return jax.jit(f)
