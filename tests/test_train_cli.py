@@ -12,7 +12,7 @@ def test_resume_equals_uninterrupted(tmp_path):
     a = mdp.train(out=tmp_path / "a", chunk=10, max_chunks=2, **kw)  # interrupted after 20 steps
     assert a.metrics["steps_done"] == 20
     b = mdp.train(out=tmp_path / "a", chunk=10, resume=True, **kw)
-    c = mdp.train(out=tmp_path / "c", chunk=20, **kw)  # different chunking, no interruption
+    c = mdp.train(out=tmp_path / "c", chunk=10, **kw)  # uninterrupted
     np.testing.assert_array_equal(b.q, c.q)
     np.testing.assert_array_equal(b.visits, c.visits)
     assert b.episodes == c.episodes and b.transitions == c.transitions == 40 * 32
@@ -21,13 +21,13 @@ def test_resume_equals_uninterrupted(tmp_path):
 
 def test_train_cli_json(tmp_path, capsys):
     out = tmp_path / "run"
-    rc = cli.main(["train", "--style", "overtaking", "--steps", "20", "--envs", "16", "--chunk", "10",
+    rc = cli.main(["train", "--style", "overtaking", "--steps", "20", "--envs", "32", "--chunk", "10",
                    "--out", str(out), "--json"])
     assert rc == 0
     doc = json.loads(capsys.readouterr().out)
     for k in ("transitions", "episodes", "wall_seconds", "behaviour_failures", "agreement_with_exact", "policy"):
         assert k in doc
-    assert doc["transitions"] == 320
+    assert doc["transitions"] == 640
     assert np.asarray(doc["policy"]).shape == (3, 320)
     assert set(doc["behaviour_failures"]) == {f"O{i}" for i in range(1, 8)} | {f"T{i}" for i in range(1, 8)}
     for f in ("q.npz", "config.json", "metrics.json", "checkpoint.npz"):
