@@ -120,8 +120,10 @@ def bench(sizes, steps, np_budget_steps, repeats):
         for n in sizes:
             x0, u = inputs(n)
             xj, uj = jnp.asarray(x0), jnp.asarray(u)
-            t = time_call(fn, xj, uj, repeats=repeats)
-            out = np.asarray(fn(xj, uj))
+            reps = repeats if n * steps < 10**7 else 1  # the largest size takes tens of seconds per call on CPU
+            compiled = fn.lower(xj, uj).compile()  # compile excluded from timing without a warm-up run
+            t = time_call(compiled, xj, uj, repeats=reps, warmup=0)
+            out = np.asarray(compiled(xj, uj))
             results.append(result("jax", n, n * steps / t, mode=mode, dt=dt, steps=steps))
             # numpy: fewer steps at large N; check it against JAX over the same number of steps
             ns = int(min(steps, max(5, np_budget_steps // n)))
@@ -134,8 +136,9 @@ def bench(sizes, steps, np_budget_steps, repeats):
             if mesh is not None and n % 2 == 0:
                 sh = NamedSharding(mesh, P("batch"))
                 xs, us = jax.device_put(xj, sh), jax.device_put(uj, sh)
-                ts = time_call(fn, xs, us, repeats=repeats)
-                outs = fn(xs, us)
+                compiled_sh = fn.lower(xs, us).compile()
+                ts = time_call(compiled_sh, xs, us, repeats=reps, warmup=0)
+                outs = compiled_sh(xs, us)
                 diff = np.abs(np.asarray(outs) - out)
                 # per-shard code is compiled separately: equal to float32 rounding, not always bit-for-bit
                 assert np.all(diff <= 1e-5 * np.maximum(np.abs(out), 1.0)), float(diff.max())
