@@ -134,14 +134,22 @@ def check_path_args(width, kappa_max, variant="corrected"):
 
 def lane_change_path(width, kappa_max, variant="corrected", side=1.0, n=2001, lead_in=LEAD_IN, lead_out=LEAD_OUT):
     """Algorithm-2 path table from kernels.bezier (start (0,0,0): drive along +X, side=+1 changes left)."""
-    from jaxdrive.kernels import bezier
-
     check_path_args(width, kappa_max, variant)
-    tab = bezier.lane_change_table(float(width), float(kappa_max), algorithm="quartic", variant=variant,
-                                   side=float(side), start=(0.0, 0.0, 0.0), n=n, lead_in=lead_in, lead_out=lead_out)
+    tab = _table_fn(variant, n)(float(width), float(kappa_max), float(side), float(lead_in), float(lead_out))
     if not np.all(np.isfinite(np.asarray(tab.x))):
         raise ParameterError("kappa_max", "a feasible curvature bound for this width", kappa_max)
     return tab
+
+
+@functools.lru_cache(maxsize=16)
+def _table_fn(variant, n):
+    import jax
+
+    from jaxdrive.kernels import bezier
+
+    return jax.jit(lambda w, k, side, li, lo: bezier.lane_change_table(
+        w, k, algorithm="quartic", variant=variant, side=side, start=(0.0, 0.0, 0.0), n=n, lead_in=li,
+        lead_out=lo))
 
 
 # ---------------------------------------------------------------------------------------------- runner
@@ -159,6 +167,7 @@ class RunConfig:
     beyond_peak: str = "literal"
     window: int = 16
     record: bool = True
+    chunk: int = 512  # lax.map over vmapped chunks: keeps the working set in cache (2x faster at 4096 on CPU)
 
     @property
     def duration(self):
@@ -195,7 +204,7 @@ def make_config(duration, v_min, mode="full", dt=None, ctrl=None, vehicle=None, 
 
 @functools.lru_cache(maxsize=32)
 def compiled_runner(cfg: RunConfig):
-    """jit(vmap) of the closed loop for a batch of (x0, table, gains, v_ref); params broadcast."""
+    """jit of the closed loop over a batch of (x0, table, gains, v_ref) (vmap in chunks); params broadcast."""
     import jax
 
     from jaxdrive.kernels import control
@@ -206,7 +215,14 @@ def compiled_runner(cfg: RunConfig):
             record_every=cfg.record_every, sub_steps=cfg.sub_steps, mode=cfg.mode, beyond_peak=cfg.beyond_peak,
             window=cfg.window, record=cfg.record)
 
-    return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0, None, None, None)))
+    def batch(x0, table, gains, v_ref, vehicle, tyre, ctrl):
+        f = lambda a: one(*a, vehicle, tyre, ctrl)
+        n = x0.shape[0]
+        if n <= cfg.chunk:
+            return jax.vmap(f)((x0, table, gains, v_ref))
+        return jax.lax.map(f, (x0, table, gains, v_ref), batch_size=cfg.chunk)
+
+    return jax.jit(batch)
 
 
 def initial_states(speeds, vehicle):

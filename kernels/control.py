@@ -147,14 +147,20 @@ def project_near(table, point, index, window: int = 16):
     cand = jnp.clip(index + offs, 0, n - 1)
     d2 = (table.x[cand] - point[0]) ** 2 + (table.y[cand] - point[1]) ** 2
     j = cand[jnp.argmin(d2)]
-    jn = jnp.minimum(j + 1, n - 1)
-    fwd = (point[0] - table.x[j]) * (table.x[jn] - table.x[j]) + (point[1] - table.y[j]) * (table.y[jn] - table.y[j])
-    k = jnp.clip(jnp.where(fwd < 0, j - 1, j), 0, n - 2)
-    dx, dy = table.x[k + 1] - table.x[k], table.y[k + 1] - table.y[k]
-    l2 = dx * dx + dy * dy
-    px, py = point[0] - table.x[k], point[1] - table.y[k]
-    t = jnp.clip((px * dx + py * dy) / l2, 0.0, 1.0)
-    e = (dx * py - dy * px) / jnp.sqrt(l2)
+
+    def seg(k):
+        dx, dy = table.x[k + 1] - table.x[k], table.y[k + 1] - table.y[k]
+        l2 = dx * dx + dy * dy
+        px, py = point[0] - table.x[k], point[1] - table.y[k]
+        t = jnp.clip((px * dx + py * dy) / l2, 0.0, 1.0)
+        dist2 = (px - t * dx) ** 2 + (py - t * dy) ** 2
+        return t, dist2, (dx * py - dy * px) / jnp.sqrt(l2)
+
+    ka, kb = jnp.clip(j - 1, 0, n - 2), jnp.clip(j, 0, n - 2)  # the two segments meeting at vertex j
+    ta, da, ea = seg(ka)
+    tb, db, eb = seg(kb)
+    use_a = da < db
+    k, t, e = jnp.where(use_a, ka, kb), jnp.where(use_a, ta, tb), jnp.where(use_a, ea, eb)
     lerp = lambda f: f[k] + t * (f[k + 1] - f[k])
     return lerp(table.s), e, lerp(table.heading), lerp(table.curvature), j
 
@@ -229,7 +235,7 @@ def lane_change_closed_loop(x0, table, gains, v_ref, vehicle, tyre, ctrl, *, dt,
         acc = (jnp.maximum(mx_e, jnp.abs(e)), se2 + e * e, jnp.maximum(mx_dy, jnp.abs(err[2])),
                jnp.maximum(mx_d, jnp.abs(u[0])), jnp.maximum(mx_ay, jnp.abs(a_y)))
         rec = (x[veh.X], x[veh.Y], x[veh.PSI], x[veh.VX], u[0], u[1], e, err[2], s)
-        return (x1, j, acc), rec
+        return (x1, j.astype(idx.dtype), acc), rec
 
     def rec_step(carry, k):
         carry, recs = jax.lax.scan(ctrl_step, carry, None, length=record_every)
