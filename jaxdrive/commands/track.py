@@ -1,0 +1,80 @@
+"""`jaxdrive track`: closed-loop ORT tracking of one Algorithm-2 lane change at a held speed."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+HELP = "track an Algorithm-2 lane change with ORT steering + speed hold (eqs. 22-33) and report errors"
+
+
+def add_arguments(p):
+    p.add_argument("--speed", type=float, required=True, help="held speed V [m/s], in [1, 40]")
+    p.add_argument("--kappa-max", type=float, required=True, help="path curvature bound [1/m], > 0")
+    p.add_argument("--variant", choices=["corrected", "paper"], default="corrected", help="Algorithm 2 variant")
+    p.add_argument("--beyond-peak", choices=["literal", "saturate"], default="literal",
+                   help="magic formula past the peak slip")
+    p.add_argument("--width", type=float, default=4.0, help="lane width W [m]")
+    p.add_argument("--side", type=int, choices=[1, -1], default=1, help="+1 change left, -1 right")
+    p.add_argument("--mode", choices=["full", "rolling"], default="full", help="vehicle model mode")
+    p.add_argument("--dt", type=float, default=None, help="RK4 step [s] (default: 1 ms full / 5 ms rolling)")
+    p.add_argument("--preview", type=float, default=None, help="preview distance l_s [m] (default 1)")
+    p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
+    p.add_argument("--plot", default=None, metavar="FILE.png", help="write path and trajectory plot")
+
+
+def run(args) -> int:
+    from jaxdrive import tracking
+    from jaxdrive.errors import check_range
+    from jaxdrive.params import VehicleParams
+
+    tracking.check_speed(args.speed)
+    tracking.check_path_args(args.width, args.kappa_max, args.variant)
+    vehicle = VehicleParams()
+    if args.preview is not None:
+        check_range("preview", args.preview, 0.0, None)
+        vehicle = vehicle.replace(preview=args.preview)
+    res = tracking.track_batch([args.speed], [args.kappa_max], width=args.width, variant=args.variant,
+                               mode=args.mode, beyond_peak=args.beyond_peak, dt=args.dt, vehicle=vehicle,
+                               side=float(args.side))
+    out = {"speed": args.speed, "kappa_max": args.kappa_max, "kappa_friction_limit": tracking.kappa_limit(args.speed),
+           "width": args.width, "variant": args.variant, "beyond_peak": args.beyond_peak,
+           **tracking.summary(res, 0)}
+    if args.plot:
+        from jaxdrive.io import save_figure
+
+        save_figure(plot_run(res, 0, out), args.plot)
+        out["plot"] = args.plot
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"V = {args.speed:g} m/s, kappa_max = {args.kappa_max:g} 1/m "
+              f"(mu g/V^2 = {out['kappa_friction_limit']:.4g}), mode {out['mode']}, dt {out['dt'] * 1e3:.3g} ms")
+        print(f"max lateral error {out['max_lateral_error']:.4g} m, rms {out['rms_lateral_error']:.4g} m, "
+              f"max steer {out['max_steer_deg']:.3g} deg, max a_y {out['max_lateral_accel']:.3g} m/s^2, "
+              f"completed: {out['completed']}")
+        print(f"G = {out['G']}, H = {out['H']:.6g}", file=sys.stdout)
+    return 0
+
+
+def plot_run(res, i, info):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    tab, tr = res["tables"][i], res["trajectory"]
+    fig, (a0, a1) = plt.subplots(2, 1, figsize=(8, 6))
+    a0.plot(np.asarray(tab.x), np.asarray(tab.y), "k--", lw=1, label="reference (Algorithm 2)")
+    a0.plot(tr.X[i], tr.Y[i], "C0", lw=1.5, label="closed loop")
+    a0.set_xlabel("X [m]")
+    a0.set_ylabel("Y [m]")
+    a0.legend(loc="best")
+    a0.set_title(f"V = {info['speed']:g} m/s, kappa_max = {info['kappa_max']:g} 1/m, completed = {info['completed']}")
+    a1.plot(tr.t[i], tr.lateral_error[i], label="lateral error e_cg [m]")
+    a1.plot(tr.t[i], np.degrees(tr.delta[i]) / 10, label="steer / 10 [deg]")
+    a1.set_xlabel("t [s]")
+    a1.legend(loc="best")
+    fig.tight_layout()
+    return fig

@@ -1,0 +1,125 @@
+"""Closed-loop tracking (jaxdrive/tracking.py, kernels/control.py rollout): accuracy, breakdown, gradients,
+validation, CLI."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jaxdrive.kernels import control
+from jaxdrive.kernels import vehicle as veh
+
+from jaxdrive import tracking
+from jaxdrive.errors import ParameterError
+from jaxdrive.params import ControllerParams, TyreParams, VehicleParams
+
+VP, TP, CP = VehicleParams(), TyreParams(), ControllerParams()
+
+
+def test_small_kappa_tracks_and_large_kappa_breaks_down_at_10ms():
+    limit = tracking.kappa_limit(10.0)
+    assert abs(limit - 0.7 * 9.81 / 100) < 1e-12
+    res = tracking.track_batch([10.0, 10.0], [0.01, 2.2 * limit], mode="full")
+    m = res["metrics"]
+    assert res["config"].dt <= 1e-3
+    assert m.completed[0] and m.max_lateral_error[0] < 0.03 and m.rms_lateral_error[0] < 0.02
+    assert abs(m.final_speed[0] - 10.0) < 0.05
+    assert m.max_lateral_error[1] > 0.5 and m.rms_lateral_error[1] > 0.2  # tracking breaks down
+    # the reference needs a lateral acceleration V^2 kappa beyond mu g; the car never exceeds ~mu g
+    assert m.max_lateral_accel[1] < 1.05 * 0.7 * 9.81
+
+
+def test_hurwitz_over_cli_speed_range():
+    for v in np.linspace(*tracking.SPEED_RANGE, 25):
+        G = tracking.ort_feedback_gain(v)
+        A, B, _, _ = tracking.lateral_matrices(v)
+        assert np.max(np.linalg.eigvals(A + np.outer(B, G)).real) < 0
+
+
+def test_validation_errors():
+    with pytest.raises(ParameterError, match="speed"):
+        tracking.ort_feedback_gain(0.0)
+    with pytest.raises(ParameterError, match="speed"):
+        tracking.track_batch([-3.0], [0.02])
+    with pytest.raises(ParameterError, match="Hurwitz"):
+        tracking.check_gain([0.0, 0.0, 0.0, 0.0], 10.0)  # open loop: dy integrates
+    with pytest.raises(ParameterError, match="Hurwitz"):
+        tracking.design_gains([10.0], G=[0.0, 0.0, -1.0, -2.0])
+    with pytest.raises(ParameterError, match="preview"):
+        VehicleParams(preview=-0.5)
+    with pytest.raises(ParameterError, match="kappa_max"):
+        tracking.track_batch([10.0], [0.0])
+    with pytest.raises(ParameterError, match="lqr_r"):
+        ControllerParams(lqr_r=0.0)
+
+
+def _grad_setup():
+    tab = tracking.lane_change_path(4.0, 0.05, n=401)
+    tab = control.PathTable(*(jnp.asarray(np.asarray(getattr(tab, f)), jnp.float64) for f in control.PathTable._fields))
+    G0 = tracking.ort_feedback_gain(10.0)
+    H0 = tracking.feedforward(G0, 10.0)[0]
+    x0 = veh.initial_state(10.0, vehicle=VP)
+
+    def rms(G, H):
+        gains = control.Gains(jnp.array([10.0]), G[None], jnp.reshape(H, (1,)))
+        m, _ = control.lane_change_closed_loop(x0, tab, gains, 10.0, VP, TP, CP, dt=1e-2, n_records=100,
+                                               record_every=1, sub_steps=1, mode="rolling", record=False)
+        return m.rms_lateral_error
+
+    return rms, jnp.asarray(G0), jnp.asarray(H0)
+
+
+def test_grad_of_rms_error_matches_finite_differences():
+    with jax.enable_x64(True):
+        rms, G0, H0 = _grad_setup()
+        f = jax.jit(rms)
+        gG, gH = jax.jit(jax.grad(rms, argnums=(0, 1)))(G0, H0)
+        assert np.all(np.isfinite(gG)) and np.isfinite(gH)
+        h = 1e-5
+        fdH = (f(G0, H0 + h) - f(G0, H0 - h)) / (2 * h)
+        np.testing.assert_allclose(gH, fdH, rtol=1e-4, atol=1e-9)
+        for i in range(4):
+            e = jnp.zeros(4).at[i].set(h)
+            fd = (f(G0 + e, H0) - f(G0 - e, H0)) / (2 * h)
+            np.testing.assert_allclose(gG[i], fd, rtol=1e-4, atol=1e-9)
+        assert abs(float(gH)) > 1e-6  # the gradient is not trivially zero
+
+
+def test_one_compiled_function_serves_batches_of_speeds_kappas_gains():
+    cfg = tracking.make_config(2.0, 7.0, "rolling", 5e-3, record=False)
+    fn = tracking.compiled_runner(cfg)
+    tabs = [tracking.lane_change_path(4.0, k, n=201) for k in (0.02, 0.04, 0.06)]
+    tab = jax.tree.map(lambda *a: jnp.stack(a), *tabs)
+    sp = np.array([7.0, 9.0, 11.0])
+    n0 = fn._cache_size()
+    for scale in (1.0, 1.3):
+        gl = [tracking.design_gains([v]) for v in sp]
+        gl = [control.Gains(g.v, g.G * scale, g.H) for g in gl]
+        m, _ = fn(tracking.initial_states(sp * scale, VP), tab, tracking.stack_gains(gl),
+                  jnp.asarray(sp * scale, jnp.float32), VP, TP, CP)
+        assert np.all(np.isfinite(np.asarray(m.rms_lateral_error)))
+    assert fn._cache_size() - n0 == 1
+
+
+def test_gain_schedule_interpolates_linearly():
+    g = control.Gains(jnp.array([5.0, 15.0]), jnp.array([[0.0, 1, 2, 3], [10.0, 11, 12, 13]]), jnp.array([1.0, 3.0]))
+    G, H = control.gains_at(g, 7.5)
+    np.testing.assert_allclose(G, [2.5, 3.5, 4.5, 5.5], rtol=1e-6)
+    np.testing.assert_allclose(H, 1.5, rtol=1e-6)
+    G, H = control.gains_at(g, 30.0)  # clamped
+    np.testing.assert_allclose(G, [10, 11, 12, 13])
+
+
+def test_cli_track_json(capsys):
+    from jaxdrive.cli import main
+
+    rc = main(["track", "--speed", "10", "--kappa-max", "0.02", "--mode", "rolling", "--json"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    for k in ("max_lateral_error", "rms_lateral_error", "max_steer", "completed", "G", "H"):
+        assert k in out
+    assert out["completed"] is True and out["max_lateral_error"] < 0.05 and len(out["G"]) == 4
+    assert main(["track", "--speed", "0", "--kappa-max", "0.02"]) == 2
+    assert main(["track", "--speed", "10", "--kappa-max", "0.02", "--preview", "-1"]) == 2
+    assert "must be" in capsys.readouterr().err
