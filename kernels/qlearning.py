@@ -104,31 +104,72 @@ def rollout_step(tables, env: EnvState, seed, step, params, n_lanes: int, bootst
 
 def combine_updates(q, sa, target, alpha):
     """Average the TD targets of all simultaneous visitors of each (κ,s,a), then one α-step → (q', counts)."""
+    return _apply_sums(q, _target_sums(sa, target), alpha)
+
+
+def _target_sums(sa, target):
+    """(N_SA, 2) float32 (sum of targets, visitor count) per (κ,s,a): one scatter-add of pairs.
+
+    Counts are exact in float32 up to 2**24 visitors per step.
+    """
+    pairs = jnp.stack([jnp.asarray(target, jnp.float32), jnp.ones(jnp.shape(target), jnp.float32)], -1)
+    return jnp.zeros((N_SA, 2), jnp.float32).at[sa].add(pairs)
+
+
+def _apply_sums(q, sums, alpha):
+    """Q ← Q + α (mean target − Q) where visited → (q', int32 counts)."""
     qf = q.reshape(-1)
-    tsum = jnp.zeros(N_SA, jnp.float32).at[sa].add(target)
-    cnt = jnp.zeros(N_SA, jnp.int32).at[sa].add(1)
-    mean = tsum / jnp.maximum(cnt, 1).astype(jnp.float32)
-    qf = jnp.where(cnt > 0, qf + alpha * (mean - qf), qf)
-    return qf.reshape(q.shape), cnt.reshape(q.shape)
+    tsum, cntf = sums[:, 0], sums[:, 1]
+    mean = tsum / jnp.maximum(cntf, 1.0)
+    qf = jnp.where(cntf > 0, qf + alpha * (mean - qf), qf)
+    return qf.reshape(q.shape), cntf.astype(jnp.int32).reshape(q.shape)
 
 
-def learner_step(state: LearnerState, params, n_lanes: int, bootstrap: str = "expected") -> LearnerState:
-    """One synchronous step of all N rollouts and the combined Q update."""
+def learner_step(state: LearnerState, params, n_lanes: int, bootstrap: str = "expected",
+                 axis_name: str | None = None) -> LearnerState:
+    """One synchronous step of all N rollouts and the combined Q update.
+
+    With ``axis_name`` (inside ``shard_map`` with the rollouts split over that axis and Q replicated) the
+    per-shard (target sum, count) pairs are all-reduced before the update: the same combine rule, exactly.
+    """
     qf = state.q.reshape(-1, T.N_ACTIONS)
     tables = (jnp.max(qf, axis=-1), greedy_mask(qf))
     sa, target, env, done = jax.vmap(rollout_step, in_axes=(None, 0, 0, None, None, None, None))(
         tables, state.env, state.seeds, state.step, params, n_lanes, bootstrap)
-    q, cnt = combine_updates(state.q, sa, target, params.alpha)
-    return LearnerState(q, state.visits + cnt, env, state.seeds, state.step + 1,
-                        state.episodes + jnp.sum(done.astype(jnp.int32)))
+    sums = _target_sums(sa, target)
+    n_done = jnp.sum(done.astype(jnp.int32))
+    if axis_name is not None:
+        sums, n_done = jax.lax.psum((sums, n_done), axis_name)
+    q, cnt = _apply_sums(state.q, sums, params.alpha)
+    return LearnerState(q, state.visits + cnt, env, state.seeds, state.step + 1, state.episodes + n_done)
 
 
-def train_steps(state: LearnerState, params, n_steps: int, n_lanes: int, bootstrap: str = "expected"):
+def train_steps(state: LearnerState, params, n_steps: int, n_lanes: int, bootstrap: str = "expected",
+                axis_name: str | None = None):
     """``n_steps`` learner steps as one lax.scan (jit with n_steps, n_lanes, bootstrap static)."""
     def body(st, _):
-        return learner_step(st, params, n_lanes, bootstrap), None
+        return learner_step(st, params, n_lanes, bootstrap, axis_name), None
 
     return jax.lax.scan(body, state, None, length=n_steps)[0]
+
+
+def sharded_train_steps(mesh, n_steps: int, n_lanes: int, bootstrap: str = "expected"):
+    """jit(shard_map(train_steps)): rollouts split over the 1-D ``mesh`` axis, Q / counters replicated.
+
+    XLA:CPU runs one fusion on one thread, so on a multi-core host split the host into devices first
+    (``XLA_FLAGS=--xla_force_host_platform_device_count=<cores>``). N must divide by the mesh size.
+    Results equal ``train_steps`` up to float rounding of the target sums (summation order).
+    """
+    from jax.sharding import PartitionSpec as P
+
+    ax = mesh.axis_names[0]
+    env_spec = EnvState(P(ax), P(ax), P(ax), P(ax))
+    spec = LearnerState(P(), P(), env_spec, P(ax), P(), P())
+
+    def run(state, params):
+        return train_steps(state, params, n_steps, n_lanes, bootstrap, axis_name=ax)
+
+    return jax.jit(jax.shard_map(run, mesh=mesh, in_specs=(spec, P()), out_specs=spec))
 
 
 def greedy_policy(q, visits=None):

@@ -171,8 +171,17 @@ def state_index(occ, lane, n_lanes: int):
 
 
 def kappa_mode(t, phase, period):
-    """Curvature mode ((t + phase) // period) mod 3: 0 left curve, 1 straight, 2 right curve [choice]."""
-    return ((t + phase) // period) % 3
+    """Curvature mode ((t + phase) // period) mod 3: 0 left curve, 1 straight, 2 right curve [choice].
+
+    The floor division is a float32 estimate corrected by one integer step (exact for |t + phase| < 2**20):
+    XLA:CPU scalarises a vector integer division by a traced divisor.
+    """
+    x = jnp.asarray(t + phase, jnp.int32)
+    per = jnp.asarray(period, jnp.int32)
+    q = jnp.floor((x.astype(jnp.float32) + 0.5) / per.astype(jnp.float32)).astype(jnp.int32)
+    rem = x - q * per
+    q = q + (rem >= per).astype(jnp.int32) - (rem < 0).astype(jnp.int32)
+    return q % 3
 
 
 # --------------------------------------------------------------------------------- features and reward
@@ -210,7 +219,8 @@ def reward_scalar(b, fam, a, kappa, lane, weights):
     fc = _nb(b, "FC")
     front_target = jnp.where(a == LEFT, _nb(b, "FL"), _nb(b, "FR"))
     overtake = (kappa != STRAIGHT) & (a == inner_action(kappa)) & ~bad & (front_target != fc)
-    w_act = jnp.select([a == ACCELERATE, a == BRAKE, a == MAINTAIN, a == LEFT], [w[0], w[1], w[2], w[3]], w[4])
+    w_act = jnp.where(a == ACCELERATE, w[0], jnp.where(a == BRAKE, w[1], jnp.where(a == MAINTAIN, w[2], jnp.where(
+        a == LEFT, w[3], w[4]))))  # nested where: jnp.select lowers to a scalar argmax loop on XLA:CPU
     r = (w_act + w[5] * (lane == 0) + w[6] * overtake + w[7] * ((fc == 1) & ~bad) + w[8] * bad)
     return r, bad
 
@@ -231,7 +241,8 @@ def expected_next(b, lane, a, n_lanes: int):
     brk = pack(FL=n["L"], FR=n["R"], L=n["BL"], R=n["BR"])
     lft = pack(FC=n["FL"], FR=n["FC"], BC=n["BL"], BR=n["BC"])
     rgt = pack(FL=n["FC"], FC=n["FR"], BL=n["BC"], BC=n["BR"])
-    bn = jnp.select([a == ACCELERATE, a == BRAKE, a == LEFT, a == RIGHT], [acc, brk, lft, rgt], b)
+    bn = jnp.where(a == ACCELERATE, acc, jnp.where(a == BRAKE, brk, jnp.where(a == LEFT, lft, jnp.where(
+        a == RIGHT, rgt, b))))
     ln = jnp.clip(lane + jnp.where(a == LEFT, -1, jnp.where(a == RIGHT, 1, 0)), 0, n_lanes - 1)
     return bn.astype(jnp.int32), ln.astype(jnp.int32)
 
@@ -247,20 +258,29 @@ def _u16(words, i: int):
     return ((w >> 16) if i % 2 else (w & _u32(0xFFFF))).astype(jnp.int32)
 
 
-def _select_k(occ, row: int, prios, k, n_lanes: int):
-    """Bits of a uniform random k-subset of the vacant cells of ``row`` (priorities = random order)."""
+def _key_less(prios, n_lanes: int):
+    """lt[m][l] = (key m < key l) for the unique keys prios·8 + lane (10 comparisons, shared by two spawns)."""
+    lt = {}
+    for m in range(n_lanes):
+        for ln in range(m + 1, n_lanes):
+            lt[m, ln] = prios[m] <= prios[ln]
+            lt[ln, m] = ~lt[m, ln]
+    return lt
+
+
+def _select_k(occ, row: int, lt, k, n_lanes: int):
+    """Bits of a uniform random k-subset of the vacant cells of ``row`` (``lt`` from ``_key_less``: random order)."""
     cells = [row * n_lanes + ln for ln in range(n_lanes)]
     vac = [((occ >> _u32(c)) & _u32(1)) == 0 for c in cells]
-    key = [prios[ln] * 8 + ln for ln in range(n_lanes)]  # unique keys
     out = _u32(0)
     for ln in range(n_lanes):
-        rank = sum((vac[m] & (key[m] < key[ln])).astype(jnp.int32) for m in range(n_lanes) if m != ln)
+        rank = sum((vac[m] & lt[m, ln]).astype(jnp.int32) for m in range(n_lanes) if m != ln)
         out = out | jnp.where(vac[ln] & (rank < k), _u32(1 << cells[ln]), _u32(0))
     return out
 
 
 def _popcount_row(occ, row: int, n_lanes: int):
-    return sum(((occ >> _u32(row * n_lanes + ln)) & _u32(1)).astype(jnp.int32) for ln in range(n_lanes))
+    return jax.lax.population_count(occ & _u32(((1 << n_lanes) - 1) << (row * n_lanes))).astype(jnp.int32)
 
 
 def _spawn_priorities(words, row: int, n_lanes: int):
@@ -278,8 +298,8 @@ def hv_move_and_spawn(occ, lane, a, words, n_lanes: int):
     n = n_lanes
     win = _u32((1 << (N_ROWS * n)) - 1)
     occ = _u32(occ)
-    prio0 = _spawn_priorities(words, 0, n)
-    prio4 = _spawn_priorities(words, 4, n)
+    prio0 = _key_less(_spawn_priorities(words, 0, n), n)
+    prio4 = _key_less(_spawn_priorities(words, 4, n), n)
     shifted = jnp.where(a == ACCELERATE, (occ << _u32(n)) & win, jnp.where(a == BRAKE, occ >> _u32(n), occ))
     k = _uniform_int(_u16(words, 2), n)
     sp0 = _select_k(shifted, 0, prio0, k, n)
@@ -311,51 +331,56 @@ def tv_moves(occ, pending, lane, words, tv_probs, n_lanes: int):
     lat = jnp.where(v % 2 == 0, 2, 3)  # L = +2 or -2 (≡ 3 mod 5)
     shift = (v // 2) % 5
     rev = v >= 10
-    occ = _u32(occ)
+    win = _u32((1 << (N_ROWS * n)) - 1)
+    occ = _u32(occ) & win
     pending = _u32(pending)
     hv = hv_bit(lane, n)
     vac = _u32(0)
     one = _u32(1)
-    codes = [None] * (N_ROWS * n)
-    rank_of = [None] * (N_ROWS * n)
+    zero = _u32(0)
     cell_of = []
     base = _tv_cell_slot(n)
     for k in range(N_ROWS):
         kk = jnp.where(rev, N_ROWS - 1 - k, k)
-        blocked = occ | vac | hv
-        moved_mask = _u32(0)
-        add_mask = _u32(0)
+        # free[d] bit c: the neighbour of cell c in direction d is free (off the window through rows 0 / 4 is free)
+        free = ~(occ | vac | hv)
+        free_up, free_dn, free_lf, free_rt = ~(~free << _u32(n)), ~(~free >> _u32(n)), free << one, free >> one
+        mu = md = ml = mr = zero
+        r = kk - shift  # class row of lane 0: (kk - L·lane - shift) mod 5, then step by -L per lane
+        r = jnp.where(r < 0, r + N_ROWS, r)
         for ln in range(n):
-            r = jnp.mod(kk - lat * ln - shift, N_ROWS)
+            if ln:
+                r = r - lat
+                r = jnp.where(r < 0, r + N_ROWS, r)
             c = r * n + ln
             cu = c.astype(jnp.uint32)
             has = ((pending >> cu) & one) == 1
-            up_ok = (r == 0) | (((blocked >> jnp.maximum(c - n, 0).astype(jnp.uint32)) & one) == 0)
-            dn_ok = (r == N_ROWS - 1) | (((blocked >> jnp.minimum(c + n, 31).astype(jnp.uint32)) & one) == 0)
-            lf_ok = (((blocked >> jnp.maximum(c - 1, 0).astype(jnp.uint32)) & one) == 0) if ln > 0 else False
-            rt_ok = (((blocked >> (cu + one)) & one) == 0) if ln < n - 1 else False
+            up_ok = ((free_up >> cu) & one) == 1
+            dn_ok = ((free_dn >> cu) & one) == 1
+            lf_ok = (((free_lf >> cu) & one) == 1) if ln > 0 else False
+            rt_ok = (((free_rt >> cu) & one) == 1) if ln < n - 1 else False
             c1 = p[0] + p[1] * up_ok
             c2 = c1 + p[2] * dn_ok
             c3 = c2 + p[3] * lf_ok
             tot = c3 + p[4] * rt_ok
             x = (_u16(words, base + k * n + ln).astype(jnp.float32) + 0.5) * (tot * (1.0 / 65536.0))
-            m_up = has & up_ok & (x >= p[0]) & (x < c1)
-            m_dn = has & dn_ok & (x >= c1) & (x < c2)
-            m_lf = has & lf_ok & (x >= c2) & (x < c3)
-            m_rt = has & rt_ok & (x >= c3)
+            m_up = up_ok & (x >= p[0]) & (x < c1)
+            m_dn = dn_ok & (x >= c1) & (x < c2)
+            m_lf = lf_ok & (x >= c2) & (x < c3)
+            m_rt = rt_ok & (x >= c3)
             bit = one << cu
-            moved_mask = moved_mask | jnp.where(m_up | m_dn | m_lf | m_rt, bit, _u32(0))
-            add = jnp.where(m_up & (r > 0), bit >> _u32(n), _u32(0)) | jnp.where(
-                m_dn & (r < N_ROWS - 1), bit << _u32(n), _u32(0))
+            mu = mu | jnp.where(m_up, bit, zero)
+            md = md | jnp.where(m_dn, bit, zero)
             if ln > 0:
-                add = add | jnp.where(m_lf, bit >> one, _u32(0))
+                ml = ml | jnp.where(m_lf, bit, zero)
             if ln < n - 1:
-                add = add | jnp.where(m_rt, bit << one, _u32(0))
-            add_mask = add_mask | add
+                mr = mr | jnp.where(m_rt, bit, zero)
             code = jnp.where(m_up, 1, jnp.where(m_dn, 2, jnp.where(m_lf, 3, jnp.where(m_rt, 4, 0))))
             cell_of.append((c, jnp.where(has, code, -1), k))
-        occ = (occ & ~moved_mask) | add_mask
-        vac = vac | moved_mask
+        mu, md, ml, mr = mu & pending, md & pending, ml & pending, mr & pending
+        moved = mu | md | ml | mr
+        occ = (occ & ~moved) | (mu >> _u32(n)) | ((md << _u32(n)) & win) | (ml >> one) | (mr << one)
+        vac = vac | moved
     cells = jnp.stack([c for c, _, _ in cell_of])
     codes = jnp.zeros(N_ROWS * n, jnp.int32).at[cells].set(jnp.stack([x for _, x, _ in cell_of]))
     rank_of = jnp.zeros(N_ROWS * n, jnp.int32).at[cells].set(jnp.asarray([k for _, _, k in cell_of]))

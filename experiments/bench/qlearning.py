@@ -4,13 +4,22 @@ implementation and a plain Python single-rollout loop of the same MDP, in the sa
 One transition = one rollout step: ε-greedy action, features/reward, HV move, spawning, all TV moves,
 TD target with the expected-state bootstrap, Q update. Compile time excluded (time_call warms up).
 
-    python experiments/bench/qlearning.py [--quick] [--json]
+"jax-sharded" splits the N rollouts over one host device per core (``QL.sharded_train_steps``; the
+(target sum, count) pairs are all-reduced every step, one replicated Q table). XLA:CPU runs each fusion on
+one thread, so this is how the second core gets used; it runs in a child process because the host device
+count must be fixed before JAX starts. It also reports ``train_seconds``: wall time (compile included) of
+the default training (1500 steps × 1024 rollouts) per style with the failure count of its own predicates.
+
+    python experiments/bench/qlearning.py [--quick] [--json] [--no-sharded]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import random
+import subprocess
 import sys
 import time
 
@@ -226,16 +235,61 @@ def python_loop(n_steps, n=5, seed=0):
 
 # ------------------------------------------------------------------------------------------- main
 
+def _sharded_child(quick: bool):
+    """Run inside a process started with one host device per core: jax-sharded rate and default training."""
+    import jax
+    from jax.sharding import Mesh
+    from jaxdrive.kernels import qlearning as QL
+
+    from jaxdrive import mdp
+
+    mesh = Mesh(np.array(jax.devices()), ("rollouts",))
+    params = mdp.make_params(np.asarray(mdp.STYLES["overtaking"]))
+    n_env, k = (1024, 50) if quick else (16384, 100)
+    st = QL.init_learner(jax.random.key(0), n_env, params, 5)
+    dt = time_call(QL.sharded_train_steps(mesh, k, 5), st, params, repeats=3)
+    out = [result("jax-sharded", n_env, n_env * k / dt, steps=k, devices=len(jax.devices()))]
+    print(json.dumps(out))
+
+
+def _run_sharded(quick: bool):
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={os.cpu_count() or 1}")
+    cmd = [sys.executable, os.path.abspath(__file__), "--sharded-child"] + (["--quick"] if quick else [])
+    p = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def _train_times(quick: bool):
+    """Default training per style: wall seconds including compile, and failures of the style's predicates."""
+    from jaxdrive import mdp
+
+    times = {}
+    for style in ("overtaking", "tailgating"):
+        t0 = time.perf_counter()
+        res = mdp.train(style, steps=300 if quick else 1500, envs=1024, seed=0, progress=False)
+        times[style] = {"seconds": round(time.perf_counter() - t0, 2),
+                        "style_failures": int(res.metrics["style_failures"])}
+    return times
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--no-sharded", action="store_true", help="skip the jax-sharded child process")
+    ap.add_argument("--sharded-child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.sharded_child:
+        return _sharded_child(args.quick)
     import jax
     from jaxdrive.kernels import qlearning as QL
 
     from jaxdrive import mdp
 
+    say = sys.stderr if args.json else sys.stdout
+    train = _train_times(args.quick)  # first, so that its compile time is not warmed by the runs below
+    print(f"default training (compile included): {train}", file=say)
     sizes = [1, 1024] if args.quick else [1, 1024, 16384]
     steps = {1: 200, 1024: 50, 16384: 20} if args.quick else {1: 2000, 1024: 200, 16384: 100}
     params = mdp.make_params(np.asarray(mdp.STYLES["overtaking"]))
@@ -247,6 +301,9 @@ def main(argv=None):
         dt = time_call(f, st, params, repeats=3)
         out.append(result("jax", n_env, n_env * k / dt, steps=k))
     jax_big = out[-1]["per_s"]
+    if not args.no_sharded:
+        out += _run_sharded(args.quick)
+    best = max(r["per_s"] for r in out if r["n"] == out[len(sizes) - 1]["n"])
     n_np = 1024 if args.quick else 16384
     sim = NumpyQL(n_np)
     sim.step()
@@ -260,11 +317,13 @@ def main(argv=None):
     python_loop(n_py)
     out.append(result("python", 1, n_py / (time.perf_counter() - t0), steps=n_py))
     np_rate, py_rate = out[-2]["per_s"], out[-1]["per_s"]
-    msg = (f"jax N={out[-3]['n']}: {jax_big:.3g} tr/s = {jax_big / np_rate:.1f}× numpy, "
-           f"{jax_big / py_rate:.0f}× python")
-    print(msg, file=sys.stderr if args.json else sys.stdout)
+    n_big = out[len(sizes) - 1]["n"]
+    print(f"jax N={n_big}: {jax_big:.3g} tr/s = {jax_big / np_rate:.1f}× numpy, {jax_big / py_rate:.0f}× python; "
+          f"best (jax / jax-sharded): {best:.3g} tr/s = {best / np_rate:.1f}× numpy, {best / py_rate:.0f}× python",
+          file=say)
     return emit("transitions", out, args.json, issue=5, bench="qlearning", ratio_numpy=jax_big / np_rate,
-                ratio_python=jax_big / py_rate)
+                ratio_python=jax_big / py_rate, best_ratio_numpy=best / np_rate, best_ratio_python=best / py_rate,
+                train_seconds=train)
 
 
 if __name__ == "__main__":
