@@ -203,8 +203,7 @@ def make_config(duration, v_min, mode="full", dt=None, ctrl=None, vehicle=None, 
 
 
 @functools.lru_cache(maxsize=32)
-def compiled_runner(cfg: RunConfig):
-    """jit of the closed loop over a batch of (x0, table, gains, v_ref) (vmap in chunks); params broadcast."""
+def _runner(cfg: RunConfig, consts):
     import jax
 
     from jaxdrive.kernels import control
@@ -216,6 +215,8 @@ def compiled_runner(cfg: RunConfig):
             window=cfg.window, record=cfg.record)
 
     def batch(x0, table, gains, v_ref, vehicle, tyre, ctrl):
+        if consts is not None:  # params baked in as compile-time constants (XLA folds E = S_h = S_v = 0 etc.)
+            vehicle, tyre, ctrl = consts
         f = lambda a: one(*a, vehicle, tyre, ctrl)
         n = x0.shape[0]
         if n <= cfg.chunk:
@@ -223,6 +224,24 @@ def compiled_runner(cfg: RunConfig):
         return jax.lax.map(f, (x0, table, gains, v_ref), batch_size=cfg.chunk)
 
     return jax.jit(batch)
+
+
+def compiled_runner(cfg: RunConfig, vehicle=None, tyre=None, ctrl=None):
+    """jit of the closed loop over a batch of (x0, table, gains, v_ref) (vmap in chunks of cfg.chunk).
+
+    Called with the params objects, they are compile-time constants of the returned function (about 2x
+    faster on CPU: the magic-formula E-term folds away); called without, params stay traced arguments.
+    Either way the function takes (x0, table, gains, v_ref, vehicle, tyre, ctrl) and one compilation
+    serves any batch of speeds, curvatures and gains.
+    """
+    consts = None
+    if vehicle is not None and tyre is not None and ctrl is not None:
+        try:
+            hash((vehicle, tyre, ctrl))
+            consts = (vehicle, tyre, ctrl)
+        except TypeError:
+            consts = None
+    return _runner(cfg, consts)
 
 
 def initial_states(speeds, vehicle):
@@ -263,7 +282,7 @@ def track_batch(speeds, kappas, *, width=4.0, variant="corrected", mode="full", 
         duration = max(float(t.s_end) / v for t, v in zip(tables, speeds)) + SETTLE_TIME
     cfg = make_config(duration, float(speeds.min()), mode, dt, ctrl, vehicle, tyre, record_every, beyond_peak,
                       record)
-    fn = compiled_runner(cfg)
+    fn = compiled_runner(cfg, vehicle, tyre, ctrl)
     tab = jax.tree.map(lambda *a: jnp.stack(a), *tables)
     metrics, traj = fn(initial_states(speeds, vehicle), tab, stack_gains(gl), jnp.asarray(speeds, jnp.float32),
                        vehicle, tyre, ctrl)

@@ -161,8 +161,9 @@ def bench_jax(n, mode, dt, quick):
 
     sp, tab, gains, x0, _, _ = setup(n)
     cfg = tracking.make_config(HORIZON, 8.0, mode, dt, record=False)
-    fn = tracking.compiled_runner(cfg)
-    args = (x0, tab, gains, jnp.asarray(sp, jnp.float32), VehicleParams(), TyreParams(), ControllerParams())
+    params = (VehicleParams(), TyreParams(), ControllerParams())
+    fn = tracking.compiled_runner(cfg, *params)
+    args = (x0, tab, gains, jnp.asarray(sp, jnp.float32), *params)
     t0 = time.perf_counter()
     m, _ = jax.block_until_ready(fn(*args))
     compile_s = time.perf_counter() - t0
