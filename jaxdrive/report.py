@@ -8,53 +8,108 @@ from pathlib import Path
 from jaxdrive import io
 
 TITLES = {
-    "paths": "Lane-change paths (Figures 10-12)",
-    "policies": "Driving styles: Table III behaviours",
-    "tracking": "Closed-loop tracking (Figure 13)",
-    "scenarios": "Traffic scenarios (Figure 14)",
+    "paths": "Lane-change paths (Section IV, Figures 10-12)",
+    "policies": "Driving styles by Q-learning (Section II, Table III, VI-C)",
+    "tracking": "Closed-loop path tracking (Section V, Figure 13)",
+    "scenarios": "Traffic scenarios (Section VI, Figure 14)",
 }
 
 
-def _scalars(d, prefix="", depth=0, out=None):
-    out = [] if out is None else out
-    if isinstance(d, dict) and depth < 3:
-        for k, v in d.items():
-            _scalars(v, f"{prefix}{k}.", depth + 1, out)
-    elif isinstance(d, bool | int | float | str) and not (isinstance(d, str) and len(d) > 80):
-        out.append((prefix.rstrip("."), d))
-    return out
-
-
-def _fmt(v):
+def _fmt(v, digits=4):
+    if v is None:
+        return "—"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
     if isinstance(v, float):
-        return f"{v:.4g}"
+        return f"{v:.{digits}g}"
     return str(v)
 
 
-def _section(key, res, out_dir: Path):
-    lines = [f"## {TITLES.get(key, key)}", ""]
-    summary = res.get("summary") if isinstance(res, dict) else None
-    if isinstance(summary, str):
-        lines += [summary, ""]
-    tables = res.get("tables", {}) if isinstance(res, dict) else {}
-    for name, tab in tables.items():
-        if tab and isinstance(tab, list) and isinstance(tab[0], dict):
-            cols = list(tab[0].keys())
-            lines += [f"**{name}**", "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-            lines += ["| " + " | ".join(_fmt(r.get(c, "")) for c in cols) + " |" for r in tab]
-            lines.append("")
-    step_dir = out_dir / key
-    figs = sorted(p for p in step_dir.rglob("*") if p.suffix in (".png", ".gif")) if step_dir.exists() else []
+def _table(cols, rows):
+    out = ["| " + " | ".join(c for c, _ in cols) + " |", "|" + "---|" * len(cols)]
+    for r in rows:
+        out.append("| " + " | ".join(_fmt(get(r)) for _, get in cols) + " |")
+    return out + [""]
+
+
+def _figures(out_dir: Path, key: str):
+    d = out_dir / key
+    if not d.exists():
+        return []
+    figs = sorted(p for p in d.rglob("*") if p.suffix in (".png", ".gif"))
+    lines = []
     for p in figs:
-        rel = p.relative_to(out_dir)
-        lines += [f"![{p.stem}]({rel.as_posix()})", ""]
-    scal = [(k, v) for k, v in _scalars({k: v for k, v in res.items() if k not in ("tables", "summary")})
-            if not isinstance(v, str) or len(v) < 60]
-    if scal:
-        lines += ["<details><summary>all numbers</summary>", "", "| key | value |", "|---|---|"]
-        lines += [f"| {k} | {_fmt(v)} |" for k, v in scal[:200]]
-        lines += ["", "</details>", ""]
+        lines += [f"![{p.stem}]({p.relative_to(out_dir).as_posix()})", ""]
     return lines
+
+
+def _paths(res):
+    lines = [f"Lane width W = {_fmt(res.get('W'))} m. Curvature measured on the dense path; "
+             "heading errors are relative to the lane direction.", ""]
+    cols = [("κ̄_max", lambda r: r["kappa_max"]), ("max κ on path", lambda r: r["max_curvature"]),
+            ("length along lane [m]", lambda r: r["longitudinal_length"]),
+            ("offset [m]", lambda r: r["lateral_offset"]),
+            ("start heading err [°]", lambda r: r["start_heading_error_deg"]),
+            ("end heading err [°]", lambda r: r["end_heading_error_deg"])]
+    for key, title in (("quartic", "Algorithm 2 (quartic, corrected)"), ("paper", "Algorithm 2 as printed"),
+                       ("quadratic", "Algorithm 1 (joint quadratic, corrected)")):
+        if res.get(key):
+            lines += [f"**{title}**", ""] + _table(cols, res[key])
+    return lines
+
+
+def _policies(res):
+    lines = []
+    runs = res.get("runs", {})
+    if runs:
+        rows = [dict(name=k, **v) for k, v in runs.items() if "transitions" in v]
+        lines += _table([("run", lambda r: r["name"]), ("transitions", lambda r: r["transitions"]),
+                         ("episodes", lambda r: r["episodes"]), ("wall s", lambda r: r["wall_seconds"]),
+                         ("own-style predicate failures", lambda r: r["style_failures"]),
+                         ("agreement with exact", lambda r: r["agreement_with_exact"])], rows)
+    if res.get("table_markdown"):
+        lines += ["Failing states per behaviour predicate (O1-O7 overtaking, T1-T7 tailgating; "
+                  "each policy should pass its own style's seven):", "", res["table_markdown"], ""]
+    return lines
+
+
+def _tracking(res):
+    lines = [f"Mode `{res.get('mode')}`, step {_fmt(res.get('dt'))} s, controller period "
+             f"{_fmt(res.get('control_period'))} s.", ""]
+    cols = [("κ̄_max", lambda r: r["kappa_max"]), ("max abs Δy [m]", lambda r: r["max_lateral_error"]),
+            ("RMS [m]", lambda r: r["rms_lateral_error"]), ("max steer [°]", lambda r: r["max_steer_deg"]),
+            ("max a_y [m/s²]", lambda r: r["max_lateral_accel"]), ("completed", lambda r: r["completed"])]
+    for v, rows in res.get("panels", {}).items():
+        lines += [f"**V = {v} m/s**", ""] + _table(cols, rows)
+    if res.get("sweep"):
+        lines += [f"Breakdown (first κ̄ with max error > {_fmt(res.get('breakdown_error_threshold'))} m) "
+                  "against κ_max = μg/V²:", ""]
+        lines += _table([("V [m/s]", lambda r: r["speed"]), ("μg/V²", lambda r: r["kappa_limit"]),
+                         ("last tracked κ̄", lambda r: r["last_tracked_kappa"]),
+                         ("breakdown κ̄", lambda r: r["breakdown_kappa"])], res["sweep"])
+    return lines
+
+
+def _getter(key):
+    return lambda r: r.get(key, "")
+
+
+def _scenarios(res):
+    lines = [f"Vehicle model: {res.get('vehicle_model', '?')}; decision period "
+             f"{_fmt(res.get('decision_period_s'))} s; policy: {res.get('policy', '?')}.", ""]
+    rows = [dict(name=k, description=v.get("description", ""), final_speed=v.get("final_speed"),
+                 **v.get("metrics", {})) for k, v in res.get("scenarios", {}).items()]
+    if rows:
+        for r in rows:
+            lines += [f"- **{r['name']}**: {r['description']}"]
+        lines.append("")
+        keys = ["collisions", "lane_changes", "unsafe_actions", "mean_speed", "final_speed", "min_gap",
+                "min_ttc", "hard_brakes"]
+        lines += _table([("scenario", lambda r: r["name"])] + [(k, _getter(k)) for k in keys], rows)
+    return lines
+
+
+SECTIONS = {"paths": _paths, "policies": _policies, "tracking": _tracking, "scenarios": _scenarios}
 
 
 def write_report(out_dir, results: dict, timings: dict, total_s: float, quick=False) -> Path:
@@ -63,14 +118,20 @@ def write_report(out_dir, results: dict, timings: dict, total_s: float, quick=Fa
     lines = [
         "# jaxdrive demo report",
         "",
-        f"Generated {now}{' (quick mode)' if quick else ''}; total {total_s:.0f} s. "
-        "Reproduces the figures and behaviours of You, Lu, Filev, Tsiotras (T-ITS 2019).",
+        f"Generated {now}{' in quick mode (small sizes: numbers are not the reference ones)' if quick else ''}; "
+        f"total {total_s:.0f} s. Reproduces the figures and behaviours of You, Lu, Filev, Tsiotras, "
+        "*Autonomous Planning and Control for Intelligent Vehicles in Traffic* (IEEE T-ITS 2019).",
         "",
-        "| step | seconds |",
-        "|---|---|",
     ]
-    lines += [f"| {k} | {v:.1f} |" for k, v in timings.items()]
-    lines.append("")
+    if timings:
+        lines += _table([("step", lambda r: r[0]), ("seconds", lambda r: r[1])], list(timings.items()))
     for key, res in results.items():
-        lines += _section(key, res if isinstance(res, dict) else {"value": res}, out_dir)
+        lines += [f"## {TITLES.get(key, key)}", ""]
+        if isinstance(res, dict) and key in SECTIONS:
+            try:
+                lines += SECTIONS[key](res)
+            except (KeyError, TypeError) as e:  # a result of another shape: still show the figures
+                lines += [f"(numbers not tabulated: {e!r}; see {key}/result.json)", ""]
+        lines += _figures(out_dir, key)
+        lines += [f"All numbers: [{key}/result.json]({key}/result.json)", ""]
     return io.write_text(out_dir / "REPORT.md", "\n".join(lines) + "\n")
