@@ -302,8 +302,8 @@ def hv_move_and_spawn(occ, lane, a, words, n_lanes: int):
     prio4 = _key_less(_spawn_priorities(words, 4, n), n)
     shifted = jnp.where(a == ACCELERATE, (occ << _u32(n)) & win, jnp.where(a == BRAKE, occ >> _u32(n), occ))
     k = _uniform_int(_u16(words, 2), n)
-    sp0 = _select_k(shifted, 0, prio0, k, n)
-    sp4 = _select_k(shifted, 4, prio4, k, n)
+    sp0 = _select_k(_u32(0), 0, prio0, k, n)  # used only after accelerate, when the shifted row 0 is empty
+    sp4 = _select_k(_u32(0), 4, prio4, k, n)  # used only after brake, when the shifted row 4 is empty
     occ2 = shifted | jnp.where(a == ACCELERATE, sp0, _u32(0)) | jnp.where(a == BRAKE, sp4, _u32(0))
     lane2 = jnp.clip(lane + jnp.where(a == LEFT, -1, jnp.where(a == RIGHT, 1, 0)), 0, n - 1).astype(jnp.int32)
     v0 = n - _popcount_row(occ2, 0, n)
@@ -381,10 +381,13 @@ def tv_moves(occ, pending, lane, words, tv_probs, n_lanes: int):
         moved = mu | md | ml | mr
         occ = (occ & ~moved) | (mu >> _u32(n)) | ((md << _u32(n)) & win) | (ml >> one) | (mr << one)
         vac = vac | moved
-    cells = jnp.stack([c for c, _, _ in cell_of])
-    codes = jnp.zeros(N_ROWS * n, jnp.int32).at[cells].set(jnp.stack([x for _, x, _ in cell_of]))
-    rank_of = jnp.zeros(N_ROWS * n, jnp.int32).at[cells].set(jnp.asarray([k for _, _, k in cell_of]))
-    return occ, codes, rank_of
+    # every cell is in exactly one (pass, lane) slot: place the slots by one-hot sums (cheaper to compile than
+    # a batched scatter; dead code when only occ' is used)
+    cells = jnp.stack([c for c, _, _ in cell_of])  # (5n,)
+    hit = cells[:, None] == jnp.arange(N_ROWS * n)[None, :]  # (slot, cell)
+    codes = jnp.sum(jnp.where(hit, jnp.stack([x for _, x, _ in cell_of])[:, None] + 1, 0), axis=0) - 1
+    rank_of = jnp.sum(jnp.where(hit, jnp.asarray([k for _, _, k in cell_of])[:, None], 0), axis=0)
+    return occ, codes.astype(jnp.int32), rank_of.astype(jnp.int32)
 
 
 def env_step(occ, lane, a, words, tv_probs, n_lanes: int):

@@ -181,3 +181,18 @@ def test_qlearning_defaults_reach_exact_behaviours(style):
     assert m["visited_states"] == 960
     assert all(v == 0 for k, v in m["behaviour_failures"].items() if k.startswith(own))
     assert m["agreement_with_exact"] == 1.0  # every visited state's greedy action is exactly optimal
+
+
+def test_sharded_train_steps_on_one_device_equals_train_steps():
+    """shard_map + all-reduce of (target sum, count) pairs: with one device it is exactly train_steps."""
+    from jax.sharding import Mesh
+
+    n, envs, steps = 5, 64, 20
+    p = mdp.make_params(np.asarray(mdp.STYLES["overtaking"]))
+    st = QL.init_learner(jax.random.key(11), envs, p, n)
+    want = jax.jit(lambda s, q: QL.train_steps(s, q, steps, n))(st, p)
+    mesh = Mesh(np.array(jax.devices()[:1]), ("rollouts",))
+    got = QL.sharded_train_steps(mesh, steps, n)(st, p)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert int(got.visits.sum()) == envs * steps and int(got.episodes) > 0

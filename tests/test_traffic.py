@@ -261,3 +261,13 @@ def test_reset_density_and_hv_cell():
 def test_kappa_cycle():
     t = jnp.arange(30)
     np.testing.assert_array_equal(np.asarray(T.kappa_mode(t, 0, 5)), (np.arange(30) // 5) % 3)
+
+
+def test_kappa_cycle_matches_integer_floor_division():
+    """The float-estimate floor division in kappa_mode equals Python's // over a wide range, traced periods."""
+    t = np.arange(-3000, 60000, 7)
+    phase = np.arange(t.size) % 23
+    f = jax.jit(T.kappa_mode)
+    for period in (1, 2, 3, 5, 7, 11, 64, 97):
+        got = np.asarray(f(jnp.asarray(t, jnp.int32), jnp.asarray(phase, jnp.int32), jnp.int32(period)))
+        np.testing.assert_array_equal(got, ((t + phase) // period) % 3)

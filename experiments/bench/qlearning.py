@@ -158,6 +158,12 @@ def python_loop(n_steps, n=5, seed=0):
     lane = rnd.randrange(n)
     win[2][lane] = False
     t, phase = 0, rnd.randrange(15)
+    w = W1.tolist()  # plain floats and constant tables hoisted out of the loop
+    w_act = [w[2], w[0], w[1], w[3], w[4]]
+    p_tv = P_TV.tolist()
+    inner_of = {0: 3, 1: -1, 2: 4}
+    moves = {0: {i: i for i in range(8)}, 1: {3: 0, 4: 2, 5: 3, 7: 4}, 2: {0: 3, 2: 4, 3: 5, 4: 7},
+             3: {1: 0, 2: 1, 6: 5, 7: 6}, 4: {0: 1, 1: 2, 5: 6, 6: 7}}
 
     def nb(w, ln):
         return [int(w[2 + dr][ln + dl]) if 0 <= ln + dl < n else 0 for dr, dl in OFFS]
@@ -180,11 +186,10 @@ def python_loop(n_steps, n=5, seed=0):
         a = rnd.choice(o) if (o and rnd.random() < 0.08) else rnd.choice(g)
         bad = (a == 1 and c[1]) or (a == 2 and c[6]) or (a == 3 and (lane == 0 or c[3])) or (
             a == 4 and (lane == n - 1 or c[4]))
-        inner = {0: 3, 1: -1, 2: 4}[kappa]
+        inner = inner_of[kappa]
         over = kappa != 1 and a == inner and not bad and (c[0] if a == 3 else c[2]) != c[1]
-        r = W1[[2, 0, 1, 3, 4][a]] + W1[6] * over + W1[7] * (c[1] and not bad) + W1[8] * bool(bad)
-        mp = {0: {i: i for i in range(8)}, 1: {3: 0, 4: 2, 5: 3, 7: 4}, 2: {0: 3, 2: 4, 3: 5, 4: 7},
-              3: {1: 0, 2: 1, 6: 5, 7: 6}, 4: {0: 1, 1: 2, 5: 6, 6: 7}}[a]
+        r = w_act[a] + w[6] * over + w[7] * bool(c[1] and not bad) + w[8] * bool(bad)
+        mp = moves[a]
         cn = [0] * 8
         for d_, s_ in mp.items():
             cn[d_] = c[s_]
@@ -209,7 +214,7 @@ def python_loop(n_steps, n=5, seed=0):
         rnd.shuffle(tvs)
         vacated = set()
         for r_, l_ in tvs:
-            opts, wts = [(r_, l_)], [P_TV[0]]
+            opts, wts = [(r_, l_)], [p_tv[0]]
             for k, (dr, dl) in enumerate(((-1, 0), (1, 0), (0, -1), (0, 1)), 1):
                 rr, ll = r_ + dr, l_ + dl
                 if not 0 <= ll < n:
@@ -217,7 +222,7 @@ def python_loop(n_steps, n=5, seed=0):
                 if 0 <= rr < 5 and (win[rr][ll] or (rr, ll) in vacated or (rr, ll) == (2, lane)):
                     continue
                 opts.append((rr, ll))
-                wts.append(P_TV[k])
+                wts.append(p_tv[k])
             rr, ll = rnd.choices(opts, wts)[0]
             if (rr, ll) != (r_, l_):
                 win[r_][l_] = False
