@@ -43,8 +43,8 @@ import numpy as np
 
 from jaxdrive import road as rd
 from jaxdrive.errors import ParameterError
+from jaxdrive.kernels import cells, tire, traffic
 from jaxdrive.kernels import control as ctl
-from jaxdrive.kernels import tire, traffic
 from jaxdrive.kernels import vehicle as veh
 from jaxdrive.params import ControllerParams, TyreParams, VehicleParams, _Validated, pytree_dataclass
 
@@ -425,42 +425,27 @@ def sat_overlap(X, Y, psi, length, width):
     return ~sep & ~jnp.eye(X.shape[0], dtype=bool)
 
 
-def occupancy(i, s, v, length, headway, lanes, acc, valid, n_lanes, lane_i, cell_dt):
+def occupancy(i, s, v, length, headway, lanes, acc, valid, n_lanes, lane_i, cell_dt, brake_light=-0.5):
     """Dynamic-cell occupancy (eqs. 3-4) of vehicle i's 3x3 block -> 8 neighbour bits (FL..BR, off-road 0).
 
-    Ego cell length L = dT_i V_i + l_i; row centres s_i + L, s_i, s_i - L. Another vehicle j occupies the
-    lanes in ``lanes[j]`` (own, target, measured) over [c - L_j/2, c + L_j/2], L_j = dT_j V_j + l_j + |dV| dt,
-    c = s_j + dV dt / 2 (dV = V_j - V_i: the cell sweeps where j moves relative to i), extended backward by
-    the braking distance a_j dt^2/2 when its brake light is lit. A vehicle in the ego's own lane in the
-    middle row counts as front (ahead) or back (behind).
+    Thin adapter over kernels.cells.occupancy (the one implementation): ego i is the "HV" of the grid (cell
+    L = dT_i V_i + l_i, eq. 3); every other valid vehicle j is a "TV" with its own headway dT_j, lanes
+    min..max of ``lanes[j]`` (own, target, measured), cell L_j = dT_j V_j + l_j + |dV| dt centred at
+    s_j + dV dt / 2 (dV = V_j - V_i < 0 moves a slower vehicle's cell back, SPEC §2), extended backward by
+    its braking distance (-a_j) dt^2 / 2 when its brake light is lit (a_j < brake_light). A vehicle in the
+    ego's own lane in the middle row counts as front (ahead) or back (behind).
     """
     N = s.shape[0]
-    Li = headway[i] * v[i] + length[i]
-    dv = v - v[i]
-    Lj = headway * v + length + jnp.abs(dv) * cell_dt
-    c = s + 0.5 * dv * cell_dt
-    back_ext = jnp.where(acc < -0.5, 0.5 * (-acc) * cell_dt**2, 0.0)
-    lo = c - 0.5 * Lj - back_ext
-    hi = c + 0.5 * Lj
+    W = 1.0  # lanes are passed as indices: ego "d" = lane centre in lane-width units
+    brake = acc < brake_light
+    tvs = cells.Vehicles(s=s, d=jnp.zeros_like(s), v=v, length=length, width=jnp.zeros_like(s),
+                         signal=jnp.zeros_like(s), brake=brake.astype(s.dtype))
+    ego = cells.Vehicles(s=s[i], d=lane_i + 0.5, v=v[i], length=length[i], width=0.0, signal=0.0, brake=0.0)
+    cp = cells.CellParams(dT_hv=headway[i], dT_tv=headway, dt=cell_dt, a_brake=jnp.maximum(-acc, 0.0))
     others = valid & (jnp.arange(N) != i)
-    bits = []
-    for dr in (-1, 0, 1):  # row: front, middle, back
-        rc = s[i] - dr * Li
-        row_hit = others & (hi > rc - 0.5 * Li) & (lo < rc + 0.5 * Li)
-        for dl in (-1, 0, 1):
-            if dr == 0 and dl == 0:
-                continue
-            ln = lane_i + dl
-            in_lane = jnp.any(lanes == ln, axis=-1)
-            hit = jnp.any(row_hit & in_lane)
-            if dl == 0:  # own lane, middle row: count on the side it is
-                mid = others & (hi > s[i] - 0.5 * Li) & (lo < s[i] + 0.5 * Li) & in_lane
-                hit = hit | jnp.any(mid & ((s > s[i]) if dr == -1 else (s < s[i])))
-            bits.append(hit & (ln >= 0) & (ln < n_lanes))
-    b = jnp.zeros((), jnp.int32)
-    for k, bit in enumerate(bits):
-        b = b | (bit.astype(jnp.int32) << (7 - k))
-    return b
+    occ, _ = cells.occupancy(ego, tvs, others, W, n_lanes, cp, lanes=(jnp.min(lanes, -1), jnp.max(lanes, -1)),
+                             fold_own_lane=True)
+    return cells.neighbour_bits(occ)
 
 
 def _nb(b, name):
@@ -515,6 +500,8 @@ def _physics(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, 
     has_leader = leader >= 0
     lj = jnp.maximum(leader, 0)
     len_pair = 0.5 * (length + length[lj])
+    lead_1h = lj[:, None] == jnp.arange(state.x.shape[0])[None, :]
+    pick = lambda a: jnp.sum(jnp.where(lead_1h, a[None, :], 0.0), -1)
     ctrl = params.ctrl
     lane_vp = vp
     rows = jnp.arange(state.x.shape[0])
@@ -547,9 +534,9 @@ def _physics(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, 
         delta = jnp.clip(jnp.sum(G * xe, -1) + H * rho, -ctrl.steer_max, ctrl.steer_max)
         # longitudinal: set-point and gap keeping (22), saturation (24)/(30), torque (26)
         a_spd = ctl.speed_accel(vx, state.v_set, ctrl)
-        gap = s[lj] - s - len_pair
+        gap = pick(s) - s - len_pair
         gap_des = params.standstill_gap + headway * vx
-        a_gap = ctl.gap_accel(0.0, vx, gap, vx[lj], acc[lj], gap_des, ctrl)
+        a_gap = ctl.gap_accel(0.0, vx, gap, pick(vx), pick(acc), gap_des, ctrl)
         a_cmd = jnp.where(has_leader, jnp.minimum(a_spd, a_gap), a_spd)
         a_sat = ctl.saturate_accel(a_cmd, beta, lane_vp, params.tyre, ctrl)
         torque = ctl.wheel_torque(a_sat, vp)
@@ -715,9 +702,9 @@ def _decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimC
         decide = c["valid"][i] & ~busy
         cell_i = jnp.where(i == HV, params.cell_dt, params.tv_cell_dt)
         bits_view = occupancy(i, c["s"], c["v"], c["length"], headway, c["lanes"], c["acc"], c["valid"],
-                              n_lanes, lane_i, cell_i)
+                              n_lanes, lane_i, cell_i, params.brake_light)
         bits_strict = occupancy(i, c["s"], c["v"], c["length"], headway, c["lanes"], c["acc"], c["valid"],
-                                n_lanes, lane_i, params.tv_cell_dt)
+                                n_lanes, lane_i, params.tv_cell_dt, params.brake_light)
         safe = safe_actions(bits_view, lane_i, n_lanes) & safe_actions(bits_strict, lane_i, n_lanes)
         fam = traffic.family(lane_i, n_lanes)
         idx = traffic.encode(bits_view, fam)
@@ -808,12 +795,40 @@ def simulate(key, scene: Scene, params: SimParams, road: rd.Road, q, cfg: SimCon
     return rollout(key, init_state(scene, params, road), params, road, q, cfg, n_decisions)
 
 
+CHUNK = 512  # scenes per vmapped chunk in batched runs (cache-sized working set; ~10% faster at 4096 on CPU)
+
+
+def _batched(cfg: SimConfig, n_decisions: int, chunk: int):
+    """vmap(simulate) over (key, scene); batches larger than ``chunk`` run as lax.map over chunks of vmaps."""
+    one = lambda key, scene, params, road, q: simulate(key, scene, params, road, q, cfg, n_decisions)
+    vm = jax.vmap(one, in_axes=(0, 0, None, None, None))
+
+    def f(keys, scenes, params, road, q):
+        if chunk <= 0 or keys.shape[0] <= chunk:
+            return vm(keys, scenes, params, road, q)
+        return jax.lax.map(lambda a: one(a[0], a[1], params, road, q), (keys, scenes), batch_size=chunk)
+
+    return f
+
+
 @functools.lru_cache(maxsize=16)
-def compiled(cfg: SimConfig, n_decisions: int, batched: bool):
-    """jit(simulate) or jit(vmap(simulate)) over (key, scene) with shared params/road/q."""
-    f = lambda key, scene, params, road, q: simulate(key, scene, params, road, q, cfg, n_decisions)
-    if batched:
-        f = jax.vmap(f, in_axes=(0, 0, None, None, None))
+def compiled(cfg: SimConfig, n_decisions: int, batched: bool, chunk: int = CHUNK):
+    """jit(simulate) or jit(vmap(simulate)) over (key, scene) with shared params/road/q (chunked, see CHUNK)."""
+    if not batched:
+        return jax.jit(lambda key, scene, params, road, q: simulate(key, scene, params, road, q, cfg, n_decisions))
+    return jax.jit(_batched(cfg, n_decisions, chunk))
+
+
+@functools.lru_cache(maxsize=8)
+def compiled_sharded(cfg: SimConfig, n_decisions: int, chunk: int = CHUNK):
+    """jit(shard_map(batched simulate)): scenes split over all local devices (e.g. host CPUs exposed with
+    ``XLA_FLAGS=--xla_force_host_platform_device_count=<cores>``); the batch must divide by the device count."""
+    from jax.sharding import Mesh
+    from jax.sharding import PartitionSpec as P
+
+    mesh = Mesh(np.asarray(jax.devices()), ("scenes",))
+    f = jax.shard_map(_batched(cfg, n_decisions, chunk), mesh=mesh, in_specs=(P("scenes"), P("scenes"), P(), P(), P()),
+                      out_specs=P("scenes"), check_vma=False)
     return jax.jit(f)
 
 

@@ -1,21 +1,28 @@
 """Benchmark: simulated vehicle-seconds per wall-second of the continuous traffic simulator
-(policy + cells + maneuvers + ORT/speed control + nonlinear single-track with Pacejka lateral tyres), for
-batches of 1, 256 and 4096 scenes x 16 vehicles, rolling mode (RK4 and Heun, dt = 10 ms) and full mode
-(RK4, dt = 1 ms); and, when highway-env is importable, its highway-fast-v0 (kinematic bicycle) in the same run.
+(policy + cells + maneuvers + ORT/speed control + nonlinear single-track with Pacejka lateral tyres) at
+1, 256 and 4096 scenes x 16 vehicles: rolling mode (RK4 and Heun, dt = 10 ms), full mode (RK4, dt = 1 ms),
+scenes split over 2 host devices (impl "jax-sharded", child process with
+XLA_FLAGS=--xla_force_host_platform_device_count=2) and, when highway-env is importable, its
+highway-fast-v0 (kinematic bicycle) in the same run.
 
-One unit = one vehicle simulated for one second (valid vehicles only). Compile time excluded.
+One unit = one vehicle simulated for one second (valid vehicles only). Compile time excluded (AOT).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import subprocess
 import sys
 import time
 
 import numpy as np
 
+SHARD_DEVICES = 2
 
-def bench_jax(batch, seconds, mode="rolling", dt=0.01, integrator="rk4", n_vehicles=16):
+
+def bench_jax(batch, seconds, mode="rolling", dt=0.01, integrator="rk4", n_vehicles=16, sharded=False):
     import jax
     import jax.numpy as jnp
 
@@ -24,18 +31,19 @@ def bench_jax(batch, seconds, mode="rolling", dt=0.01, integrator="rk4", n_vehic
     sc = scenarios.get("dense", n_vehicles=n_vehicles)
     q = sim.overtaking_q(sc.road.n_lanes)
     cfg = sim.SimConfig(n_vehicles=n_vehicles, dt=dt, mode=mode, integrator=integrator)
-    f = sim.compiled(cfg, seconds, True)
+    f = sim.compiled_sharded(cfg, seconds) if sharded else sim.compiled(cfg, seconds, True)
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(batch))
     scenes = jax.jit(jax.vmap(sc.make_scene))(keys)
     t0 = time.perf_counter()
-    st, _ = f(keys, scenes, sc.params, sc.road, q)
-    jax.block_until_ready(st)
-    first = time.perf_counter() - t0
-    best = benchmark.time_call(f, keys, scenes, sc.params, sc.road, q, repeats=1, warmup=0)
+    c = f.lower(keys, scenes, sc.params, sc.road, q).compile()
+    compile_s = time.perf_counter() - t0
+    best = benchmark.time_call(c, keys, scenes, sc.params, sc.road, q, repeats=1, warmup=0)
+    st, _ = c(keys, scenes, sc.params, sc.road, q)
     n_valid = float(np.asarray(st.valid).sum())
-    return n_valid * seconds / best, {"first_call_s": round(first, 1), "wall_s": round(best, 3),
-                                      "mode": mode, "dt": dt, "integrator": integrator, "seconds": seconds,
-                                      "vehicles_per_scene": round(n_valid / batch, 2)}
+    return n_valid * seconds / best, {"compile_s": round(compile_s, 1), "wall_s": round(best, 3), "mode": mode,
+                                      "dt": dt, "integrator": integrator, "seconds": seconds,
+                                      "vehicles_per_scene": round(n_valid / batch, 2),
+                                      "devices": len(jax.devices()) if sharded else 1}
 
 
 def bench_highway_env(seconds, sim_freq=None):
@@ -63,21 +71,49 @@ def bench_highway_env(seconds, sim_freq=None):
     return veh_s / wall, extra
 
 
+def _sharded_child(runs):
+    """Run the sharded cases in a child process with SHARD_DEVICES host devices; returns result dicts."""
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") +
+                        f" --xla_force_host_platform_device_count={SHARD_DEVICES}").strip()
+    cmd = [sys.executable, os.path.abspath(__file__), "--_sharded_child", json.dumps(runs)]
+    p = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    if p.returncode != 0:
+        print(f"sharded child failed:\n{p.stderr[-2000:]}", file=sys.stderr)
+        return []
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
 def main(argv=None):
     from jaxdrive import benchmark
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--_sharded_child", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
+    if a._sharded_child is not None:
+        out = []
+        for batch, secs, integ in json.loads(a._sharded_child):
+            per_s, extra = bench_jax(batch, secs, integrator=integ, sharded=True)
+            out.append(benchmark.result("jax-sharded", batch, per_s, **extra))
+        print(json.dumps(out))
+        return
     out = sys.stderr if a.json else sys.stdout
     results = []
-    runs = ([(1, 2), (64, 2)] if a.quick else [(1, 5), (256, 3), (4096, 2)])
-    for batch, secs in runs:
-        for integ in ("rk4", "heun"):
-            per_s, extra = bench_jax(batch, secs, integrator=integ)
-            results.append(benchmark.result("jax", batch, per_s, **extra))
-            print(f"jax rolling {integ} dt=10ms  scenes={batch:5d}: {per_s:10.4g} vehicle-s/s", file=out)
+    big = 64 if a.quick else 4096
+    runs = ([(1, 2, "rk4"), (64, 2, "rk4"), (64, 2, "heun")] if a.quick else
+            [(1, 5, "rk4"), (256, 3, "rk4"), (4096, 2, "rk4"), (4096, 2, "heun")])
+    for batch, secs, integ in runs:
+        per_s, extra = bench_jax(batch, secs, integrator=integ)
+        results.append(benchmark.result("jax", batch, per_s, **extra))
+        print(f"jax rolling {integ:4s} dt=10ms  scenes={batch:5d}: {per_s:10.4g} vehicle-s/s "
+              f"(compile {extra['compile_s']} s)", file=out)
+    sh = _sharded_child([(big, 2, "rk4"), (big, 2, "heun")])
+    for r in sh:
+        print(f"jax-sharded x{r['devices']} rolling {r['integrator']:4s} scenes={r['n']:5d}: {r['per_s']:10.4g} "
+              "vehicle-s/s", file=out)
+    results += sh
     fb = 16 if a.quick else 256
     per_s, extra = bench_jax(fb, 1, mode="full", dt=0.001)
     results.append(benchmark.result("jax", fb, per_s, **extra))
@@ -90,12 +126,22 @@ def main(argv=None):
         results.append(benchmark.result("highway-env", 1, hw[0], **hw[1]))
         print(f"highway-env highway-fast-v0 sim {hw[1]['simulation_frequency']} Hz: {hw[0]:10.4g} vehicle-s/s",
               file=out)
+    rolling_big = [r for r in results if r["impl"] in ("jax", "jax-sharded") and r.get("mode") == "rolling"
+                   and r["n"] == big]
+    best = max(rolling_big, key=lambda r: r["per_s"])
+    best_rk4 = max((r for r in rolling_big if r["integrator"] == "rk4"), key=lambda r: r["per_s"])
+    keys = {"vehicle_seconds_per_s": best["per_s"], "best_impl": f"{best['impl']} rolling {best['integrator']}",
+            "vehicle_seconds_per_s_rk4": best_rk4["per_s"], "scenes": big, "vehicles_per_scene_slots": 16}
     peers = [r for r in results if r["impl"] == "highway-env"]
-    best_jax = max(r["per_s"] for r in results if r["impl"] == "jax" and r.get("mode") == "rolling")
-    for p in peers:
-        print(f"ratio jax (best rolling) / highway-env @ {p['simulation_frequency']} Hz: {best_jax / p['per_s']:.1f}x",
-              file=out)
-    benchmark.emit("vehicle_seconds", results, a.json, issue=6, bench="simulator")
+    if peers:
+        hw0 = peers[0]  # highway-fast-v0 as shipped
+        keys["highway_env_vehicle_seconds_per_s"] = hw0["per_s"]
+        keys["ratio_vs_highway_env"] = best["per_s"] / hw0["per_s"]
+        keys["ratio_rk4_vs_highway_env"] = best_rk4["per_s"] / hw0["per_s"]
+        for p in peers:
+            print(f"ratio jax (best rolling @ {big} scenes: {keys['best_impl']}) / highway-env @ "
+                  f"{p['simulation_frequency']} Hz: {best['per_s'] / p['per_s']:.1f}x", file=out)
+    benchmark.emit("vehicle_seconds", results, a.json, issue=6, bench="simulator", **keys)
 
 
 if __name__ == "__main__":
