@@ -10,15 +10,18 @@ Conventions (single scene; batch scenes with ``vmap``):
 * HV grid cell length eq. (3) ``L_HV = ΔT_HV·V_HV + ℓ_HV``; rows are [s_HV + L/2, s_HV + 3L/2) front,
   [s_HV − L/2, s_HV + L/2) beside, [s_HV − 3L/2, s_HV − L/2) back; columns HV lane −1, 0, +1.
 * TV dynamic cell eq. (4) ``L_TV = ΔT_TV·V_TV + ℓ_TV + |ΔV|·Δt``, ΔV = V_TV − V_HV, centred at
-  ``s_TV + ½·ΔV·Δt`` (a slower TV's cell moves backward) [code]. A lit brake light extends the cell backward
+  ``s_TV + ½·ΔV·Δt`` (a slower TV's cell moves backward) [code]. CellParams fields may be per-TV arrays
+  (e.g. ΔT_TV per vehicle, a_brake = each TV's own deceleration). A lit brake light extends the cell backward
   by the braking closing distance ``½·a_brake·Δt²`` [choice: the extra gap a follower loses in one decision
   interval when the TV brakes at a_brake]. Laterally the cell covers every lane the body overlaps, plus the
   signalled lane [code].
 
 Public signatures::
 
-    occupancy(hv, tvs, mask, lane_width, n_lanes, params) -> (occ (3, 3) bool, state_index int32)
-    tv_footprint(tvs, hv_v, lane_width, n_lanes, params) -> (s_lo, s_hi, lane_lo, lane_hi)   # per TV
+    occupancy(hv, tvs, mask, lane_width, n_lanes, params, lanes=None, fold_own_lane=False)
+        -> (occ (3, 3) bool, state_index int32)
+    tv_footprint(tvs, hv_v, lane_width, n_lanes, params, lanes=None) -> (s_lo, s_hi, lane_lo, lane_hi)  # per TV
+    neighbour_bits(occ) -> int32 (FL..BR)
     tv_safe_moves(i, hv, tvs, mask, lane_width, n_lanes, params) -> (5,) bool   # maintain, acc, brake, L, R
 """
 
@@ -67,12 +70,23 @@ def lane_of(d, lane_width, n_lanes: int):
     return jnp.clip(jnp.floor(d / lane_width), 0, n_lanes - 1).astype(jnp.int32)
 
 
-def tv_footprint(tvs: Vehicles, hv_v, lane_width, n_lanes: int, params):
-    """TV dynamic cell (SPEC §2) → (s_lo, s_hi, lane_lo, lane_hi) with lanes inclusive."""
+def tv_interval(tvs: Vehicles, hv_v, params):
+    """Longitudinal extent (s_lo, s_hi) of a TV dynamic cell: eq. (4) centred at s + ½ΔVΔt, brake extension."""
     L = tv_cell_length(tvs.v, hv_v, tvs.length, params)
     centre = tvs.s + 0.5 * (tvs.v - hv_v) * params.dt
     s_lo = centre - 0.5 * L - jnp.where(tvs.brake > 0, 0.5 * params.a_brake * params.dt ** 2, 0.0)
-    s_hi = centre + 0.5 * L
+    return s_lo, centre + 0.5 * L
+
+
+def tv_footprint(tvs: Vehicles, hv_v, lane_width, n_lanes: int, params, lanes=None):
+    """TV dynamic cell (SPEC §2) → (s_lo, s_hi, lane_lo, lane_hi) with lanes inclusive.
+
+    ``lanes`` = (lane_lo, lane_hi) overrides the lateral extent (e.g. a simulator's origin / target / measured
+    lanes of a lane-changing vehicle); otherwise it is derived from d, width and signal.
+    """
+    s_lo, s_hi = tv_interval(tvs, hv_v, params)
+    if lanes is not None:
+        return s_lo, s_hi, lanes[0], lanes[1]
     eps = 1e-6 * lane_width
     lo = lane_of(tvs.d - 0.5 * tvs.width + eps, lane_width, n_lanes)
     hi = lane_of(tvs.d + 0.5 * tvs.width - eps, lane_width, n_lanes)
@@ -91,27 +105,38 @@ def hv_grid(hv: Vehicles, lane_width, n_lanes: int, params):
     return hv.s + (off - 0.5) * L, hv.s + (off + 0.5) * L, cols, (cols >= 0) & (cols < n_lanes)
 
 
-def occupancy(hv: Vehicles, tvs: Vehicles, mask, lane_width, n_lanes: int, params):
+def occupancy(hv: Vehicles, tvs: Vehicles, mask, lane_width, n_lanes: int, params, lanes=None,
+              fold_own_lane=False):
     """Occupancy of the HV's 3×3 block by TV dynamic cells and the MDP state index (SPEC §1–§2).
 
     occ[r, c]: r = 0 front, 1 beside, 2 back; c = 0 left, 1 HV lane, 2 right; cells beyond the road are
     False; occ[1, 1] flags a TV cell overlapping the HV's own cell (the state index ignores it).
+    ``lanes``: optional explicit TV lane bounds (see tv_footprint). ``fold_own_lane``: a TV cell in the HV's
+    own cell also marks front (TV ahead of the HV) or back (TV behind) [simulator choice].
     """
     r_lo, r_hi, cols, exists = hv_grid(hv, lane_width, n_lanes, params)
-    s_lo, s_hi, lo, hi = tv_footprint(tvs, hv.v, lane_width, n_lanes, params)
+    s_lo, s_hi, lo, hi = tv_footprint(tvs, hv.v, lane_width, n_lanes, params, lanes)
     over_s = (s_lo[:, None] < r_hi[None, :]) & (s_hi[:, None] > r_lo[None, :])  # (M, 3 rows)
     over_l = (lo[:, None] <= cols[None, :]) & (hi[:, None] >= cols[None, :])  # (M, 3 cols)
     hit = over_s[:, :, None] & over_l[:, None, :] & (mask > 0)[:, None, None]
     occ = jnp.any(hit, axis=0) & exists[None, :]
+    if fold_own_lane:
+        own = hit[:, 1, 1]
+        occ = occ.at[0, 1].set(occ[0, 1] | jnp.any(own & (tvs.s > hv.s)))
+        occ = occ.at[2, 1].set(occ[2, 1] | jnp.any(own & (tvs.s < hv.s)))
     return occ, state_index_from_occupancy(occ, cols[1], n_lanes)
+
+
+def neighbour_bits(occ):
+    """3×3 occupancy (HV cell ignored) → 8 neighbour bits FL FC FR L R BL BC BR (FL = bit 7), int32."""
+    o = occ.astype(jnp.int32).reshape(-1)
+    order = [0, 1, 2, 3, 5, 6, 7, 8]  # FL FC FR L R BL BC BR
+    return sum(o[k] << (7 - i) for i, k in enumerate(order))
 
 
 def state_index_from_occupancy(occ, lane, n_lanes: int):
     """3×3 occupancy (HV cell ignored) + HV lane → state index 0..319."""
-    o = occ.astype(jnp.int32).reshape(-1)
-    order = [0, 1, 2, 3, 5, 6, 7, 8]  # FL FC FR L R BL BC BR
-    b = sum(o[k] << (7 - i) for i, k in enumerate(order))
-    return T.encode(b, T.family(lane, n_lanes))
+    return T.encode(neighbour_bits(occ), T.family(lane, n_lanes))
 
 
 def tv_move_footprint(i, action, tvs: Vehicles, hv_v, lane_width, n_lanes: int, params):
