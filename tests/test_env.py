@@ -16,10 +16,14 @@ def test_grid_env_jit_vmap_and_rewards():
     keys = jax.random.split(jax.random.PRNGKey(0), 64)
     obs, st = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(keys, p)
     assert obs.shape == (64, env.obs_size) and obs.dtype == jnp.float32
-    # jit(vmap(step)) trips a vmap limitation of kernels.traffic.tv_moves (reported); jit per environment here
-    step = jax.jit(env.step)
-    outs = [step(keys[i], jax.tree.map(lambda a, i=i: a[i], st), jnp.int32(1), p) for i in range(64)]
-    obs2, st2, r, done, info = jax.tree.map(lambda *a: jnp.stack(a), *outs)
+    step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, None, None)))
+    obs2, st2, r, done, info = step(keys, st, jnp.int32(1), p)
+    # batched rows equal single-environment steps
+    one = jax.jit(env.step)
+    for i in (0, 17, 63):
+        o1, _, r1, d1, _ = one(keys[i], jax.tree.map(lambda a, i=i: a[i], st), jnp.int32(1), p)
+        assert np.array_equal(np.asarray(o1), np.asarray(obs2[i])) and float(r1) == float(r[i])
+        assert bool(d1) == bool(done[i])
     # accelerate: reward 0.075 (w1) when FC is free (+0.0 tailgate weight); accident -0.15 + 0.075 otherwise
     fc = np.asarray(obs[:, 1])  # neighbour bits FL FC FR L R BL BC BR
     expect = np.where(fc == 1, 0.075 - 0.15, 0.075)
