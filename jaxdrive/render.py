@@ -17,6 +17,21 @@ TYPE_COLOURS = ("#3b6fd6", "#8c6d46", "#9b4fc2")  # sedan, truck, motorcycle
 HV_COLOUR = "#22a845"
 TYPE_LABELS = ("sedan", "truck", "motorcycle")
 CELL_ORDER = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))  # FL FC FR L R BL BC BR
+VIEW = (-45.0, 75.0)  # default window along the road around the HV [m]: 120 m, vehicles clearly visible
+MARGIN = 1.5  # [m] shown beyond each road edge
+WIDTH_IN = 10.0  # figure width [in]
+TITLE_IN, LEGEND_IN, SUPTITLE_IN = 0.24, 0.32, 0.34  # layout bands [in]
+
+
+def _band(road, view):
+    """(length, height) in metres of the cropped view: the road plus MARGIN on each side."""
+    return float(view[1] - view[0]), float(road.n_lanes * road.lane_width + 2.0 * MARGIN)
+
+
+def _row_height(road, view, width_in=WIDTH_IN):
+    """Axes height [in] that shows the view at equal aspect over the full figure width."""
+    span, band = _band(road, view)
+    return width_in * band / span
 
 
 def _np(rec):
@@ -44,7 +59,7 @@ def _box(x, y, psi, length, width):
     return np.stack([x + pts[:, 0] * c - pts[:, 1] * s, y + pts[:, 0] * s + pts[:, 1] * c], -1)
 
 
-def draw_frame(ax, rec, k, road, params, view=(-60.0, 90.0), cells=True, cell_dt_headway=None, title=None):
+def draw_frame(ax, rec, k, road, params, view=VIEW, cells=True, cell_dt_headway=None, title=None):
     """Draw block k of a single-scene record on a matplotlib axis (HV-centred window view)."""
     import jax.numpy as jnp
     from matplotlib.patches import Polygon
@@ -96,17 +111,19 @@ def draw_frame(ax, rec, k, road, params, view=(-60.0, 90.0), cells=True, cell_dt
             fy = y + 0.45 * Lj * s + sig * 0.5 * Wj * c
             ax.plot([fx], [fy], "o", color="#ffb000", ms=4.5, mec="k", mew=0.4, zorder=6)
     X0, Y0, th0 = rd.frenet_to_global(road, jnp.asarray(s_hv + 0.5 * (view[0] + view[1])), jnp.asarray(0.0))
-    span = view[1] - view[0]
-    half_w = 0.5 * road.n_lanes * road.lane_width + 3.0
+    span, band = _band(road, view)
     ax.set_xlim(float(X0) - span / 2, float(X0) + span / 2)
-    ax.set_ylim(float(Y0) - half_w, float(Y0) + half_w)
-    ax.set_aspect("equal")
+    ax.set_ylim(float(Y0) - band / 2, float(Y0) + band / 2)
+    ax.set_aspect("equal", adjustable="box")
+    ax.set_facecolor("#f4f4f4")
     ax.set_xticks([])
     ax.set_yticks([])
-    ax.set_title(title or f"t = {float(rec.t[k]):.1f} s   HV {float(rec.v[k, 0]):.1f} m/s", fontsize=9)
+    for sp in ax.spines.values():
+        sp.set_visible(False)
+    ax.set_title(title or f"t = {float(rec.t[k]):.1f} s   HV {float(rec.v[k, 0]):.1f} m/s", fontsize=9, pad=3)
 
 
-def _legend(ax):
+def _legend(fig, bottom_in):
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
@@ -116,25 +133,47 @@ def _legend(ax):
                 Line2D([], [], color="red", lw=2.5, label="brake light"),
                 Patch(facecolor="#e23b3b", alpha=0.3, label="occupied cell"),
                 Patch(facecolor="#6fcf97", alpha=0.3, label="free cell")]
-    ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.02), ncol=8, fontsize=7, frameon=False)
+    h = fig.get_size_inches()[1]
+    fig.legend(handles=handles, loc="center", bbox_to_anchor=(0.5, bottom_in / h), ncol=8, fontsize=7,
+               frameon=False)
 
 
-def frame_figure(rec, k, road, params, cells=True, size=(10.0, 2.2), dpi=100, title=None):
-    """A matplotlib Figure of block k with a legend."""
+def _layout(road, view, n_rows, suptitle=False, width_in=WIDTH_IN):
+    """Figure size and axes rectangles (figure fractions, top row first) for n_rows cropped road views."""
+    row = _row_height(road, view, width_in)
+    h = n_rows * (row + TITLE_IN) + LEGEND_IN + (SUPTITLE_IN if suptitle else 0.0)
+    rects = []
+    for i in range(n_rows):
+        bottom = LEGEND_IN + (n_rows - 1 - i) * (row + TITLE_IN)
+        rects.append((0.0, bottom / h, 1.0, row / h))
+    return (width_in, h), rects
+
+
+def frame_figure(rec, k, road, params, cells=True, size=None, dpi=100, title=None, view=VIEW):
+    """A matplotlib Figure of block k with a legend, cropped to the road (default size fits ``view``)."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
     rec = _np(rec)
-    fig, ax = plt.subplots(figsize=size, dpi=dpi)
-    draw_frame(ax, rec, k, road, params, cells=cells, title=title)
-    _legend(ax)
-    fig.subplots_adjust(left=0.01, right=0.99, top=0.88, bottom=0.16)
+    if size is None:
+        figsize, rects = _layout(road, view, 1)
+    else:  # exact figure size: the road band fills the axes height, the view length adapts (same centre)
+        figsize = (float(size[0]), float(size[1]))
+        ax_h = max(figsize[1] - TITLE_IN - LEGEND_IN, 0.2)
+        span = figsize[0] * _band(road, view)[1] / ax_h
+        c = 0.5 * (view[0] + view[1])
+        view = (c - 0.5 * span, c + 0.5 * span)
+        rects = [(0.0, LEGEND_IN / figsize[1], 1.0, ax_h / figsize[1])]
+    fig = plt.figure(figsize=figsize, dpi=dpi)
+    ax = fig.add_axes(rects[0])
+    draw_frame(ax, rec, k, road, params, view=view, cells=cells, title=title)
+    _legend(fig, 0.5 * LEGEND_IN)
     return fig
 
 
-def frame_rgb(rec, k, road, params, cells=True, size=(10.0, 2.2), dpi=100):
+def frame_rgb(rec, k, road, params, cells=True, size=None, dpi=100):
     """RGB uint8 array (H, W, 3) of block k."""
     import matplotlib.pyplot as plt
 
@@ -145,7 +184,7 @@ def frame_rgb(rec, k, road, params, cells=True, size=(10.0, 2.2), dpi=100):
     return img
 
 
-def save_png(path, rec, k, road, params, cells=True, size=(10.0, 2.2), dpi=100):
+def save_png(path, rec, k, road, params, cells=True, size=None, dpi=100):
     """Write block k as a PNG (atomic); returns the image shape."""
     from PIL import Image
 
@@ -158,7 +197,7 @@ def save_png(path, rec, k, road, params, cells=True, size=(10.0, 2.2), dpi=100):
     return img.shape
 
 
-def save_gif(path, rec, road, params, every=5, cells=True, size=(10.0, 2.2), dpi=80, fps=10):
+def save_gif(path, rec, road, params, every=5, cells=True, size=None, dpi=80, fps=10):
     """Animated GIF of every ``every``-th block; returns the number of frames."""
     from PIL import Image
 
@@ -173,21 +212,19 @@ def save_gif(path, rec, road, params, every=5, cells=True, size=(10.0, 2.2), dpi
     return len(frames)
 
 
-def strip_png(path, rec, road, params, blocks, cells=True, dpi=90, title=None):
-    """Several blocks stacked vertically in one PNG (a Fig. 14 row)."""
+def strip_png(path, rec, road, params, blocks, cells=True, dpi=110, title=None, view=VIEW):
+    """Several blocks stacked vertically in one PNG (a Fig. 14 row), each cropped to the road."""
     import matplotlib.pyplot as plt
 
     from jaxdrive import io
 
     rec = _np(rec)
-    n = len(blocks)
-    fig, axes = plt.subplots(n, 1, figsize=(10.0, 1.45 * n + 0.7), dpi=dpi)
-    axes = np.atleast_1d(axes)
-    for ax, k in zip(axes, blocks):
-        draw_frame(ax, rec, k, road, params, cells=cells)
-    _legend(axes[-1])
+    figsize, rects = _layout(road, view, len(blocks), suptitle=bool(title))
+    fig = plt.figure(figsize=figsize, dpi=dpi)
+    for rect, k in zip(rects, blocks):
+        draw_frame(fig.add_axes(rect), rec, k, road, params, view=view, cells=cells)
+    _legend(fig, 0.5 * LEGEND_IN)
     if title:
-        fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
+        fig.suptitle(title, fontsize=10, y=1.0 - 0.5 * SUPTITLE_IN / figsize[1], va="center")
     io.save_figure(fig, path, dpi=dpi)
     plt.close(fig)
