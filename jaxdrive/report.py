@@ -12,6 +12,7 @@ TITLES = {
     "policies": "Driving styles by Q-learning (Section II, Table III, VI-C)",
     "tracking": "Closed-loop path tracking (Section V, Figure 13)",
     "scenarios": "Traffic scenarios (Section VI, Figure 14)",
+    "safety": "Monte Carlo safety evaluation in dense traffic",
 }
 
 
@@ -109,7 +110,19 @@ def _scenarios(res):
     return lines
 
 
-SECTIONS = {"paths": _paths, "policies": _policies, "tracking": _tracking, "scenarios": _scenarios}
+def _safety(res):
+    lines = [res.get("summary", ""), ""]
+    keys = ["scenes", "seconds_per_scene", "hv_km_driven", "scenes_with_collision", "collision_rate_ci95",
+            "tv_caused_collisions", "hv_caused_collisions", "lane_changes_per_km", "unsafe_actions_vetoed",
+            "hard_brakes", "lane_departures", "off_road", "mean_speed", "mean_speed_ci95", "min_gap",
+            "min_gap_p05", "min_ttc", "min_ttc_p05", "simulated_vehicle_seconds_per_wall_second"]
+    rows = [(k, res[k]) for k in keys if k in res]
+    fmt = lambda v: "[" + ", ".join(_fmt(x) for x in v) + "]" if isinstance(v, list | tuple) else v
+    return lines + _table([("metric", lambda r: r[0]), ("value", lambda r: fmt(r[1]))], rows)
+
+
+SECTIONS = {"paths": _paths, "policies": _policies, "tracking": _tracking, "scenarios": _scenarios,
+            "safety": _safety}
 
 
 def write_report(out_dir, results: dict, timings: dict, total_s: float, quick=False) -> Path:

@@ -18,6 +18,7 @@ STEPS = [
     ("policies", "table3_policies.py", "Driving styles, Table III and the 14 behaviours (Section II, VI-C)"),
     ("tracking", "fig13_tracking.py", "Closed-loop tracking, Figure 13 (Section V)"),
     ("scenarios", "fig14_scenarios.py", "Traffic scenarios, Figure 14 (Section VI)"),
+    ("safety", "monte_carlo.py", "Monte Carlo safety evaluation of the learned policy in dense traffic"),
 ]
 
 
@@ -66,9 +67,6 @@ def run(args) -> int:
         if args.resume and done.exists():
             print(f"[{i}/{len(steps)}] {title}: already done, skipped", file=sys.stderr)
             results[key] = json.loads(done.read_text())
-            continue
-        if not (experiments_dir() / script).exists():
-            print(f"[{i}/{len(steps)}] {title}: {script} not available, skipped", file=sys.stderr)
             continue
         print(f"[{i}/{len(steps)}] {title} ...", file=sys.stderr, flush=True)
         t0 = time.perf_counter()
