@@ -13,14 +13,17 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import statistics
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+Z95 = statistics.NormalDist().inv_cdf(0.975)
 
-def wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+
+def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
     """Wilson score interval for a binomial proportion k/n."""
     if n == 0:
         return (0.0, 1.0)
@@ -31,7 +34,7 @@ def wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
     return (max(0.0, c - h), min(1.0, c + h))
 
 
-def _mean_ci(x, z=1.959964):
+def _mean_ci(x, z=Z95):
     x = np.asarray(x, float)
     m = float(x.mean())
     h = float(z * x.std(ddof=1) / math.sqrt(len(x))) if len(x) > 1 else float("nan")
