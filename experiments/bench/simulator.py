@@ -103,13 +103,13 @@ def main(argv=None):
     results = []
     big = 64 if a.quick else 4096
     runs = ([(1, 2, "rk4"), (64, 2, "rk4"), (64, 2, "heun")] if a.quick else
-            [(1, 5, "rk4"), (256, 3, "rk4"), (4096, 2, "rk4"), (4096, 2, "heun")])
+            [(1, 5, "rk4"), (256, 2, "rk4"), (4096, 1, "rk4"), (4096, 1, "heun")])
     for batch, secs, integ in runs:
         per_s, extra = bench_jax(batch, secs, integrator=integ)
         results.append(benchmark.result("jax", batch, per_s, **extra))
         print(f"jax rolling {integ:4s} dt=10ms  scenes={batch:5d}: {per_s:10.4g} vehicle-s/s "
               f"(compile {extra['compile_s']} s)", file=out)
-    sh = _sharded_child([(big, 2, "rk4"), (big, 2, "heun")])
+    sh = _sharded_child([(big, 2 if a.quick else 1, "rk4"), (big, 2 if a.quick else 1, "heun")])
     for r in sh:
         print(f"jax-sharded x{r['devices']} rolling {r['integrator']:4s} scenes={r['n']:5d}: {r['per_s']:10.4g} "
               "vehicle-s/s", file=out)
