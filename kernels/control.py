@@ -108,6 +108,8 @@ class Gains(NamedTuple):
 
 def gains_at(gains, v_x):
     """(G(V), H(V)) by linear interpolation of the gain table (gain scheduling over speed)."""
+    if gains.v.shape[-1] == 1:  # one grid point: fixed gains (what interp returns), no per-step search
+        return gains.G[0], gains.H[0]
     G = jax.vmap(lambda col: jnp.interp(v_x, gains.v, col), in_axes=1)(gains.G)
     return G, jnp.interp(v_x, gains.v, gains.H)
 
@@ -133,6 +135,12 @@ class PathTable(NamedTuple):
 def wrap_angle(a):
     """Angle wrapped to (-pi, pi]."""
     return jnp.arctan2(jnp.sin(a), jnp.cos(a))
+
+
+def wrap_pi(a):
+    """Angle wrapped to [-pi, pi] by removing the nearest multiple of 2 pi: exact (a itself) for |a| <= pi,
+    no transcendental calls, lane-independent rounding (bit-identical for any batch size)."""
+    return a - (2.0 * jnp.pi) * jnp.round(a * (0.5 / jnp.pi))
 
 
 def project_near(table, point, index, window: int = 16):
@@ -174,6 +182,15 @@ def preview_errors(x, table, index, preview, window: int = 16):
     return jnp.stack([beta, x[veh.R], dy, dpsi]), rho, e, s, j
 
 
+def _preview_errors_soa(st, table, index, preview, window):
+    """preview_errors on the split state, with tan(beta) = V_y / V_x also returned (for eq. 30)."""
+    s, e, h_t, rho, j = project_near(table, jnp.stack([st[veh.X], st[veh.Y]]), index, window)
+    dpsi = wrap_pi(h_t - st[veh.PSI])
+    dy = -(e - preview * jnp.sin(dpsi))
+    tan_beta = st[veh.VY] / jnp.maximum(st[veh.VX], tire.SPEED_EPS)
+    return (tire.atan(tan_beta), st[veh.R], dy, dpsi), tan_beta, rho, e, s, j
+
+
 # ------------------------------------------------------------------------------------------ closed loop
 
 
@@ -212,30 +229,42 @@ def lane_change_closed_loop(x0, table, gains, v_ref, vehicle, tyre, ctrl, *, dt,
 
     The controller runs every sub_steps RK4 steps (zero-order hold); the run lasts
     n_records * record_every * sub_steps steps. Returns (Metrics, Trajectory or None).
+    Controller work (projection, gains, eq. 30 bounds, cos/sin of the steer) is done once per controller
+    step; the state is carried as 7 separate components (vectorises along the batch under vmap).
     """
-    f = lambda x_, u_: veh.single_track(x_, u_, vehicle, tyre, mode=mode, beyond_peak=beyond_peak)
+    kw = dict(mode=mode, beyond_peak=beyond_peak)
+    mc = veh.model_constants(vehicle, tyre, **kw)
+    s_star = mc.s_star if mc.s_star is not None else tire.peak_slip(tyre)
     ls = vehicle.preview
     n_ctrl = n_records * record_every
+    torque_gain = vehicle.wheel_radius * vehicle.mass + vehicle.wheel_inertia / vehicle.wheel_radius  # eq. (26)
 
-    def control(x, idx):
-        err, rho, e, s, j = preview_errors(x, table, idx, ls, window)
-        G, H = gains_at(gains, x[veh.VX])
-        delta = jnp.clip(ort_steer(err, rho, G, H), -ctrl.steer_max, ctrl.steer_max)
-        a = saturate_accel(speed_accel(x[veh.VX], v_ref, ctrl), err[0], vehicle, tyre, ctrl)
-        u = jnp.stack([delta, wheel_torque(a, vehicle)])
-        return u, err, e, s, j
+    def control(st, idx):
+        err, tan_beta, rho, e, s, j = _preview_errors_soa(st, table, idx, ls, window)
+        G, H = gains_at(gains, st[veh.VX])
+        steer = G[0] * err[0] + G[1] * err[1] + G[2] * err[2] + G[3] * err[3] + H * rho  # (32)
+        delta = jnp.clip(steer, -ctrl.steer_max, ctrl.steer_max)
+        f_up, f_lo = tire.rear_force_bounds_tan(tan_beta, vehicle, tyre, s_star)  # (30)
+        lo = jnp.maximum(f_lo / vehicle.mass, ctrl.accel_min)
+        hi = jnp.minimum(f_up / vehicle.mass, ctrl.accel_max)
+        a = jnp.clip(speed_accel(st[veh.VX], v_ref, ctrl), lo, hi)  # (22), (24)
+        return jnp.stack([delta, a * torque_gain]), err, e, s, j
 
     def ctrl_step(carry, _):
-        x, idx, acc = carry
-        u, err, e, s, j = control(x, idx)
-        dx = f(x, u)
-        a_y = dx[veh.VY] + x[veh.VX] * x[veh.R]
-        x1 = jax.lax.scan(lambda xx, _: (veh.rk4(f, xx, u, dt), None), x, None, length=sub_steps, unroll=unroll)[0]
+        st, idx, acc = carry
+        u, err, e, s, j = control(st, idx)
+        ui = veh.input_terms(u, vehicle)
+        k1 = veh.derivatives(st, ui, mc, vehicle, tyre, **kw)  # also the lateral acceleration sample
+        a_y = k1[veh.VY] + st[veh.VX] * st[veh.R]
+        st1 = veh.rk4_soa(st, ui, mc, dt, vehicle, tyre, k1=k1, **kw)
+        if sub_steps > 1:
+            st1 = jax.lax.scan(lambda ss, _: (veh.rk4_soa(ss, ui, mc, dt, vehicle, tyre, **kw), None), st1, None,
+                               length=sub_steps - 1, unroll=unroll)[0]
         mx_e, se2, mx_dy, mx_d, mx_ay = acc
         acc = (jnp.maximum(mx_e, jnp.abs(e)), se2 + e * e, jnp.maximum(mx_dy, jnp.abs(err[2])),
                jnp.maximum(mx_d, jnp.abs(u[0])), jnp.maximum(mx_ay, jnp.abs(a_y)))
-        rec = (x[veh.X], x[veh.Y], x[veh.PSI], x[veh.VX], u[0], u[1], e, err[2], s)
-        return (x1, j.astype(idx.dtype), acc), rec
+        rec = (st[veh.X], st[veh.Y], st[veh.PSI], st[veh.VX], u[0], u[1], e, err[2], s) if record else None
+        return (st1, j.astype(idx.dtype), acc), rec
 
     def rec_step(carry, k):
         carry, recs = jax.lax.scan(ctrl_step, carry, None, length=record_every)
@@ -244,8 +273,9 @@ def lane_change_closed_loop(x0, table, gains, v_ref, vehicle, tyre, ctrl, *, dt,
     z = jnp.zeros((), x0.dtype)
     idx0 = project_near(table, x0[jnp.array([veh.X, veh.Y])], jnp.zeros((), jnp.int32),
                         window=table.x.shape[0])[4]
-    carry0 = (x0, idx0.astype(jnp.int32), (z, z, z, z, z))
-    (xT, _, acc), recs = jax.lax.scan(rec_step, carry0, jnp.arange(n_records))
+    carry0 = (veh.split_state(x0), idx0.astype(jnp.int32), (z, z, z, z, z))
+    (sT, _, acc), recs = jax.lax.scan(rec_step, carry0, jnp.arange(n_records))
+    xT = veh.stack_state(sT)
     mx_e, se2, mx_dy, mx_d, mx_ay = acc
     # target lane: the line through the last table point along the last heading
     h_end = table.heading[-1]

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 SLIP_EPS = 1e-6  # s = sqrt(sx^2 + sy^2 + eps^2): forces exactly 0 at zero slip, finite gradients
 SPEED_EPS = 0.1  # eq. (6) denominator regularisation max(wR, 0.1 m/s) [m/s]
@@ -25,13 +26,30 @@ _AQ = (2.485846490142306297962e1, 1.650270098316988542046e2, 4.32881060491290266
        4.853903996359136964868e2, 1.945506571482613964425e2)
 
 
+# float32 inputs use Cephes atanf (one division, polynomial; max rel. error ~2e-7 over the reals) and float64
+# inputs Cephes atan with its rational approximation; the range reduction is one division in both.
+_T3P8F, _TP8F = 2.414213562373095, 0.4142135623730950  # tan(3 pi / 8), tan(pi / 8)
+_APF = (8.05374449538e-2, -1.38776856032e-1, 1.99777106478e-1, -3.33329491539e-1)
+
+
 @jax.custom_jvp
 def atan(x):
-    """arctan(x) with batch-size-independent rounding (Cephes atan), derivative 1/(1+x^2)."""
+    """arctan(x) with batch-size-independent rounding (Cephes atan / atanf), derivative 1/(1+x^2)."""
+    x = jnp.asarray(x)
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        x = x.astype(jnp.result_type(float))
     a = jnp.abs(x)
+    if x.dtype == jnp.float32:
+        big = a > _T3P8F
+        mid = (a > _TP8F) & ~big
+        t = jnp.where(big, -1.0, jnp.where(mid, a - 1.0, a)) / jnp.where(big, a, jnp.where(mid, a + 1.0, 1.0))
+        y0 = jnp.where(big, jnp.float32(jnp.pi / 2), jnp.where(mid, jnp.float32(jnp.pi / 4), 0.0))
+        z = t * t
+        r = y0 + ((((_APF[0] * z + _APF[1]) * z + _APF[2]) * z + _APF[3]) * z * t + t)
+        return jnp.where(x < 0, -r, r)
     big = a > _T3P8
     mid = (a > 0.66) & ~big
-    t = jnp.where(big, -1.0 / jnp.where(big, a, 1.0), jnp.where(mid, (a - 1.0) / (a + 1.0), a))
+    t = jnp.where(big, -1.0, jnp.where(mid, a - 1.0, a)) / jnp.where(big, a, jnp.where(mid, a + 1.0, 1.0))
     y0 = jnp.where(big, jnp.pi / 2, jnp.where(mid, jnp.pi / 4, 0.0))
     corr = jnp.where(big, _MOREBITS, jnp.where(mid, 0.5 * _MOREBITS, 0.0))
     z = t * t
@@ -60,14 +78,22 @@ def combined_slip(s_x, s_y):
     return jnp.sqrt(s_x * s_x + s_y * s_y + SLIP_EPS**2)
 
 
+def is_static_zero(v):
+    """True when v is a concrete Python/NumPy zero (a compile-time constant), so a term in v can be dropped."""
+    return isinstance(v, int | float | np.integer | np.floating) and not isinstance(v, bool) and v == 0
+
+
 def _mf_core(x, tyre):
     bx = tyre.B * x
+    if is_static_zero(tyre.E):  # E = 0 (Table II): eq. (7) is D sin(C atan(B x)), one atan
+        return tyre.D * jnp.sin(tyre.C * atan(bx))
     return tyre.D * jnp.sin(tyre.C * atan(bx - tyre.E * (bx - atan(bx))))
 
 
-def peak_slip(tyre, iters=12):
-    """Slip s* at the peak of eq. (7): tan(pi/2C)/B + S_h when E = 0, Newton on the E-term otherwise."""
+def _peak_u(tyre, iters):
     t = jnp.tan(jnp.pi / (2.0 * tyre.C))
+    if is_static_zero(tyre.E):
+        return t
     # solve u - E (u - atan u) = t for u = B s (monotone for E <= 1); u = t when E = 0
     u = t * jnp.ones_like(jnp.asarray(tyre.E, dtype=jnp.result_type(float)))
 
@@ -78,23 +104,35 @@ def peak_slip(tyre, iters=12):
 
     for _ in range(iters):
         u = newton(u)
-    return u / tyre.B + tyre.Sh
+    return u
 
 
-def magic_formula(s, tyre, beyond_peak: str = "literal"):
+def peak_slip(tyre, iters=12):
+    """Slip s* at the peak of eq. (7): tan(pi/2C)/B + S_h when E = 0, Newton on the E-term otherwise.
+
+    Cost note: this is per-parameter work; callers evaluating many forces with the same tyre compute it once
+    and pass it on (``s_star=`` of magic_formula / friction_forces / rear_force_bounds_tan)."""
+    u = _peak_u(tyre, iters)
+    return u / tyre.B if is_static_zero(tyre.Sh) else u / tyre.B + tyre.Sh
+
+
+def magic_formula(s, tyre, beyond_peak: str = "literal", s_star=None):
     """Friction coefficient mu(s) of eq. (7) [fix: atan(B S_E)]; "saturate" holds mu at its peak past s*."""
     if beyond_peak not in ("literal", "saturate"):
         raise ValueError(f"beyond_peak must be 'literal' or 'saturate', got {beyond_peak!r}")
-    se = s - tyre.Sh
+    static_sh = is_static_zero(tyre.Sh)
+    se = s if static_sh else s - tyre.Sh
     if beyond_peak == "saturate":
-        se = jnp.minimum(se, peak_slip(tyre) - tyre.Sh)
-    return _mf_core(se, tyre) + tyre.Sv
+        s_star = peak_slip(tyre) if s_star is None else s_star
+        se = jnp.minimum(se, s_star if static_sh else s_star - tyre.Sh)
+    mu = _mf_core(se, tyre)
+    return mu if is_static_zero(tyre.Sv) else mu + tyre.Sv
 
 
-def friction_forces(s_x, s_y, f_z, tyre, beyond_peak: str = "literal"):
+def friction_forces(s_x, s_y, f_z, tyre, beyond_peak: str = "literal", s_star=None):
     """Combined-slip friction forces (f_x, f_y) = -(s_k/s) mu(s) f_z of eq. (8)."""
     s = combined_slip(s_x, s_y)
-    mu = magic_formula(s, tyre, beyond_peak)
+    mu = magic_formula(s, tyre, beyond_peak, s_star)
     scale = -mu * f_z / s
     return scale * s_x, scale * s_y
 
@@ -122,14 +160,19 @@ def rear_force_bounds(beta, vehicle, tyre):
     Valid for |tan beta| < s*; beyond it the slip line leaves the circle on the braking side, so tan beta is
     clipped to s* there (f_lower -> 0) and the bounds keep their signs (f_upper >= 0 >= f_lower).
     """
-    s_star = peak_slip(tyre)
+    return rear_force_bounds_tan(jnp.tan(beta), vehicle, tyre)
+
+
+def rear_force_bounds_tan(tan_beta, vehicle, tyre, s_star=None):
+    """rear_force_bounds of eq. (30) taking tan(beta) = V_y/V_x directly (no atan/tan round trip), s* optional."""
+    s_star = peak_slip(tyre) if s_star is None else s_star
     mu_star = tyre.D
-    t2 = jnp.minimum(jnp.tan(beta) ** 2, s_star**2)
+    t2 = jnp.minimum(tan_beta * tan_beta, s_star * s_star)
     sec2 = 1.0 + t2
-    q = jnp.sqrt(jnp.maximum(sec2 * s_star**2 - t2, 0.0))
-    m_g_lf = vehicle.mass * vehicle.gravity * vehicle.lf
-    L = vehicle.wheelbase
-    h = vehicle.cg_height
-    up = m_g_lf * mu_star * (q + t2) / (L * s_star * sec2 - h * mu_star * (q + t2))
-    lo = -m_g_lf * mu_star * (q - t2) / (L * s_star * sec2 + h * mu_star * (q - t2))
+    q = jnp.sqrt(jnp.maximum(sec2 * s_star * s_star - t2, 0.0))
+    m_g_lf_mu = vehicle.mass * vehicle.gravity * vehicle.lf * mu_star
+    L_s = vehicle.wheelbase * s_star
+    h_mu = vehicle.cg_height * mu_star
+    up = m_g_lf_mu * (q + t2) / (L_s * sec2 - h_mu * (q + t2))
+    lo = -m_g_lf_mu * (q - t2) / (L_s * sec2 + h_mu * (q - t2))
     return jnp.maximum(up, 0.0), jnp.minimum(lo, 0.0)

@@ -46,62 +46,129 @@ def initial_state(v_x, X0=0.0, Y0=0.0, psi0=0.0, vehicle=None, wheel_radius=None
     return jnp.stack([v_x, z, z, v_x / rw, z + X0, z + Y0, z + psi0])
 
 
-def _front_lateral(x, delta, f_fz, vehicle, tyre, beyond_peak):
-    vx, vy, r = x[VX], x[VY], x[R]
-    c, s = jnp.cos(delta), jnp.sin(delta)
+class ModelConstants(NamedTuple):
+    """Parameter-derived constants of the model, computed once per RK4 step or rollout (not per evaluation)."""
+
+    s_star: jax.Array | None  # peak slip of eq. (7) (rolling mode / "saturate"), else None
+    inv_mass: jax.Array  # 1 / m
+    inv_yaw_inertia: jax.Array  # 1 / I_z
+    m_g: jax.Array  # m g
+    m_g_lf: jax.Array  # m g l_f
+
+
+class InputTerms(NamedTuple):
+    """Input-derived terms held over an RK4 step (zero-order hold): cos/sin of the steer angle, torque."""
+
+    cos_delta: jax.Array
+    sin_delta: jax.Array
+    torque: jax.Array
+    f_cmd: jax.Array  # T_R / (R_w + I_w / (m R_w)), eq. (26) inverted (rolling mode)
+
+
+def model_constants(vehicle, tyre, *, mode="full", beyond_peak="literal"):
+    """ModelConstants of (vehicle, tyre): s* of eq. (7) only where eq. (30) or "saturate" needs it."""
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    need = mode == "rolling" or beyond_peak == "saturate"
+    m_g = vehicle.mass * vehicle.gravity
+    return ModelConstants(tire.peak_slip(tyre) if need else None, 1.0 / vehicle.mass, 1.0 / vehicle.yaw_inertia,
+                          m_g, m_g * vehicle.lf)
+
+
+def input_terms(u, vehicle):
+    """InputTerms of u = [delta, T_R]."""
+    delta, torque = u[0], u[1]
+    scale = 1.0 / (vehicle.wheel_radius + vehicle.wheel_inertia / (vehicle.mass * vehicle.wheel_radius))
+    return InputTerms(jnp.cos(delta), jnp.sin(delta), torque, torque * scale)
+
+
+def split_state(x):
+    """State vector [..., 7] -> tuple of its 7 components (structure-of-arrays form used by the integrators)."""
+    return tuple(x[..., i] for i in range(STATE_DIM))
+
+
+def stack_state(s):
+    """Inverse of split_state: tuple of 7 components -> state vector [..., 7]."""
+    return jnp.stack(s, axis=-1)
+
+
+def _lateral_force(s_y, f_z, tyre, beyond_peak, s_star):
+    """Pure lateral force of eq. (8) with s_x = 0: -(s_y / s) mu(s) f_z."""
+    s = jnp.sqrt(s_y * s_y + tire.SLIP_EPS**2)
+    mu = tire.magic_formula(s, tyre, beyond_peak, s_star)
+    return (-mu * f_z / s) * s_y
+
+
+def forces_soa(s, ui, mc, vehicle, tyre, *, mode="full", beyond_peak="literal", load_transfer=True):
+    """Forces of eqs. (6)-(8) (+ (27)) from split state s, InputTerms ui and ModelConstants mc."""
+    vx, vy, r, omega = s[VX], s[VY], s[R], s[OMEGA]
+    v_ry = vy - vehicle.lr * r
+    if mode == "full":
+        wr = omega * vehicle.wheel_radius
+        inv = 1.0 / jnp.maximum(wr, tire.SPEED_EPS)  # eq. (6), one division for both slips
+        s_x, s_y = (vx - wr) * inv, v_ry * inv
+        sc = tire.combined_slip(s_x, s_y)
+        k = -tire.magic_formula(sc, tyre, beyond_peak, mc.s_star) / sc
+        mu_rx = k * s_x
+        f_rz = mc.m_g_lf / (vehicle.wheelbase - vehicle.cg_height * mu_rx) if load_transfer \
+            else vehicle.fz_rear + 0.0 * vx
+        f_rx = mu_rx * f_rz
+        f_ry = k * s_y * f_rz
+    else:
+        inv = 1.0 / jnp.maximum(vx, tire.SPEED_EPS)
+        f_up, f_lo = tire.rear_force_bounds_tan(vy * inv, vehicle, tyre, mc.s_star)  # tan(beta) = V_y / V_x
+        f_rx = jnp.clip(ui.f_cmd, f_lo, f_up)
+        f_rz = (mc.m_g_lf + vehicle.cg_height * f_rx) / vehicle.wheelbase if load_transfer \
+            else vehicle.fz_rear + 0.0 * vx
+        f_ry = _lateral_force(v_ry * inv, f_rz, tyre, beyond_peak, mc.s_star)
+    f_fz = mc.m_g - f_rz
     v_lat = vy + vehicle.lf * r
-    v_fx = vx * c + v_lat * s  # wheel-frame velocity of the front axle
-    v_fy = -vx * s + v_lat * c
-    s_fy = v_fy / jnp.maximum(v_fx, tire.SPEED_EPS)
-    _, f_fy = tire.friction_forces(jnp.zeros_like(s_fy), s_fy, f_fz, tyre, beyond_peak)
-    return f_fy
+    v_fx = vx * ui.cos_delta + v_lat * ui.sin_delta  # wheel-frame velocity of the front axle
+    v_fy = -vx * ui.sin_delta + v_lat * ui.cos_delta
+    f_fy = _lateral_force(v_fy / jnp.maximum(v_fx, tire.SPEED_EPS), f_fz, tyre, beyond_peak, mc.s_star)
+    return Forces(f_fy, f_rx, f_ry, f_fz, f_rz)
+
+
+def derivatives(s, ui, mc, vehicle, tyre, *, mode="full", beyond_peak="literal", load_transfer=True):
+    """single_track on the split state: tuple of the 7 derivatives of eqs. (5a)-(5c), (25) and the pose."""
+    f = forces_soa(s, ui, mc, vehicle, tyre, mode=mode, beyond_peak=beyond_peak, load_transfer=load_transfer)
+    vx, vy, r, psi = s[VX], s[VY], s[R], s[PSI]
+    c, sn = ui.cos_delta, ui.sin_delta
+    dvx = (f.f_rx - f.f_fy * sn) * mc.inv_mass + vy * r  # (5a), f_Fx = 0
+    dvy = (f.f_fy * c + f.f_ry) * mc.inv_mass - vx * r  # (5b)
+    dr = (f.f_fy * c * vehicle.lf - f.f_ry * vehicle.lr) * mc.inv_yaw_inertia  # (5c)
+    if mode == "full":
+        domega = (ui.torque - f.f_rx * vehicle.wheel_radius) / vehicle.wheel_inertia  # (25)
+    else:
+        domega = dvx / vehicle.wheel_radius
+    cp, sp = jnp.cos(psi), jnp.sin(psi)
+    return (dvx, dvy, dr, domega, vx * cp - vy * sp, vx * sp + vy * cp, r)
+
+
+def rk4_soa(s, ui, mc, dt, vehicle, tyre, *, mode="full", beyond_peak="literal", load_transfer=True, k1=None):
+    """One RK4 step on the split state (inputs and constants shared by the 4 stages; k1 if already known)."""
+    f = lambda st: derivatives(st, ui, mc, vehicle, tyre, mode=mode, beyond_peak=beyond_peak,
+                               load_transfer=load_transfer)
+    ax = lambda a, h, k: tuple(ai + h * ki for ai, ki in zip(a, k))
+    k1 = f(s) if k1 is None else k1
+    k2 = f(ax(s, 0.5 * dt, k1))
+    k3 = f(ax(s, 0.5 * dt, k2))
+    k4 = f(ax(s, dt, k3))
+    return tuple(a + (dt / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(s, k1, k2, k3, k4))
 
 
 def tyre_forces(x, u, vehicle, tyre, *, mode="full", beyond_peak="literal", load_transfer=True):
     """Forces of eqs. (6)-(8) (+ (27) load transfer) at state x, input u."""
-    if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-    vx, vy, r, omega = x[VX], x[VY], x[R], x[OMEGA]
-    delta, torque = u[0], u[1]
-    m_g = vehicle.mass * vehicle.gravity
-    v_ry = vy - vehicle.lr * r
-    if mode == "full":
-        s_x, s_y, s = tire.slips(vx, v_ry, omega * vehicle.wheel_radius)
-        mu = tire.magic_formula(s, tyre, beyond_peak)
-        mu_rx = -mu * s_x / s
-        f_rz = tire.rear_normal_load(mu_rx, vehicle) if load_transfer else vehicle.fz_rear + 0.0 * vx
-        f_rx = mu_rx * f_rz
-        f_ry = -mu * s_y / s * f_rz
-    else:
-        beta = tire.atan(vy / jnp.maximum(vx, tire.SPEED_EPS))
-        f_up, f_lo = tire.rear_force_bounds(beta, vehicle, tyre)
-        f_cmd = torque / (vehicle.wheel_radius + vehicle.wheel_inertia / (vehicle.mass * vehicle.wheel_radius))
-        f_rx = jnp.clip(f_cmd, f_lo, f_up)
-        f_rz = (m_g * vehicle.lf + vehicle.cg_height * f_rx) / vehicle.wheelbase if load_transfer \
-            else vehicle.fz_rear + 0.0 * vx
-        s_y = v_ry / jnp.maximum(vx, tire.SPEED_EPS)
-        _, f_ry = tire.friction_forces(jnp.zeros_like(s_y), s_y, f_rz, tyre, beyond_peak)
-    f_fz = m_g - f_rz
-    f_fy = _front_lateral(x, delta, f_fz, vehicle, tyre, beyond_peak)
-    return Forces(f_fy, f_rx, f_ry, f_fz, f_rz)
+    mc = model_constants(vehicle, tyre, mode=mode, beyond_peak=beyond_peak)
+    return forces_soa(split_state(x), input_terms(u, vehicle), mc, vehicle, tyre, mode=mode,
+                      beyond_peak=beyond_peak, load_transfer=load_transfer)
 
 
 def single_track(x, u, vehicle, tyre, *, mode="full", beyond_peak="literal", load_transfer=True):
     """dx/dt of eqs. (5a)-(5c), (25) and the global pose kinematics."""
-    f = tyre_forces(x, u, vehicle, tyre, mode=mode, beyond_peak=beyond_peak, load_transfer=load_transfer)
-    vx, vy, r, psi = x[VX], x[VY], x[R], x[PSI]
-    delta, torque = u[0], u[1]
-    c, s = jnp.cos(delta), jnp.sin(delta)
-    m = vehicle.mass
-    dvx = (-f.f_fy * s + f.f_rx) / m + vy * r  # (5a), f_Fx = 0
-    dvy = (f.f_fy * c + f.f_ry) / m - vx * r  # (5b)
-    dr = (f.f_fy * c * vehicle.lf - f.f_ry * vehicle.lr) / vehicle.yaw_inertia  # (5c)
-    if mode == "full":
-        domega = (torque - f.f_rx * vehicle.wheel_radius) / vehicle.wheel_inertia  # (25)
-    else:
-        domega = dvx / vehicle.wheel_radius
-    cp, sp = jnp.cos(psi), jnp.sin(psi)
-    return jnp.stack([dvx, dvy, dr, domega, vx * cp - vy * sp, vx * sp + vy * cp, r])
+    mc = model_constants(vehicle, tyre, mode=mode, beyond_peak=beyond_peak)
+    return stack_state(derivatives(split_state(x), input_terms(u, vehicle), mc, vehicle, tyre, mode=mode,
+                                   beyond_peak=beyond_peak, load_transfer=load_transfer))
 
 
 def linear_model(v_x, vehicle, tyre=None, cf=None, cr=None):
@@ -130,28 +197,31 @@ def rk4(f, x, u, dt):
 
 
 def rk4_step(x, u, dt, vehicle, tyre, *, mode="full", beyond_peak="literal", load_transfer=True):
-    """RK4 step of the single-track model."""
-    f = lambda x_, u_: single_track(x_, u_, vehicle, tyre, mode=mode, beyond_peak=beyond_peak,
-                                    load_transfer=load_transfer)
-    return rk4(f, x, u, dt)
+    """RK4 step of the single-track model (s* and cos/sin(delta) evaluated once for the 4 stages)."""
+    mc = model_constants(vehicle, tyre, mode=mode, beyond_peak=beyond_peak)
+    return stack_state(rk4_soa(split_state(x), input_terms(u, vehicle), mc, dt, vehicle, tyre, mode=mode,
+                               beyond_peak=beyond_peak, load_transfer=load_transfer))
 
 
 def rollout(x0, us, dt, vehicle, tyre, *, mode="full", beyond_peak="literal", load_transfer=True):
     """lax.scan over inputs us [T, 2]; returns states [T+1, 7] (x0 first)."""
+    mc = model_constants(vehicle, tyre, mode=mode, beyond_peak=beyond_peak)
 
-    def body(x, u):
-        xn = rk4_step(x, u, dt, vehicle, tyre, mode=mode, beyond_peak=beyond_peak, load_transfer=load_transfer)
-        return xn, xn
+    def body(s, u):
+        sn = rk4_soa(s, input_terms(u, vehicle), mc, dt, vehicle, tyre, mode=mode, beyond_peak=beyond_peak,
+                     load_transfer=load_transfer)
+        return sn, sn
 
-    _, xs = jax.lax.scan(body, x0, us)
-    return jnp.concatenate([x0[None], xs], axis=0)
+    _, xs = jax.lax.scan(body, split_state(x0), us)
+    return jnp.concatenate([x0[None], stack_state(xs)], axis=0)
 
 
 def rollout_final(x0, us, dt, vehicle, tyre, *, mode="full", beyond_peak="literal", load_transfer=True):
     """Like rollout but keeps only the final state (no [T, 7] trajectory in memory)."""
+    mc = model_constants(vehicle, tyre, mode=mode, beyond_peak=beyond_peak)
 
-    def body(x, u):
-        return rk4_step(x, u, dt, vehicle, tyre, mode=mode, beyond_peak=beyond_peak,
-                        load_transfer=load_transfer), None
+    def body(s, u):
+        return rk4_soa(s, input_terms(u, vehicle), mc, dt, vehicle, tyre, mode=mode, beyond_peak=beyond_peak,
+                       load_transfer=load_transfer), None
 
-    return jax.lax.scan(body, x0, us)[0]
+    return stack_state(jax.lax.scan(body, split_state(x0), us)[0])
