@@ -143,6 +143,11 @@ def wrap_pi(a):
     return a - (2.0 * jnp.pi) * jnp.round(a * (0.5 / jnp.pi))
 
 
+def pack_table(table):
+    """Path table as one [n, 5] array (x, y, s, heading, curvature) for project_packed (pack once per run)."""
+    return jnp.stack([table.x, table.y, table.s, table.heading, table.curvature], axis=-1)
+
+
 def project_near(table, point, index, window: int = 16):
     """Projection of point on the path searching +-window grid points around index (warm start).
 
@@ -150,27 +155,56 @@ def project_near(table, point, index, window: int = 16):
     of the path; s, heading and curvature are interpolated on the nearest segment. Differentiable in
     point for a fixed nearest index.
     """
-    n = table.x.shape[0]
-    offs = jnp.arange(-window, window + 1)
-    cand = jnp.clip(index + offs, 0, n - 1)
-    d2 = (table.x[cand] - point[0]) ** 2 + (table.y[cand] - point[1]) ** 2
-    j = cand[jnp.argmin(d2)]
+    return project_packed(pack_table(table), point, index, window)
 
-    def seg(k):
-        dx, dy = table.x[k + 1] - table.x[k], table.y[k + 1] - table.y[k]
+
+def _argmin_tree(d):
+    """argmin of a short 1-D array (first minimum) as a pairwise tournament of static slices: elementwise
+    compare/select only, which vectorises along a vmapped batch (a min-reduction over the window does not)."""
+    items = [(d[i], i) for i in range(d.shape[0])]
+    while len(items) > 1:
+        nxt = []
+        for a in range(0, len(items) - 1, 2):
+            (da, ia), (db, ib) = items[a], items[a + 1]
+            b = db < da  # ties keep the lower index
+            nxt.append((jnp.where(b, db, da), jnp.where(b, ib, ia)))
+        items = nxt + items[len(items) - len(items) % 2:]
+    return jnp.asarray(items[0][1], jnp.int32)
+
+
+def project_packed(tab, point, index, window: int = 16):
+    """project_near on a pack_table array: one slice for the search window, one for the two segments at j."""
+    n = tab.shape[0]
+    w = min(2 * window + 1, n)
+    start = jnp.clip(index - window, 0, n - w)
+    win = jax.lax.dynamic_slice(tab, (start, jnp.zeros_like(start)), (w, 2))
+    k = start + jnp.arange(w)
+    d2 = (win[:, 0] - point[0]) ** 2 + (win[:, 1] - point[1]) ** 2
+    d2 = jnp.where(jnp.abs(k - index) <= window, d2, jnp.inf)  # grid points index-window .. index+window
+    j = start + _argmin_tree(d2)
+    m = min(3, n)
+    s3 = jnp.clip(j - 1, 0, n - m)
+    rows = jax.lax.dynamic_slice(tab, (s3, jnp.zeros_like(s3)), (m, 5))  # vertices j-1, j, j+1 (clipped at the ends)
+
+    def seg(kk):
+        first = (kk - s3) == 0
+        r0 = jnp.where(first, rows[0], rows[1])
+        r1 = jnp.where(first, rows[1], rows[m - 1])
+        dx, dy = r1[0] - r0[0], r1[1] - r0[1]
         l2 = dx * dx + dy * dy
-        px, py = point[0] - table.x[k], point[1] - table.y[k]
+        px, py = point[0] - r0[0], point[1] - r0[1]
         t = jnp.clip((px * dx + py * dy) / l2, 0.0, 1.0)
         dist2 = (px - t * dx) ** 2 + (py - t * dy) ** 2
-        return t, dist2, (dx * py - dy * px) / jnp.sqrt(l2)
+        return t, dist2, (dx * py - dy * px) / jnp.sqrt(l2), r0, r1
 
     ka, kb = jnp.clip(j - 1, 0, n - 2), jnp.clip(j, 0, n - 2)  # the two segments meeting at vertex j
-    ta, da, ea = seg(ka)
-    tb, db, eb = seg(kb)
+    ta, da, ea, a0, a1 = seg(ka)
+    tb, db, eb, b0, b1 = seg(kb)
     use_a = da < db
-    k, t, e = jnp.where(use_a, ka, kb), jnp.where(use_a, ta, tb), jnp.where(use_a, ea, eb)
-    lerp = lambda f: f[k] + t * (f[k + 1] - f[k])
-    return lerp(table.s), e, lerp(table.heading), lerp(table.curvature), j
+    t, e = jnp.where(use_a, ta, tb), jnp.where(use_a, ea, eb)
+    r0, r1 = jnp.where(use_a, a0, b0), jnp.where(use_a, a1, b1)
+    val = r0[2:] + t * (r1[2:] - r0[2:])  # s, heading, curvature on the nearest segment
+    return val[0], e, val[1], val[2], j
 
 
 def preview_errors(x, table, index, preview, window: int = 16):
@@ -182,9 +216,9 @@ def preview_errors(x, table, index, preview, window: int = 16):
     return jnp.stack([beta, x[veh.R], dy, dpsi]), rho, e, s, j
 
 
-def _preview_errors_soa(st, table, index, preview, window):
-    """preview_errors on the split state, with tan(beta) = V_y / V_x also returned (for eq. 30)."""
-    s, e, h_t, rho, j = project_near(table, jnp.stack([st[veh.X], st[veh.Y]]), index, window)
+def _preview_errors_soa(st, tab, index, preview, window):
+    """preview_errors on the split state and a packed table; tan(beta) = V_y / V_x also returned (eq. 30)."""
+    s, e, h_t, rho, j = project_packed(tab, (st[veh.X], st[veh.Y]), index, window)
     dpsi = wrap_pi(h_t - st[veh.PSI])
     dy = -(e - preview * jnp.sin(dpsi))
     tan_beta = st[veh.VY] / jnp.maximum(st[veh.VX], tire.SPEED_EPS)
@@ -239,8 +273,10 @@ def lane_change_closed_loop(x0, table, gains, v_ref, vehicle, tyre, ctrl, *, dt,
     n_ctrl = n_records * record_every
     torque_gain = vehicle.wheel_radius * vehicle.mass + vehicle.wheel_inertia / vehicle.wheel_radius  # eq. (26)
 
+    packed = pack_table(table)
+
     def control(st, idx):
-        err, tan_beta, rho, e, s, j = _preview_errors_soa(st, table, idx, ls, window)
+        err, tan_beta, rho, e, s, j = _preview_errors_soa(st, packed, idx, ls, window)
         G, H = gains_at(gains, st[veh.VX])
         steer = G[0] * err[0] + G[1] * err[1] + G[2] * err[2] + G[3] * err[3] + H * rho  # (32)
         delta = jnp.clip(steer, -ctrl.steer_max, ctrl.steer_max)
