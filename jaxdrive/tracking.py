@@ -202,10 +202,7 @@ def make_config(duration, v_min, mode="full", dt=None, ctrl=None, vehicle=None, 
     return RunConfig(dt, sub, record_every, n_rec, mode, beyond_peak, record=record)
 
 
-@functools.lru_cache(maxsize=32)
-def _runner(cfg: RunConfig, consts):
-    import jax
-
+def _batched(cfg: RunConfig, consts):
     from jaxdrive.kernels import control
 
     def one(x0, table, gains, v_ref, vehicle, tyre, ctrl):
@@ -215,6 +212,8 @@ def _runner(cfg: RunConfig, consts):
             window=cfg.window, record=cfg.record)
 
     def batch(x0, table, gains, v_ref, vehicle, tyre, ctrl):
+        import jax
+
         if consts is not None:  # params baked in as compile-time constants (XLA folds E = S_h = S_v = 0 etc.)
             vehicle, tyre, ctrl = consts
         f = lambda a: one(*a, vehicle, tyre, ctrl)
@@ -223,16 +222,38 @@ def _runner(cfg: RunConfig, consts):
             return jax.vmap(f)((x0, table, gains, v_ref))
         return jax.lax.map(f, (x0, table, gains, v_ref), batch_size=cfg.chunk)
 
-    return jax.jit(batch)
+    return batch
 
 
-def compiled_runner(cfg: RunConfig, vehicle=None, tyre=None, ctrl=None):
+@functools.lru_cache(maxsize=32)
+def _runner(cfg: RunConfig, consts):
+    import jax
+
+    return jax.jit(_batched(cfg, consts))
+
+
+@functools.lru_cache(maxsize=8)
+def _sharded_runner(cfg: RunConfig, consts, n_devices):
+    import jax
+    from jax.sharding import Mesh
+    from jax.sharding import PartitionSpec as P
+
+    mesh = Mesh(np.asarray(jax.devices()[:n_devices]), ("batch",))
+    b = P("batch")
+    f = jax.shard_map(_batched(cfg, consts), mesh=mesh, in_specs=(b, b, b, b, P(), P(), P()), out_specs=b,
+                      check_vma=False)
+    return jax.jit(f)
+
+
+def compiled_runner(cfg: RunConfig, vehicle=None, tyre=None, ctrl=None, devices=1):
     """jit of the closed loop over a batch of (x0, table, gains, v_ref) (vmap in chunks of cfg.chunk).
 
     Called with the params objects, they are compile-time constants of the returned function (about 2x
     faster on CPU: the magic-formula E-term folds away); called without, params stay traced arguments.
     Either way the function takes (x0, table, gains, v_ref, vehicle, tyre, ctrl) and one compilation
-    serves any batch of speeds, curvatures and gains.
+    serves any batch of speeds, curvatures and gains. devices > 1: the batch is split over the first
+    ``devices`` local devices with shard_map (host CPUs need ``XLA_FLAGS=--xla_force_host_platform_device_count``
+    set before JAX starts); the batch must divide by it.
     """
     consts = None
     if vehicle is not None and tyre is not None and ctrl is not None:
@@ -241,6 +262,12 @@ def compiled_runner(cfg: RunConfig, vehicle=None, tyre=None, ctrl=None):
             consts = (vehicle, tyre, ctrl)
         except TypeError:
             consts = None
+    if devices > 1:
+        import jax
+
+        if len(jax.devices()) < devices:
+            raise ParameterError("devices", f"<= the {len(jax.devices())} local device(s)", devices)
+        return _sharded_runner(cfg, consts, int(devices))
     return _runner(cfg, consts)
 
 

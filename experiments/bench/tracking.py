@@ -1,6 +1,7 @@
 """Benchmark: complete closed-loop lane changes per second (5 s of driving, RK4, controller at 100 Hz),
 JAX (one compiled lax.scan, vmapped in chunks) against a NumPy time loop of the same model written
-independently here (vectorised over the batch). The NumPy loop is timed on a shorter horizon and its rate
+independently here (vectorised over the batch); "jax-sharded" splits the batch over 2 host-CPU devices
+(shard_map, one per core). The NumPy loop is timed on a shorter horizon and its rate
 scaled to 5 s of driving (its cost is linear in the horizon).
 
 Usage: python experiments/bench/tracking.py [--json] [--quick] [--mode full|rolling|both]
@@ -9,10 +10,15 @@ Usage: python experiments/bench/tracking.py [--json] [--quick] [--mode full|roll
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 
 import numpy as np
+
+_flags = os.environ.get("XLA_FLAGS", "")
+if "xla_force_host_platform_device_count" not in _flags:  # 2 host devices for the jax-sharded impl
+    os.environ["XLA_FLAGS"] = (_flags + " --xla_force_host_platform_device_count=2").strip()
 
 HORIZON = 5.0  # seconds of driving per lane change
 DT = 1e-3
@@ -151,7 +157,7 @@ def setup(n, seed=0):
     return sp, tab, gains, x0, G, H
 
 
-def bench_jax(n, mode, dt, quick):
+def bench_jax(n, mode, dt, quick, devices=1):
     import jax
     import jax.numpy as jnp
 
@@ -162,13 +168,13 @@ def bench_jax(n, mode, dt, quick):
     sp, tab, gains, x0, _, _ = setup(n)
     cfg = tracking.make_config(HORIZON, 8.0, mode, dt, record=False)
     params = (VehicleParams(), TyreParams(), ControllerParams())
-    fn = tracking.compiled_runner(cfg, *params)
+    fn = tracking.compiled_runner(cfg, *params, devices=devices)
     args = (x0, tab, gains, jnp.asarray(sp, jnp.float32), *params)
     t0 = time.perf_counter()
     m, _ = jax.block_until_ready(fn(*args))
     compile_s = time.perf_counter() - t0
     best = time_call(fn, *args, repeats=1 if quick else 2, warmup=0)
-    return n / best, float(np.mean(np.asarray(m.completed))), compile_s, cfg
+    return n / best, float(np.mean(np.asarray(m.completed))), compile_s, cfg, m
 
 
 def bench_numpy(n, mode, dt, t_np):
@@ -219,8 +225,11 @@ def main(argv=None):
 
     results = []
     modes = ["full", "rolling"] if a.mode == "both" else [a.mode]
+    import jax
+
+    n_dev = 2 if len(jax.devices()) >= 2 and n % 2 == 0 else 1
     for mode in modes:
-        per_s, done, comp, cfg = bench_jax(n, mode, DT, a.quick)
+        per_s, done, comp, cfg, m1 = bench_jax(n, mode, DT, a.quick)
         np_per_s = bench_numpy(n, mode, DT, t_np)
         dev, ymax = parity(mode)
         print(f"[{mode}] parity: max |Y_jax - Y_numpy| after 1 s = {dev:.2e} m (|Y| up to {ymax:.2f} m)", file=log)
@@ -230,6 +239,14 @@ def main(argv=None):
         results.append(result("jax", n, per_s, mode=mode, dt=cfg.dt, horizon_s=HORIZON, completed=done,
                               parity_m=dev))
         results.append(result("numpy", n, np_per_s, mode=mode, dt=cfg.dt, horizon_s=HORIZON, timed_s=t_np))
+        if n_dev > 1:
+            sh_per_s, sh_done, sh_comp, _, m2 = bench_jax(n, mode, DT, a.quick, devices=n_dev)
+            diff = float(np.max(np.abs(np.asarray(m2.max_lateral_error) - np.asarray(m1.max_lateral_error))))
+            print(f"[{mode}] jax-sharded ({n_dev} devices) {sh_per_s:.1f} lane changes/s (compile {sh_comp:.1f} s); "
+                  f"ratio {sh_per_s / np_per_s:.1f}x vs numpy, {sh_per_s / per_s:.2f}x vs jax; "
+                  f"max |diff| of max lateral error vs jax {diff:.1e} m", file=log)
+            results.append(result("jax-sharded", n, sh_per_s, mode=mode, dt=cfg.dt, horizon_s=HORIZON, devices=n_dev,
+                                  completed=sh_done, max_lateral_error_diff_vs_jax=diff))
     emit("lane_changes", results, a.json, issue=4, bench="tracking")
     return 0
 
