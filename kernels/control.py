@@ -181,7 +181,7 @@ def project_packed(tab, point, index, window: int = 16):
     k = start + jnp.arange(w)
     d2 = (win[:, 0] - point[0]) ** 2 + (win[:, 1] - point[1]) ** 2
     d2 = jnp.where(jnp.abs(k - index) <= window, d2, jnp.inf)  # grid points index-window .. index+window
-    j = start + _argmin_tree(d2)
+    j = start + (_argmin_tree(d2) if w <= 64 else jnp.argmin(d2).astype(jnp.int32))  # tree: small windows
     m = min(3, n)
     s3 = jnp.clip(j - 1, 0, n - m)
     rows = jax.lax.dynamic_slice(tab, (s3, jnp.zeros_like(s3)), (m, 5))  # vertices j-1, j, j+1 (clipped at the ends)

@@ -129,8 +129,10 @@ def forces_soa(s, ui, mc, vehicle, tyre, *, mode="full", beyond_peak="literal", 
     return Forces(f_fy, f_rx, f_ry, f_fz, f_rz)
 
 
-def derivatives(s, ui, mc, vehicle, tyre, *, mode="full", beyond_peak="literal", load_transfer=True):
-    """single_track on the split state: tuple of the 7 derivatives of eqs. (5a)-(5c), (25) and the pose."""
+def derivatives(s, ui, mc, vehicle, tyre, *, mode="full", beyond_peak="literal", load_transfer=True, trig=None):
+    """single_track on the split state: tuple of the 7 derivatives of eqs. (5a)-(5c), (25) and the pose.
+
+    trig: (cos psi, sin psi) if already known (rk4_soa rotates them between stages)."""
     f = forces_soa(s, ui, mc, vehicle, tyre, mode=mode, beyond_peak=beyond_peak, load_transfer=load_transfer)
     vx, vy, r, psi = s[VX], s[VY], s[R], s[PSI]
     c, sn = ui.cos_delta, ui.sin_delta
@@ -141,19 +143,36 @@ def derivatives(s, ui, mc, vehicle, tyre, *, mode="full", beyond_peak="literal",
         domega = (ui.torque - f.f_rx * vehicle.wheel_radius) / vehicle.wheel_inertia  # (25)
     else:
         domega = dvx / vehicle.wheel_radius
-    cp, sp = jnp.cos(psi), jnp.sin(psi)
+    cp, sp = (jnp.cos(psi), jnp.sin(psi)) if trig is None else trig
     return (dvx, dvy, dr, domega, vx * cp - vy * sp, vx * sp + vy * cp, r)
 
 
+def _cos_sin_small(d):
+    """(cos d, sin d) by Taylor polynomials to d^8 / d^9: truncation error < |d|^10 / 10! (< 3e-10 for |d| <= 0.5,
+    < 3e-17 for |d| <= 0.1; an RK4 stage turns the heading by |d| = h |r|, h <= dt)."""
+    z = d * d
+    c = 1.0 - 0.5 * z * (1.0 - z / 12.0 * (1.0 - z / 30.0 * (1.0 - z / 56.0)))
+    sn = d * (1.0 - z / 6.0 * (1.0 - z / 20.0 * (1.0 - z / 42.0 * (1.0 - z / 72.0))))
+    return c, sn
+
+
 def rk4_soa(s, ui, mc, dt, vehicle, tyre, *, mode="full", beyond_peak="literal", load_transfer=True, k1=None):
-    """One RK4 step on the split state (inputs and constants shared by the 4 stages; k1 if already known)."""
-    f = lambda st: derivatives(st, ui, mc, vehicle, tyre, mode=mode, beyond_peak=beyond_peak,
-                               load_transfer=load_transfer)
-    ax = lambda a, h, k: tuple(ai + h * ki for ai, ki in zip(a, k))
-    k1 = f(s) if k1 is None else k1
-    k2 = f(ax(s, 0.5 * dt, k1))
-    k3 = f(ax(s, 0.5 * dt, k2))
-    k4 = f(ax(s, dt, k3))
+    """One RK4 step on the split state (inputs and constants shared by the 4 stages; k1 if already known).
+
+    cos/sin of the stage headings psi + h k[psi] are those of psi rotated by the small angle h k[psi] (one
+    cos/sin pair per step instead of four)."""
+    kw = dict(mode=mode, beyond_peak=beyond_peak, load_transfer=load_transfer)
+    c0, s0 = jnp.cos(s[PSI]), jnp.sin(s[PSI])
+
+    def stage(h, k):
+        cd, sd = _cos_sin_small(h * k[PSI])
+        st = tuple(ai + h * ki for ai, ki in zip(s, k))
+        return derivatives(st, ui, mc, vehicle, tyre, trig=(c0 * cd - s0 * sd, s0 * cd + c0 * sd), **kw)
+
+    k1 = derivatives(s, ui, mc, vehicle, tyre, trig=(c0, s0), **kw) if k1 is None else k1
+    k2 = stage(0.5 * dt, k1)
+    k3 = stage(0.5 * dt, k2)
+    k4 = stage(dt, k3)
     return tuple(a + (dt / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(s, k1, k2, k3, k4))
 
 

@@ -231,3 +231,29 @@ def test_gap_and_speed_errors_converge_with_vehicle(mode):
     e2 = v_a - np.asarray(vb)
     assert abs(e1[0]) > 20 and np.max(np.asarray(acc)) >= CP.accel_max - 1e-4  # starts far off, saturated
     assert abs(e1[-1]) < 0.05 and abs(e2[-1]) < 0.01
+
+
+def test_project_near_window_semantics_at_path_ends_vs_numpy():
+    n = 60
+    s = np.linspace(0.0, 30.0, n)
+    x, y = s, 0.02 * s**2
+    tab = control.PathTable(*(jnp.asarray(a, jnp.float32) for a in (x, y, np.arctan(0.04 * s), 0.04 + 0 * s, s)))
+    rng = np.random.default_rng(3)
+    pts = np.stack([rng.uniform(-3.0, 33.0, 200), rng.uniform(-2.0, 20.0, 200)], 1)
+    hint = rng.integers(0, n, 200)
+    for w in (3, 16):
+        j = np.asarray(jax.jit(jax.vmap(lambda p, i, w=w: control.project_near(tab, p, i, window=w)[4]))(
+            jnp.asarray(pts, jnp.float32), jnp.asarray(hint, jnp.int32)))
+        for p, i, jj in zip(pts, hint, j):  # nearest grid point among index-w .. index+w (clipped), first on ties
+            cand = np.arange(max(0, i - w), min(n - 1, i + w) + 1)
+            d2 = (x[cand] - p[0]) ** 2 + (y[cand] - p[1]) ** 2
+            best = np.flatnonzero(d2 <= d2.min() * (1 + 1e-5) + 1e-9)  # float32 near-ties
+            assert jj in cand[best]
+
+
+def test_wrap_pi_exact_inside_and_wraps_outside():
+    a = np.linspace(-3.1, 3.1, 1001).astype(np.float32)
+    np.testing.assert_array_equal(np.asarray(control.wrap_pi(jnp.asarray(a))), a)
+    b = np.array([3.5, -3.5, 7.0, -10.0, 20.0])
+    got = np.asarray(control.wrap_pi(jnp.asarray(b, jnp.float32)))
+    np.testing.assert_allclose(got, np.angle(np.exp(1j * b)), atol=2e-6)

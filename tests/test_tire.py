@@ -189,3 +189,43 @@ def test_rear_force_bounds_straight_closed_form_and_signs_beyond_validity():
     up, lo = jax.vmap(tire.rear_force_bounds, (0, None, None))(betas, VEH, TYRE)
     assert np.all(np.isfinite(up)) and np.all(np.isfinite(lo))
     assert np.all(np.asarray(up) > 0) and np.all(np.asarray(lo) == 0)
+
+
+def test_atan_float32_and_float64_accuracy_and_batch_independence():
+    x = np.concatenate([np.linspace(-60.0, 60.0, 200001), np.logspace(-9, 9, 2001), -np.logspace(-9, 9, 2001)])
+    ref = np.arctan(x)
+    got32 = np.asarray(tire.atan(jnp.asarray(x, jnp.float32)), np.float64)
+    ref32 = np.arctan(x.astype(np.float32).astype(np.float64))
+    assert np.max(np.abs(got32 - ref32) / np.maximum(np.abs(ref32), 1e-30)) < 3e-7
+    with jax.enable_x64(True):
+        got64 = np.asarray(tire.atan(jnp.asarray(x)))
+    assert np.max(np.abs(got64 - ref) / np.maximum(np.abs(ref), 1e-300)) < 1e-15
+    f = jax.jit(jax.vmap(tire.atan))
+    xs = jnp.asarray(x[:640], jnp.float32)
+    np.testing.assert_array_equal(np.asarray(f(xs[:7])), np.asarray(f(xs))[:7])
+
+
+@pytest.mark.parametrize("beta", [-0.07, -0.02, 0.0, 0.01, 0.06])
+def test_rear_force_bounds_tan_entry_vs_brute_force(beta):
+    up_bf, lo_bf = _brute_bounds(beta) if beta != 0.0 else (None, None)
+    with jax.enable_x64(True):
+        up, lo = (float(v) for v in tire.rear_force_bounds_tan(np.tan(beta), VEH, TYRE))
+        up_s, lo_s = (float(v) for v in tire.rear_force_bounds_tan(np.tan(beta), VEH, TYRE,
+                                                                     s_star=np.tan(np.pi / 10.8) / 3.9))
+    if beta == 0.0:  # closed form: mu_Rx = +/- D at s_x = -/+ s*
+        m_g_lf = 850 * 9.81 * 1.5
+        up_bf, lo_bf = m_g_lf / (2.4 / 0.7 - 0.5), m_g_lf / (2.4 / -0.7 - 0.5)
+    assert up == pytest.approx(up_bf, rel=1e-4) and up_s == pytest.approx(up_bf, rel=1e-4)
+    assert lo == pytest.approx(lo_bf, rel=1e-4, abs=1e-6) and lo_s == pytest.approx(lo_bf, rel=1e-4, abs=1e-6)
+
+
+def test_static_zero_E_path_equals_traced_E_zero():
+    s = jnp.linspace(0.0, 0.6, 301, dtype=jnp.float32)
+    ty0 = TyreParams(B=6.0, C=1.8, D=0.9, E=0.0)
+    traced = jax.jit(lambda e: tire.magic_formula(s, ty0.replace(E=e)))(jnp.float32(0.0))
+    np.testing.assert_allclose(np.asarray(tire.magic_formula(s, ty0)), np_magic(np.asarray(s), 6.0, 1.8, 0.9),
+                               rtol=0, atol=2e-6)
+    np.testing.assert_allclose(np.asarray(traced), np_magic(np.asarray(s), 6.0, 1.8, 0.9), rtol=0, atol=2e-6)
+    s_star = float(jax.jit(lambda e: tire.peak_slip(ty0.replace(E=e)))(jnp.float32(0.0)))
+    assert s_star == pytest.approx(np.tan(np.pi / 3.6) / 6.0, rel=1e-6)
+    assert float(tire.peak_slip(ty0)) == pytest.approx(np.tan(np.pi / 3.6) / 6.0, rel=1e-6)
