@@ -523,7 +523,7 @@ def _physics(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, 
         dpsi = th_p - psi_rel
         e = d - d_ref
         dy = -(e - vp.preview * jnp.sin(dpsi))
-        beta = jnp.arctan2(x[:, veh.VY], jnp.maximum(vx, tire.SPEED_EPS))
+        beta = tire.atan(x[:, veh.VY] / jnp.maximum(vx, tire.SPEED_EPS))
         # gain schedule: uniform grid interpolation
         gv = jnp.clip((vx - gi[0]) / (gi[1] - gi[0]), 0.0, gi.shape[0] - 1.001)
         g0 = jnp.floor(gv).astype(jnp.int32)

@@ -133,8 +133,8 @@ class PathTable(NamedTuple):
 
 
 def wrap_angle(a):
-    """Angle wrapped to (-pi, pi]."""
-    return jnp.arctan2(jnp.sin(a), jnp.cos(a))
+    """Angle wrapped to [-pi, pi] (same as wrap_pi: no transcendental calls, batch-size independent)."""
+    return wrap_pi(a)
 
 
 def wrap_pi(a):
@@ -212,7 +212,7 @@ def preview_errors(x, table, index, preview, window: int = 16):
     s, e, h_t, rho, j = project_near(table, x[jnp.array([veh.X, veh.Y])], index, window)
     dpsi = wrap_angle(h_t - x[veh.PSI])
     dy = -(e - preview * jnp.sin(dpsi))
-    beta = jnp.arctan2(x[veh.VY], jnp.maximum(x[veh.VX], tire.SPEED_EPS))
+    beta = tire.atan(x[veh.VY] / jnp.maximum(x[veh.VX], tire.SPEED_EPS))
     return jnp.stack([beta, x[veh.R], dy, dpsi]), rho, e, s, j
 
 
