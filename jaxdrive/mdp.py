@@ -273,15 +273,21 @@ def train(style="overtaking", steps=1500, envs=1024, seed=0, bootstrap="expected
 
 
 def load_policy(path) -> np.ndarray:
-    """Q table (3, 320, 5) from a train --out directory or a q.npz file."""
+    """Q table (3, 320, 5) from a train --out directory (its q.npz), a .npz (key "q") or a .npy file."""
+    from jaxdrive.cli import UsageError
+
     p = Path(path)
     p = p / "q.npz" if p.is_dir() else p
     if not p.exists():
-        from jaxdrive.cli import UsageError
-
-        raise UsageError(f"no Q table at {p}")
-    with np.load(p) as d:
-        q = np.asarray(d["q"])
+        raise UsageError(f"policy {str(p)!r} not found")
+    try:
+        if p.suffix == ".npz":
+            with np.load(p) as d:
+                q = np.asarray(d["q"] if "q" in d.files else d[d.files[0]])
+        else:
+            q = np.asarray(np.load(p, allow_pickle=False))
+    except Exception as e:  # noqa: BLE001 - any unreadable file is a usage error, not a traceback
+        raise UsageError(f"cannot read policy {str(p)!r}: {e}") from None
     if q.shape != (3, 320, 5):
         raise ParameterError("q", "shape (3, 320, 5)", q.shape)
     return q

@@ -9,7 +9,7 @@ def add_arguments(p):
     p.add_argument("--scenario", default="dense",
                    help="fig14-overtake | fig14-brake | dense | sparse | dense-curvy (default: dense)")
     p.add_argument("--policy", default=None,
-                   help="folder (or .npy/.npz file) with a learned Q table (3, 320, 5); default: exact overtaking "
+                   help="train --out folder (or .npy/.npz file) with a Q table (3, 320, 5); default: exact overtaking "
                         "policy by value iteration")
     p.add_argument("--seconds", type=float, default=None, help="simulated time per scene [s] (scenario default)")
     p.add_argument("--seed", type=int, default=0, help="base seed; scene i uses seed + i")
@@ -23,41 +23,11 @@ def add_arguments(p):
 
 
 def load_q(path):
-    """Q table from a policy folder (jaxdrive.mdp.load_policy if available, else q.npy / policy.npz) or a file."""
-    from pathlib import Path
-
-    import numpy as np
-
-    from jaxdrive.cli import UsageError
+    """Validated Q table from a policy folder or file (jaxdrive.mdp.load_policy)."""
+    from jaxdrive import mdp
     from jaxdrive.sim import check_q
 
-    p = Path(path)
-    if not p.exists():
-        raise UsageError(f"policy {path!r} not found")
-    if p.is_dir():
-        try:
-            from jaxdrive import mdp  # issue 5
-
-            if hasattr(mdp, "load_policy"):
-                q = mdp.load_policy(p)
-                return check_q(getattr(q, "q", q))
-        except ImportError:
-            pass
-        cands = [p / n for n in ("q.npy", "policy.npz", "Q.npy")]
-        cands = [c for c in cands if c.exists()]
-        if not cands:
-            raise UsageError(f"policy folder {path!r} holds no q.npy / policy.npz")
-        p = cands[0]
-    try:
-        if p.suffix == ".npz":
-            with np.load(p) as z:
-                key = "q" if "q" in z.files else z.files[0]
-                arr = z[key]
-        else:
-            arr = np.load(p, allow_pickle=False)
-    except Exception as e:  # malformed file
-        raise UsageError(f"cannot read policy {str(p)!r}: {e}") from None
-    return check_q(arr)
+    return check_q(mdp.load_policy(path))
 
 
 def run(args) -> int:
