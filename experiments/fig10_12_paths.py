@@ -37,34 +37,25 @@ def main(out_dir="out/fig10_12", quick=False) -> dict:
     colors = plt.cm.viridis(np.linspace(0, 0.9, len(KAPPAS)))
     files = {}
 
-    def paths_fig(key, title, fname):
+    def profile_fig(key, title, fname, field, ylabel, lanes=False):
         fig, ax = plt.subplots(figsize=(8, 3.2))
         for c, kb in zip(colors, KAPPAS):
             t = tables[key, kb]
-            ax.plot(np.asarray(t.x), np.asarray(t.y), color=c, label=f"κ̄max = {kb:g}")
-        ax.axhline(0, color="0.7", lw=0.6, ls="--")
-        ax.axhline(W, color="0.7", lw=0.6, ls="--")
+            ax.plot(np.asarray(t.x), np.asarray(getattr(t, field)), color=c, label=f"κ̄max = {kb:g}")
+        if lanes:
+            ax.axhline(0, color="0.7", lw=0.6, ls="--")
+            ax.axhline(W, color="0.7", lw=0.6, ls="--")
         ax.set_xlabel("X (along the lane) [m]")
-        ax.set_ylabel("Y (lateral) [m]")
+        ax.set_ylabel(ylabel)
         ax.set_title(title)
         ax.legend(fontsize=7)
         files[fname] = str(save_figure(fig, f"{out_dir}/{fname}"))
         plt.close(fig)
 
-    def curv_fig(key, title, fname):
-        fig, ax = plt.subplots(figsize=(8, 3.2))
-        for c, kb in zip(colors, KAPPAS):
-            t = tables[key, kb]
-            ax.plot(np.asarray(t.x), np.asarray(t.curvature), color=c, label=f"κ̄max = {kb:g}")
-        ax.set_xlabel("X (along the lane) [m]")
-        ax.set_ylabel("curvature [1/m]")
-        ax.set_title(title)
-        ax.legend(fontsize=7)
-        files[fname] = str(save_figure(fig, f"{out_dir}/{fname}"))
-        plt.close(fig)
-
-    paths_fig("quartic", "Fig. 10: fourth-order Bézier lane changes (Algorithm 2, corrected)", "fig10_paths.png")
-    curv_fig("quartic", "Fig. 11: curvature of the fourth-order Bézier paths", "fig11_curvature_quartic.png")
+    profile_fig("quartic", "Fig. 10: fourth-order Bézier lane changes (Algorithm 2, corrected)", "fig10_paths.png",
+                "y", "Y (lateral) [m]", lanes=True)
+    profile_fig("quartic", "Fig. 11: curvature of the fourth-order Bézier paths", "fig11_curvature_quartic.png",
+                "curvature", "curvature [1/m]")
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6))
     for c, kb in zip(colors, KAPPAS):
         t = tables["quadratic", kb]
