@@ -10,7 +10,7 @@ import argparse
 import importlib
 import sys
 
-from jaxdrive.errors import ParameterError
+from jaxdrive.errors import ParameterError, UsageError
 
 COMMANDS = {
     "plan": "jaxdrive.commands.plan",
@@ -18,12 +18,11 @@ COMMANDS = {
     "train": "jaxdrive.commands.train",
     "solve": "jaxdrive.commands.solve",
     "simulate": "jaxdrive.commands.simulate",
+    "sweep": "jaxdrive.commands.sweep",
+    "safety": "jaxdrive.commands.safety",
+    "tune": "jaxdrive.commands.tune",
     "demo": "jaxdrive.commands.demo",
 }
-
-
-class UsageError(Exception):
-    """Bad command-line input that is not a numeric parameter (missing file, malformed JSON, ...)."""
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -12,6 +12,10 @@ class ParameterError(ValueError):
         super().__init__(f"parameter '{name}' must be {requirement}{got}")
 
 
+class UsageError(Exception):
+    """Bad input that is not a numeric parameter (missing file, malformed JSON, damaged run folder, ...)."""
+
+
 def check_finite(name, value):
     import math
 

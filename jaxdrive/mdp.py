@@ -39,7 +39,7 @@ def style_weights(style: str, weights=None) -> np.ndarray:
             raise ParameterError("style", f"one of {sorted(STYLES)}", style)
         return np.asarray(STYLES[style], np.float64)
     if isinstance(weights, str | Path):
-        from jaxdrive.cli import UsageError
+        from jaxdrive.errors import UsageError
 
         try:
             weights = json.loads(Path(weights).read_text())
@@ -223,13 +223,13 @@ def train(style="overtaking", steps=1500, envs=1024, seed=0, bootstrap="expected
     out = Path(out) if out is not None else None
     if resume:
         if out is None or not (out / CHECKPOINT).exists():
-            from jaxdrive.cli import UsageError
+            from jaxdrive.errors import UsageError
 
             raise UsageError(f"--resume: no {CHECKPOINT} in {out}")
         old = json.loads((out / "config.json").read_text())
         same = {k: v for k, v in old.items() if k != "steps"} == {k: v for k, v in config.items() if k != "steps"}
         if not same:
-            from jaxdrive.cli import UsageError
+            from jaxdrive.errors import UsageError
 
             raise UsageError("--resume: the run in --out has a different configuration (only --steps may differ)")
         with np.load(out / CHECKPOINT) as d:
@@ -274,7 +274,7 @@ def train(style="overtaking", steps=1500, envs=1024, seed=0, bootstrap="expected
 
 def load_policy(path) -> np.ndarray:
     """Q table (3, 320, 5) from a train --out directory (its q.npz), a .npz (key "q") or a .npy file."""
-    from jaxdrive.cli import UsageError
+    from jaxdrive.errors import UsageError
 
     p = Path(path)
     p = p / "q.npz" if p.is_dir() else p

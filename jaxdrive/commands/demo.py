@@ -39,7 +39,7 @@ def experiments_dir() -> Path:
     cwd = Path.cwd() / "experiments"
     if cwd.is_dir():
         return cwd
-    from jaxdrive.cli import UsageError
+    from jaxdrive.errors import UsageError
 
     raise UsageError("experiments/ not found: run the demo from a jaxdrive checkout (make demo)")
 

@@ -25,7 +25,7 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from jaxdrive.cli import UsageError
+    from jaxdrive.errors import UsageError
 
     if args.n < 5:
         raise UsageError("--n must be at least 5")
