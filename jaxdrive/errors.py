@@ -40,3 +40,20 @@ def check_range(name, value, lo=None, hi=None, lo_open=False, hi_open=False):
         hi_s = "inf" if hi is None else f"{hi:g}"
         raise ParameterError(name, f"in {left}{lo_s}, {hi_s}{right}", value)
     return v
+
+
+def check_int(name, value, lo, hi):
+    """Validate an integer size/count/seed in [lo, hi] (bools, floats with a fraction, huge values refused)."""
+    import math
+    import numbers
+
+    if isinstance(value, bool):
+        raise ParameterError(name, f"an integer in [{lo}, {hi}]", value)
+    if not isinstance(value, numbers.Integral):
+        if isinstance(value, numbers.Real) and math.isfinite(value) and float(value).is_integer():
+            value = int(value)
+        else:
+            raise ParameterError(name, f"an integer in [{lo}, {hi}]", value)
+    if not lo <= int(value) <= hi:
+        raise ParameterError(name, f"an integer in [{lo}, {hi}]", value)
+    return int(value)

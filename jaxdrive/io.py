@@ -65,3 +65,37 @@ def save_figure(fig, path, dpi=120):
     buf = io.BytesIO()
     fig.savefig(buf, format=Path(path).suffix.lstrip(".") or "png", dpi=dpi, bbox_inches="tight")
     return write_bytes(path, buf.getvalue())
+
+
+def check_output_path(name: str, path, kind: str = "file", suffixes=None):
+    """Validate an output path before any work starts; returns it as a Path.
+
+    kind="file": not an existing directory, parent creatable and writable, suffix in ``suffixes`` (if given).
+    kind="dir": not an existing non-directory, creatable and writable. An empty string is refused.
+    Raises UsageError naming the flag/parameter ``name``.
+    """
+    from jaxdrive.errors import UsageError
+
+    if path is None or str(path).strip() == "":
+        raise UsageError(f"{name}: an empty path is not a valid output location")
+    p = Path(path).expanduser()
+    if kind not in ("file", "dir"):
+        raise ValueError(kind)
+    if kind == "file":
+        if p.is_dir():
+            raise UsageError(f"{name}: {str(p)!r} is a directory; give a file name")
+        if suffixes is not None and p.suffix.lower() not in suffixes:
+            raise UsageError(f"{name}: {str(p)!r} must end in one of {', '.join(suffixes)}")
+        target = p.parent
+    else:
+        if p.exists() and not p.is_dir():
+            raise UsageError(f"{name}: {str(p)!r} exists and is not a directory")
+        target = p
+    probe = target
+    while not probe.exists():  # the nearest existing ancestor must be a writable directory
+        probe = probe.parent
+    if not probe.is_dir():
+        raise UsageError(f"{name}: {str(probe)!r} is not a directory, so {str(p)!r} cannot be created")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise UsageError(f"{name}: {str(probe)!r} is not writable")
+    return p
