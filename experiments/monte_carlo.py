@@ -1,166 +1,19 @@
 """Monte Carlo safety evaluation: the Q-learned overtaking policy pi*_1 in random dense traffic.
 
-Trains pi*_1 by batched Q-learning (Table III w1), then simulates many random dense-traffic scenes
-(HV + 15 TVs, 5 lanes, rolling-wheel single-track, RK4, dt = 10 ms, decisions every 1 s) in compiled
-batches, writing each finished batch atomically so an interrupted run keeps what it has (``--resume``
-skips finished batches). Reports collision counts with Wilson 95% intervals per scene, TV- vs HV-caused
-collisions, minimum gaps / time-to-collision, speeds, lane changes and unsafe actions that the dynamic
-cells vetoed; writes monte_carlo.png and result.json.
+A thin caller of jaxdrive.safety (monte_carlo / monte_carlo_demo); `jaxdrive safety` is the full campaign.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
-import statistics
-import sys
-import time
-from pathlib import Path
 
-import numpy as np
-
-Z95 = statistics.NormalDist().inv_cdf(0.975)
-
-
-def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
-    """Wilson score interval for a binomial proportion k/n."""
-    if n == 0:
-        return (0.0, 1.0)
-    p = k / n
-    den = 1 + z * z / n
-    c = (p + z * z / (2 * n)) / den
-    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return (max(0.0, c - h), min(1.0, c + h))
-
-
-def _mean_ci(x, z=Z95):
-    x = np.asarray(x, float)
-    m = float(x.mean())
-    h = float(z * x.std(ddof=1) / math.sqrt(len(x))) if len(x) > 1 else float("nan")
-    return m, m - h, m + h
-
-
-def run(out_dir, scenes=1024, seconds=60, batch=256, scenario="dense", seed=0, resume=False, policy=None,
-        progress=True):
-    import jax
-    from tqdm import tqdm
-
-    from jaxdrive import io, mdp, scenarios, sim
-    from jaxdrive.errors import ParameterError
-
-    for name, v, lo in (("scenes", scenes, 1), ("seconds", seconds, 1), ("batch", batch, 1)):
-        if int(v) != v or v < lo:
-            raise ParameterError(name, f"an integer >= {lo}", v)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    if policy is None:
-        pol_dir = out / "policy"
-        if not (resume and (pol_dir / "q.npz").exists()):
-            res = mdp.train("overtaking", out=pol_dir, progress=progress)
-            print(f"trained pi*_1: {res.transitions} transitions in {res.wall_seconds:.1f} s, predicate failures "
-                  f"{res.metrics.get('style_failures')}", file=sys.stderr)
-        policy = pol_dir
-    q = mdp.load_policy(policy)
-    sc = scenarios.get(scenario, n_vehicles=16)
-    cfg = sim.SimConfig(n_vehicles=16, record=False)
-    f = sim.compiled(cfg, int(seconds), True)
-    make = jax.jit(jax.vmap(sc.make_scene))
-    batch = min(int(batch), int(scenes))
-    starts = list(range(0, int(scenes), batch))
-    bar = tqdm(total=int(scenes), unit="scene", desc=f"monte carlo {scenario}", disable=not progress, leave=False)
-    per = []
-    sim_wall, timed_scenes = 0.0, 0
-    for i, b0 in enumerate(starts):
-        path = out / "batches" / f"scenes_{seed + b0:07d}.json"
-        n_b = min(batch, int(scenes) - b0)
-        if resume and path.exists():
-            per.append(json.loads(path.read_text()))
-        else:
-            seeds = np.arange(seed + b0, seed + b0 + batch)  # full batch: one compiled shape
-            keys = jax.vmap(jax.random.PRNGKey)(jax.numpy.asarray(seeds))
-            t1 = time.perf_counter()
-            st, _ = f(keys, make(keys), sc.params, sc.road, q)
-            jax.block_until_ready(st)
-            if i > 0 or len(starts) == 1:  # the first of several batches includes the compile
-                sim_wall += time.perf_counter() - t1
-                timed_scenes += batch
-            s = sim.summarize(jax.tree.map(lambda a, k=n_b: a[:k], st.metrics), seeds[:n_b])["per_scene"]
-            io.write_json(path, s)
-            per.append(s)
-        bar.update(n_b)
-    bar.close()
-    cat = {k: sum((p[k] for p in per), []) for k in per[0]}
-    n = len(cat["collisions"])
-    with_coll = sum(1 for c in cat["collisions"] if c > 0)
-    tv_caused = sum(cat["tv_caused_collisions"])
-    hv_caused = sum(cat["hv_caused_collisions"])
-    km = sum(cat["distance"]) / 1000.0
-    ms, ms_lo, ms_hi = _mean_ci(cat["mean_speed"])
-    gaps = np.array([g for g in cat["min_gap"] if g is not None])
-    ttcs = np.array([t for t in cat["min_ttc"] if t is not None])
-    summary = {
-        "scenario": scenario, "scenes": n, "seconds_per_scene": int(seconds), "vehicles_per_scene": 16,
-        "hv_km_driven": km,
-        "scenes_with_collision": with_coll, "collision_rate": with_coll / n,
-        "collision_rate_ci95": wilson(with_coll, n),
-        "tv_caused_collisions": int(tv_caused), "hv_caused_collisions": int(hv_caused),
-        "collision_seeds": [s for s, c in zip(cat["seed"], cat["collisions"]) if c > 0],
-        "lane_changes": int(sum(cat["lane_changes"])), "lane_changes_per_km": sum(cat["lane_changes"]) / km,
-        "unsafe_actions_vetoed": int(sum(cat["unsafe_actions"])), "hard_brakes": int(sum(cat["hard_brakes"])),
-        "lane_departures": int(sum(cat["lane_departures"])), "off_road": int(sum(cat["off_road"])),
-        "mean_speed": ms, "mean_speed_ci95": (ms_lo, ms_hi),
-        "min_gap": float(gaps.min()) if gaps.size else None,
-        "min_gap_p05": float(np.percentile(gaps, 5)) if gaps.size else None,
-        "min_ttc": float(ttcs.min()) if ttcs.size else None,
-        "min_ttc_p05": float(np.percentile(ttcs, 5)) if ttcs.size else None,
-        "simulated_vehicle_seconds_per_wall_second": (16 * int(seconds) * timed_scenes / sim_wall)
-        if sim_wall > 0 else None,
-        "wall_seconds": time.perf_counter() - t0,
-    }
-    _figure(out / "monte_carlo.png", cat, summary)
-    io.write_json(out / "summary.json", summary)
-    return summary
-
-
-def _figure(path, cat, summary):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from jaxdrive import io
-
-    fig, ax = plt.subplots(1, 4, figsize=(15, 3.2))
-    gaps = [g for g in cat["min_gap"] if g is not None]
-    ttcs = [min(t, 30.0) for t in cat["min_ttc"] if t is not None]
-    ax[0].hist(gaps, bins=40, color="#4477aa")
-    ax[0].set(xlabel="minimum gap to front vehicle [m]", ylabel="scenes")
-    ax[1].hist(ttcs, bins=40, color="#ee6677")
-    ax[1].set(xlabel="minimum time-to-collision [s] (clipped at 30)")
-    ax[2].hist(cat["mean_speed"], bins=40, color="#228833")
-    ax[2].set(xlabel="HV mean speed [m/s]")
-    ax[3].hist(cat["lane_changes"], bins=range(0, max(cat["lane_changes"]) + 2), color="#ccbb44", align="left")
-    ax[3].set(xlabel="HV lane changes per scene")
-    lo, hi = summary["collision_rate_ci95"]
-    fig.suptitle(f"pi*_1 in {summary['scenario']} traffic: {summary['scenes']} scenes x "
-                 f"{summary['seconds_per_scene']} s, scenes with a collision {summary['scenes_with_collision']} "
-                 f"(95% CI {lo:.4f}-{hi:.4f})", fontsize=10)
-    fig.tight_layout()
-    io.save_figure(fig, path)
-    plt.close(fig)
+from jaxdrive.safety import monte_carlo as run  # noqa: F401  (the demo and tests use these names)
+from jaxdrive.safety import monte_carlo_demo, wilson  # noqa: F401
 
 
 def main(out_dir="out/monte_carlo", quick=False, resume=False) -> dict:
-    s = run(out_dir, scenes=64 if quick else 1024, seconds=20 if quick else 60, batch=64 if quick else 256,
-            resume=resume)
-    lo, hi = s["collision_rate_ci95"]
-    s["summary"] = (f"{s['scenes']} random dense scenes x {s['seconds_per_scene']} s "
-                    f"({s['hv_km_driven']:.0f} HV-km): {s['scenes_with_collision']} with a collision "
-                    f"(95% CI {lo:.4f}-{hi:.4f}), TV-caused {s['tv_caused_collisions']}, HV-caused "
-                    f"{s['hv_caused_collisions']}; {s['unsafe_actions_vetoed']} unsafe actions vetoed by the cells.")
-    return s
+    return monte_carlo_demo(out_dir, quick, resume=resume)
 
 
 if __name__ == "__main__":
@@ -170,9 +23,10 @@ if __name__ == "__main__":
     ap.add_argument("--seconds", type=int, default=60)
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--scenario", default="dense")
+    ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--policy", default=None, help="train --out folder; default: train pi*_1 first")
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
-    res = run(a.out, a.scenes, a.seconds, a.batch, a.scenario, resume=a.resume, policy=a.policy)
+    res = run(a.out, a.scenes, a.seconds, a.batch, a.scenario, seed=a.seed, resume=a.resume, policy=a.policy)
     print(json.dumps(res) if a.json else json.dumps(res, indent=1))
