@@ -11,7 +11,7 @@ start=(x, y, psi), n=2001, lead_in=0., lead_out=0., n_lead=8) -> PathTable``
     One call: plan (Algorithm 2 = "quartic", Algorithm 1 = "quadratic") and sample. Jittable: ``algorithm``,
     ``variant``, ``n``, ``n_lead`` are static; ``width``, ``kappa_max``, ``side``, ``start``, lead lengths
     may be traced (and vmapped). With concrete inputs it validates them first (ParameterError); under jit
-    it cannot, and infeasible inputs give NaN tables.
+    it cannot: inputs outside the domain are clipped into it (finite table), see ``in_domain``.
 ``plan_lane_change(width, kappa_max, *, algorithm, variant, side, start) -> Alg1Plan | Alg2Plan``
     Control points ``plan.pieces`` (P, order+1, 2) in the global frame plus the algorithm's parameters
     (Alg1Plan: phi, psi, L, P1; Alg2Plan: K, L, d, ell, theta, base).
@@ -40,10 +40,14 @@ import numpy as np
 from jaxdrive.errors import ParameterError, check_finite
 from jaxdrive.kernels.bezier import (  # noqa: F401  (re-exported API)
     ALG1_KAPPA_W_LIMIT,
+    ALG1_MARGIN,
+    KAPPA_RANGE,
+    WIDTH_RANGE,
     Alg1Plan,
     Alg2Plan,
     PathTable,
     Projection,
+    in_domain,
     lane_change,
     path_table,
     project,
@@ -61,20 +65,33 @@ def _is_concrete(*xs) -> bool:
     return not any(isinstance(v, jax.core.Tracer) for v in leaves)
 
 
+START_XY_MAX = 1e6  # |X0|, |Y0| ≤ 1000 km: float32 keeps ~0.1 m there
+START_PSI_MAX = 2 * math.pi  # |ψ0| ≤ 2π rad
+LEAD_MAX = 1e4  # lead-in/lead-out ≤ 10 km
+
+
 def validate(width, kappa_max, algorithm="quartic", variant="corrected", side=1.0, start=(0.0, 0.0, 0.0),
              lead_in=0.0, lead_out=0.0):
-    """Raise ParameterError for inputs for which no path exists; returns nothing. Scalars only."""
+    """Raise ParameterError for inputs outside the planners' domain (kernels.bezier.in_domain); returns nothing.
+
+    width W ∈ WIDTH_RANGE = [0.1, 100] m, kappa_max κ̄ ∈ KAPPA_RANGE = [1e-4, 10] 1/m (Algorithm 1 also
+    W·κ̄ < 6√3), side ±1, start (x, y, ψ) with |x|, |y| ≤ 1e6 m and |ψ| ≤ 2π, lead_in/lead_out ∈ [0, 1e4] m.
+    Scalars or arrays (every element checked).
+    """
     if algorithm not in ALGORITHMS:
         raise ParameterError("algorithm", f"one of {ALGORITHMS}", algorithm)
     if variant not in VARIANTS:
         raise ParameterError("variant", f"one of {VARIANTS}", variant)
     if algorithm == "quadratic" and variant != "corrected":
         raise ParameterError("variant", "'corrected' for algorithm 'quadratic' (Algorithm 1)", variant)
-    w = _check_array("width", width, "> 0 (lane width W in m)", lambda a: a > 0)
-    k = _check_array("kappa_max", kappa_max, "> 0 (maximum curvature in 1/m)", lambda a: a > 0)
+    lo, hi = WIDTH_RANGE
+    w = _check_array("width", width, f"in [{lo:g}, {hi:g}] (lane width W in m)", lambda a: (a >= lo) & (a <= hi))
+    lo, hi = KAPPA_RANGE
+    k = _check_array("kappa_max", kappa_max, f"in [{lo:g}, {hi:g}] (maximum curvature in 1/m)",
+                     lambda a: (a >= lo) & (a <= hi))
     if algorithm == "quadratic":
         wk = np.broadcast_arrays(w, k)
-        bad = wk[0] * wk[1] >= ALG1_KAPPA_W_LIMIT * (1 - 1e-6)
+        bad = wk[0] * wk[1] >= ALG1_KAPPA_W_LIMIT * ALG1_MARGIN
         if np.any(bad):
             i = np.flatnonzero(bad.ravel())[0]
             wi, ki = float(wk[0].ravel()[i]), float(wk[1].ravel()[i])
@@ -82,16 +99,28 @@ def validate(width, kappa_max, algorithm="quartic", variant="corrected", side=1.
                 "kappa_max", f"< 6*sqrt(3)/W = {ALG1_KAPPA_W_LIMIT / wi:.6g} for Algorithm 1 with W = {wi:g} "
                 "(no joint quadratic path reaches a larger curvature)", ki)
     _check_array("side", side, "+1 (left) or -1 (right)", lambda a: np.abs(a) == 1)
-    st = np.asarray(start, dtype=float)
+    try:
+        st = np.asarray(start, dtype=float)
+    except (TypeError, ValueError):
+        raise ParameterError("start", "three finite numbers (x, y, psi)", start) from None
     if st.shape[-1:] != (3,) or not np.all(np.isfinite(st)):
         raise ParameterError("start", "three finite numbers (x, y, psi)", start)
-    _check_array("lead_in", lead_in, ">= 0 (m)", lambda a: a >= 0)
-    _check_array("lead_out", lead_out, ">= 0 (m)", lambda a: a >= 0)
+    if np.any(np.abs(st[..., :2]) > START_XY_MAX):
+        raise ParameterError("start", f"a position with |x|, |y| <= {START_XY_MAX:g} m", start)
+    if np.any(np.abs(st[..., 2]) > START_PSI_MAX):
+        raise ParameterError("start", "a heading psi with |psi| <= 2*pi rad", start)
+    _check_array("lead_in", lead_in, f"in [0, {LEAD_MAX:g}] m", lambda a: (a >= 0) & (a <= LEAD_MAX))
+    _check_array("lead_out", lead_out, f"in [0, {LEAD_MAX:g}] m", lambda a: (a >= 0) & (a <= LEAD_MAX))
 
 
 def _check_array(name, value, requirement, ok):
     """Scalar or array check: finite and ok(value) everywhere, else ParameterError with the first bad value."""
-    a = np.asarray(value, dtype=float)
+    if isinstance(value, (str, bytes, bool)) or value is None:
+        raise ParameterError(name, "a number", value)
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ParameterError(name, "a number", value) from None
     if a.ndim == 0:
         check_finite(name, value)
         if not ok(a):

@@ -34,6 +34,14 @@ import jax.numpy as jnp
 SQRT3 = 3.0**0.5
 ALG1_KAPPA_W_LIMIT = 6.0 * SQRT3  # sup over φ of W·κ*(φ) for Algorithm 1 (φ → π/2)
 
+# Domain of the planners (Algorithms 1, 2, lane_change, lane_change_table). Inside it every output is finite
+# in float32; outside it the kernels clip the inputs to it (NaN → the lower end, side ≥ 0 or NaN → left) and
+# report ``valid = False`` (a kernel cannot raise under jit). The host layer (jaxdrive.path.validate) refuses
+# such inputs with a ParameterError before any work starts.
+WIDTH_RANGE = (0.1, 100.0)  # lane width / lateral offset W [m]
+KAPPA_RANGE = (1e-4, 10.0)  # curvature bound κ̄_max [1/m] (turning radius 0.1 m .. 10 km)
+ALG1_MARGIN = 1.0 - 1e-6  # Algorithm 1 also needs W·κ̄_max < 6√3·ALG1_MARGIN
+
 
 # ----------------------------------------------------------------------------------------------------------
 # Generic Bézier curves
@@ -140,6 +148,39 @@ def paper_to_global(points, start):
     return start[:2] + rotate(lane, start[2])
 
 
+def _clip_nan(x, lo, hi):
+    return jnp.clip(jnp.where(jnp.isnan(x), lo, x), lo, hi)
+
+
+def in_domain(width, kappa_max, algorithm: str = "quartic", side=1.0, start=(0.0, 0.0, 0.0)):
+    """True where (W, κ̄_max, side, start) lie in the planners' domain (WIDTH_RANGE, KAPPA_RANGE, side = ±1,
+    finite start; Algorithm 1 also W·κ̄_max < 6√3·ALG1_MARGIN). Broadcasts over scalar inputs."""
+    w = jnp.asarray(width, dtype=jnp.result_type(float))
+    k = jnp.asarray(kappa_max, dtype=w.dtype)
+    side = jnp.asarray(side, dtype=w.dtype)
+    ok = (w >= WIDTH_RANGE[0]) & (w <= WIDTH_RANGE[1]) & (k >= KAPPA_RANGE[0]) & (k <= KAPPA_RANGE[1])
+    ok &= (side == 1.0) | (side == -1.0)
+    ok &= jnp.all(jnp.isfinite(jnp.asarray(start, w.dtype)), axis=-1)
+    if algorithm == "quadratic":
+        ok &= w * k < ALG1_KAPPA_W_LIMIT * ALG1_MARGIN
+    return ok
+
+
+def _domain(width, kappa_max, side, start, algorithm):
+    """Inputs clipped into the domain (finite outputs everywhere) and the validity flag."""
+    w = jnp.asarray(width, dtype=jnp.result_type(float))
+    k = jnp.asarray(kappa_max, dtype=w.dtype)
+    ok = in_domain(w, k, algorithm, side, start)
+    wc = _clip_nan(w, *WIDTH_RANGE)
+    kc = _clip_nan(k, *KAPPA_RANGE)
+    if algorithm == "quadratic":
+        kc = jnp.minimum(kc, ALG1_KAPPA_W_LIMIT * ALG1_MARGIN / wc)
+    sp = jnp.where(jnp.asarray(side, w.dtype) < 0, 1.0, -1.0).astype(w.dtype)  # paper-frame lateral sign
+    st = jnp.asarray(start, w.dtype)
+    st = jnp.where(jnp.isfinite(st), st, 0.0)
+    return wc, kc, sp, st, ok
+
+
 # ----------------------------------------------------------------------------------------------------------
 # Theorem 4.1 and Algorithm 1: joint quadratic Bézier curves
 # ----------------------------------------------------------------------------------------------------------
@@ -165,11 +206,13 @@ def theorem41_p1(width, L):
 def algorithm1_phi(width, kappa_max, n_bisect: int = 40, n_newton: int = 3):
     """Solve κ*(φ) = κ̄_max for φ ∈ (0, π/2) (Alg. 1 step 1): fixed bisection, then Newton steps (differentiable).
 
-    Returns NaN when κ̄_max·W ≥ 6√3 (no joint-quadratic path exists) or the inputs are not positive.
+    Domain: W·κ̄_max ∈ (0, 6√3) (no joint-quadratic path reaches a larger curvature). Outside it the product
+    is clipped to [1e-12, 6√3·ALG1_MARGIN] (NaN → 1e-12), so φ is always finite in (0, π/2); check
+    ``in_domain(..., algorithm="quadratic")`` or ``algorithm1(...).valid`` for feasibility.
     """
     width = jnp.asarray(width, dtype=jnp.result_type(float))
     kappa_max = jnp.asarray(kappa_max, dtype=width.dtype)
-    target = jnp.clip(width * kappa_max, 1e-12, ALG1_KAPPA_W_LIMIT * (1 - 1e-6))
+    target = _clip_nan(width * kappa_max, 1e-12, ALG1_KAPPA_W_LIMIT * ALG1_MARGIN)
     g = lambda phi: theorem41_kappa(phi, 1.0) - target  # W·κ*(φ) − W·κ̄, increasing in φ
 
     def body(_, lohi):
@@ -183,8 +226,7 @@ def algorithm1_phi(width, kappa_max, n_bisect: int = 40, n_newton: int = 3):
     dg = jax.grad(lambda p: g(p))
     for _ in range(n_newton):
         phi = jnp.clip(phi - g(phi) / dg(phi), 1e-9, jnp.pi / 2 - 1e-9)
-    ok = (width > 0) & (kappa_max > 0) & (width * kappa_max < ALG1_KAPPA_W_LIMIT)
-    return jnp.where(ok, phi, jnp.nan)
+    return phi
 
 
 class Alg1Plan(NamedTuple):
@@ -195,23 +237,27 @@ class Alg1Plan(NamedTuple):
     psi: jax.Array  # ∠NMP1*
     L: jax.Array  # distance along the lane from P0 to the joint P2 (total longitudinal length 2L)
     P1: jax.Array  # (2,) optimal P1* in the paper frame
+    valid: jax.Array  # bool: inputs in the domain (in_domain); False → the path of the clipped inputs
 
 
 def algorithm1(width, kappa_max, side=1.0, start=(0.0, 0.0, 0.0)):
-    """Algorithm 1 [fix]: joint quadratic Bézier lane change with max curvature κ̄_max (Thm 4.1, eq. 12)."""
-    width = jnp.asarray(width, dtype=jnp.result_type(float))
+    """Algorithm 1 [fix]: joint quadratic Bézier lane change with max curvature κ̄_max (Thm 4.1, eq. 12).
+
+    Domain: in_domain(width, kappa_max, "quadratic", side, start); outside it the inputs are clipped (finite
+    output) and ``valid`` is False.
+    """
+    width, kappa_max, sp, start, valid = _domain(width, kappa_max, side, start, "quadratic")
     phi = algorithm1_phi(width, kappa_max)
     psi = theorem41_psi(phi)
     L = width / (2.0 * jnp.tan(phi))
-    sp = -jnp.sign(jnp.asarray(side, width.dtype))  # paper-frame lateral sign (+x is right of travel)
     P0 = jnp.zeros(2, width.dtype)
     P1 = jnp.stack([jnp.zeros_like(L), L / 2.0 + 0.25 * width * jnp.tan(phi - psi)])
     P2 = jnp.stack([sp * width / 2.0, L])
     first = jnp.stack([P0, P1, P2])
     end = jnp.stack([sp * width, 2.0 * L])
     second = end - first[::-1]  # point reflection through P2, traversed forward (Alg. 1 step 5)
-    pieces = paper_to_global(jnp.stack([first, second]), jnp.asarray(start, width.dtype))
-    return Alg1Plan(pieces, phi, psi, L, P1)
+    pieces = paper_to_global(jnp.stack([first, second]), start)
+    return Alg1Plan(pieces, phi, psi, L, P1, valid)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -234,23 +280,34 @@ def theorem42_max_curvature(delta, q):
     """Closed-form max |κ| of the symmetric quartic (Thm 4.2, eqs. 15, 19): κ(0) if |Δ| ≤ 9L/32, else κ(t*).
 
     delta = Δ = P1 − P0, q = Q = P4 − P0; L = projection of Q on Δ. Returns (kappa_max, t_star, monotone).
+    Domain: any finite Δ, Q. Degenerate edges give documented finite values: Δ × Q = 0 (all control points
+    on one line, incl. Δ = 0 or Q = 0) is a straight segment → (0, 0, True).
     """
     delta, q = jnp.asarray(delta), jnp.asarray(q)
-    nd = jnp.sqrt(jnp.dot(delta, delta))
-    L = jnp.dot(q, delta) / nd
-    monotone = nd <= 9.0 * L / 32.0
+    cr = jnp.abs(cross2(delta, q))
+    straight = cr == 0.0
+    tiny = jnp.finfo(cr.dtype).tiny
+    dd = jnp.dot(delta, delta)
+    nd = jnp.sqrt(dd)
+    L = jnp.dot(q, delta) / jnp.maximum(nd, tiny)
+    monotone = (nd <= 9.0 * L / 32.0) | straight
     G = 0.5 * q - 2.0 * delta
-    gg, dg, dd = jnp.dot(G, G), jnp.dot(delta, G), jnp.dot(delta, delta)
+    gg, dg = jnp.dot(G, G), jnp.dot(delta, G)
     a, b, c = 90.0 * gg, 27.0 * gg - 24.0 * dg, 2.0 * dd + 9.0 * dg
-    x_star = (b - jnp.sqrt(jnp.maximum(b * b + 4.0 * a * c, 0.0))) / (2.0 * a)  # smaller root (eq. 19)
+    disc = jnp.sqrt(jnp.maximum(b * b + 4.0 * a * c, 0.0))
+    # smaller root (eq. 19) in the cancellation-free form −2c/(b + √(b² + 4ac)); F linear when a = 0
+    den = b + disc
+    x_star = jnp.where(den != 0.0, -2.0 * c / jnp.where(den != 0.0, den, 1.0), 0.0)
     x_star = jnp.clip(x_star, 0.0, 0.25)
     t_root = 0.5 * (1.0 - jnp.sqrt(jnp.maximum(1.0 - 4.0 * x_star, 0.0)))
     t_star = jnp.where(monotone, 0.0, t_root)
     x = t_star * (1.0 - t_star)
     d1 = 4.0 * delta + 12.0 * x * G
-    k = 24.0 * (1.0 - 2.0 * t_star) * jnp.abs(cross2(delta, q)) / jnp.sqrt(jnp.dot(d1, d1)) ** 3
-    k0 = 3.0 * jnp.abs(cross2(delta, q)) / (8.0 * nd**3)
-    return jnp.where(monotone, k0, k), t_star, monotone
+    sp3 = jnp.maximum(jnp.sqrt(jnp.dot(d1, d1)), tiny) ** 3
+    k = 24.0 * (1.0 - 2.0 * t_star) * cr / sp3
+    k0 = 3.0 * cr / (8.0 * jnp.maximum(nd, tiny) ** 3)
+    kmax = jnp.where(straight, 0.0, jnp.where(monotone, k0, k))
+    return kmax, t_star, monotone
 
 
 def jerk_energy(ctrl):
@@ -262,8 +319,13 @@ def jerk_energy(ctrl):
 
 
 def theorem43_delta(p0, p4, direction):
-    """Minimum-jerk Δ* along the unit start direction: |Δ*| = L/4, L = (P4−P0)·direction (Thm 4.3)."""
-    u = jnp.asarray(direction) / jnp.linalg.norm(jnp.asarray(direction))
+    """Minimum-jerk Δ* along the unit start direction: |Δ*| = L/4, L = (P4−P0)·direction (Thm 4.3).
+
+    Domain: finite inputs; a zero direction has no tangent, and Δ* = 0 is returned (documented edge).
+    """
+    d = jnp.asarray(direction)
+    n = jnp.linalg.norm(d)
+    u = jnp.where(n > 0, d / jnp.where(n > 0, n, 1.0), 0.0)
     return 0.25 * jnp.dot(jnp.asarray(p4) - jnp.asarray(p0), u) * u
 
 
@@ -277,10 +339,15 @@ class Alg2Plan(NamedTuple):
     ell: jax.Array  # longitudinal extent of the base quartic
     theta: jax.Array  # rotation: the path is rotated by ∓(π/2 − θ)
     base: jax.Array  # (5, 2) base quartic P0..P4 in the paper frame
+    valid: jax.Array  # bool: inputs in the domain (in_domain); False → the path of the clipped inputs
 
 
 def algorithm2_params(width, kappa_max, variant: str = "corrected"):
-    """Algorithm 2 steps 1-3: (K, L, d, ℓ, θ) for lane width W and max curvature κ̄_max (SPEC §4)."""
+    """Algorithm 2 steps 1-3: (K, L, d, ℓ, θ) for lane width W and max curvature κ̄_max (SPEC §4).
+
+    Domain: W > 0, κ̄_max > 0 with (W·κ̄_max)² and 1/(W·κ̄_max)² finite (algorithm2 clips to WIDTH_RANGE,
+    KAPPA_RANGE first); this raw step does not clip.
+    """
     width = jnp.asarray(width, dtype=jnp.result_type(float))
     kappa_max = jnp.asarray(kappa_max, dtype=width.dtype)
     c = {"corrected": 256.0, "paper": 144.0}[variant]
@@ -298,10 +365,13 @@ def algorithm2_params(width, kappa_max, variant: str = "corrected"):
 
 
 def algorithm2(width, kappa_max, side=1.0, start=(0.0, 0.0, 0.0), variant: str = "corrected"):
-    """Algorithm 2: symmetric quartic with Δ = (0, ℓ/4) (Thm 4.3), Fig. 7 end reflections, translation, rotation."""
-    width = jnp.asarray(width, dtype=jnp.result_type(float))
+    """Algorithm 2: symmetric quartic with Δ = (0, ℓ/4) (Thm 4.3), Fig. 7 end reflections, translation, rotation.
+
+    Domain: in_domain(width, kappa_max, "quartic", side, start); outside it the inputs are clipped (finite
+    output: W, κ̄ to WIDTH_RANGE, KAPPA_RANGE, NaN to the lower end, side ≥ 0 → left) and ``valid`` is False.
+    """
+    width, kappa_max, sp, start, valid = _domain(width, kappa_max, side, start, "quartic")
     K, L, d, ell, theta = algorithm2_params(width, kappa_max, variant)
-    sp = -jnp.sign(jnp.asarray(side, width.dtype))  # paper "±": +1 = towards +x (right of travel)
     zero = jnp.zeros_like(d)
     base = symmetric_quartic(jnp.stack([zero, zero]), jnp.stack([zero, ell / 4.0]), jnp.stack([sp * d, ell]))
     h1, h2 = de_casteljau_split(base, 0.5)
@@ -311,8 +381,8 @@ def algorithm2(width, kappa_max, side=1.0, start=(0.0, 0.0, 0.0), variant: str =
     zeta = jnp.stack([piece_a, h1, h2, piece_d])
     zeta = zeta + jnp.stack([-sp * d / 2.0, ell / 2.0])  # step 9 (A = origin of the paper frame)
     zeta = rotate(zeta, -sp * (jnp.pi / 2.0 - theta))  # step 10, about A
-    pieces = paper_to_global(zeta, jnp.asarray(start, width.dtype))
-    return Alg2Plan(pieces, K, L, d, ell, theta, base)
+    pieces = paper_to_global(zeta, start)
+    return Alg2Plan(pieces, K, L, d, ell, theta, base, valid)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -388,7 +458,9 @@ def path_table(pieces, n: int = 2001, lead_in=0.0, lead_out=0.0, n_lead: int = 8
 
 def lane_change(width, kappa_max, algorithm: str = "quartic", variant: str = "corrected", side=1.0,
                 start=(0.0, 0.0, 0.0)):
-    """Plan one lane change: Algorithm 2 (algorithm="quartic") or Algorithm 1 ("quadratic")."""
+    """Plan one lane change: Algorithm 2 (algorithm="quartic") or Algorithm 1 ("quadratic").
+
+    Finite for every input; ``plan.valid`` is False where the inputs are outside in_domain (then clipped)."""
     if algorithm == "quartic":
         return algorithm2(width, kappa_max, side, start, variant)
     if algorithm == "quadratic":
@@ -400,7 +472,15 @@ def lane_change(width, kappa_max, algorithm: str = "quartic", variant: str = "co
 
 def lane_change_table(width, kappa_max, *, algorithm: str = "quartic", variant: str = "corrected", side=1.0,
                       start=(0.0, 0.0, 0.0), n: int = 2001, lead_in=0.0, lead_out=0.0, n_lead: int = 8):
-    """Plan a lane change and sample it: PathTable of n + 2·n_lead points (no input validation; NaN if infeasible)."""
+    """Plan a lane change and sample it: PathTable of n + 2·n_lead points.
+
+    No validation (a kernel cannot raise): inputs outside in_domain(width, kappa_max, algorithm, side, start)
+    are clipped into it, so the table is always finite; lead_in/lead_out must be finite and ≥ 0 (NaN/negative
+    are replaced by 0). Check in_domain for the flag; jaxdrive.path.lane_change_table validates instead."""
+    lead_in = jnp.asarray(lead_in, jnp.result_type(float))
+    lead_out = jnp.asarray(lead_out, jnp.result_type(float))
+    lead_in = jnp.where(jnp.isfinite(lead_in) & (lead_in > 0), lead_in, 0.0)
+    lead_out = jnp.where(jnp.isfinite(lead_out) & (lead_out > 0), lead_out, 0.0)
     plan = lane_change(width, kappa_max, algorithm, variant, side, start)
     return path_table(plan.pieces, n=n, lead_in=lead_in, lead_out=lead_out, n_lead=n_lead)
 

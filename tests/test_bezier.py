@@ -309,7 +309,11 @@ def test_algorithm1_phi_is_jittable_vmappable_and_differentiable():
     f = jax.jit(bz.algorithm1_phi)
     fd = (f(4.0, 0.1 + h) - f(4.0, 0.1 - h)) / (2 * h)
     assert float(g) == pytest.approx(float(fd), rel=1e-2)
-    assert bool(jnp.isnan(f(4.0, 3.0)))  # infeasible under jit → NaN
+    # infeasible under jit: W·κ̄ clipped just below 6√3 (φ finite, near π/2); the plan says valid=False
+    phi_inf = float(f(4.0, 3.0))
+    assert math.isfinite(phi_inf) and float(bz.theorem41_kappa(phi_inf, 4.0)) == pytest.approx(6 * math.sqrt(3) / 4,
+                                                                                                rel=1e-3)
+    assert not bool(jax.jit(bz.algorithm1)(4.0, 3.0).valid) and bool(jax.jit(bz.algorithm1)(4.0, 0.3).valid)
 
 
 def test_lane_change_table_jit_vmap_over_traced_inputs():
@@ -401,6 +405,13 @@ def test_projection_beyond_ends_and_gradient():
     (dict(width=4.0, kappa_max=2.6, algorithm="quadratic"), "kappa_max"),
     (dict(width=4.0, kappa_max=0.1, side=0.0), "side"),
     (dict(width=4.0, kappa_max=0.1, algorithm="quadratic", variant="paper"), "variant"),
+    (dict(width=1e30, kappa_max=0.1), "width"), (dict(width=1e-30, kappa_max=0.1), "width"),
+    (dict(width=4.0, kappa_max=1e30), "kappa_max"), (dict(width=4.0, kappa_max=1e-30), "kappa_max"),
+    (dict(width="4", kappa_max=0.1), "width"), (dict(width=4.0, kappa_max=[0.1, float("inf")]), "kappa_max"),
+    (dict(width=4.0, kappa_max=0.1, start=(0.0, 0.0, 1e3)), "start"),
+    (dict(width=4.0, kappa_max=0.1, start=(1e30, 0.0, 0.0)), "start"),
+    (dict(width=4.0, kappa_max=0.1, lead_in=-1.0), "lead_in"),
+    (dict(width=4.0, kappa_max=0.1, lead_out=1e30), "lead_out"),
 ])
 def test_infeasible_inputs_raise_parameter_error(kw, name):
     with pytest.raises(ParameterError) as e:
@@ -413,3 +424,64 @@ def test_algorithm1_limit_is_sharp():
     kb = 0.999 * 6 * math.sqrt(3) / W  # just below the supremum: still feasible
     plan = jp.plan_lane_change(W, kb, algorithm="quadratic")
     assert measure(plan, (0, 0, 0))["maxk"] == pytest.approx(kb, rel=1e-3)
+
+
+# ---------------------------------------------------------------- kernel domain: finite everywhere, valid flag
+EDGE = [0.0, -0.0, 1e-30, -1e-30, 1e30, -1e30, float("nan"), float("inf"), -float("inf"), -4.0, 1e-4, 10.0, 0.1,
+        100.0]
+PLAN = {alg: jax.jit(jax.vmap(lambda w, k, s, alg=alg: bz.lane_change(w, k, alg, "corrected", s)))
+        for alg in ("quartic", "quadratic")}
+TABLE = jax.jit(jax.vmap(lambda w, k, s: bz.lane_change_table(w, k, side=s, n=201, lead_in=1.0)))
+
+
+def _in_domain_np(w, k, s, alg):
+    ok = (0.1 <= w <= 100.0) and (1e-4 <= k <= 10.0) and s in (1.0, -1.0)
+    return ok and (alg == "quartic" or w * k < 6 * math.sqrt(3) * (1 - 1e-6))
+
+
+@settings(max_examples=30)
+@given(w=st.one_of(st.sampled_from(EDGE), st.floats(allow_nan=True, allow_infinity=True, width=32)),
+       k=st.one_of(st.sampled_from(EDGE), st.floats(allow_nan=True, allow_infinity=True, width=32)),
+       s=st.sampled_from([1.0, -1.0, 0.0, float("nan"), 2.0]), alg=st.sampled_from(["quartic", "quadratic"]))
+def test_planners_finite_for_any_input_and_valid_flag_matches_domain(w, k, s, alg):
+    """Every input (edges 0, ±1e±30, NaN, ±inf, negative): finite control points and parameters; valid ⇔ the
+    documented domain (NumPy re-statement); inside it, the path is the one the host validation accepts."""
+    args = (jnp.full(2, w, jnp.float32), jnp.full(2, k, jnp.float32), jnp.full(2, s, jnp.float32))
+    plan = PLAN[alg](*args)
+    for leaf in jax.tree_util.tree_leaves(plan):
+        assert np.all(np.isfinite(np.asarray(leaf, dtype=float)))
+    w32, k32 = float(np.float32(w)), float(np.float32(k))
+    assert bool(plan.valid[0]) == _in_domain_np(w32, k32, s, alg)
+    if bool(plan.valid[0]):  # lateral offset = side·W: not a mirrored path
+        end = np.asarray(plan.pieces)[0, -1, -1]
+        assert end[1] == pytest.approx(s * w32, rel=1e-4, abs=1e-4)
+    if alg == "quartic":
+        tab = TABLE(*args)
+        for leaf in jax.tree_util.tree_leaves(tab):
+            assert np.all(np.isfinite(np.asarray(leaf, dtype=float)))
+
+
+def test_negative_or_zero_inputs_are_flagged_not_mirrored():
+    plan = PLAN["quartic"](jnp.array([-4.0, 4.0, 4.0, 0.0]), jnp.array([0.1, -0.1, 0.0, 0.1]), jnp.ones(4))
+    assert np.asarray(plan.valid).tolist() == [False, False, False, False]
+    # clipped to the domain's lower ends: the lateral offset keeps the sign of side (left), never mirrored
+    assert np.all(np.asarray(plan.pieces)[:, -1, -1, 1] > 0)
+
+
+def test_theorem42_43_degenerate_edges():
+    """Δ = 0 or Δ ∥ Q: all control points on a line → straight segment, κ_max = 0; zero direction → Δ* = 0."""
+    z = jnp.zeros(2)
+    for delta, q in [(z, jnp.array([1.0, 5.0])), (jnp.array([0.0, 1.0]), jnp.array([0.0, 4.0])), (z, z),
+                     (jnp.array([0.0, 1.0]), z)]:
+        k, t, mono = jax.jit(bz.theorem42_max_curvature)(delta, q)
+        assert float(k) == 0.0 and float(t) == 0.0 and bool(mono)
+    # Q = 4Δ + small lateral part: a = 90|G|² → 0 edge of eq. 19, still finite and equal to a dense sample
+    delta, q = np.array([0.0, 1.0]), np.array([1e-3, 4.0])
+    k, _, _ = bz.theorem42_max_curvature(jnp.asarray(delta), jnp.asarray(q))
+    tt = np.linspace(0, 0.5, 20001)
+    ctrl = np.stack([np.zeros(2), delta, q / 2, q - delta, q])
+    d1, d2 = np_bezier(ctrl, tt, 1), np_bezier(ctrl, tt, 2)
+    ref = np.max(np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / np.hypot(d1[:, 0], d1[:, 1]) ** 3)
+    assert math.isfinite(float(k)) and float(k) == pytest.approx(ref, rel=1e-3)
+    d = np.asarray(jax.jit(bz.theorem43_delta)(jnp.zeros(2), jnp.array([1.0, 7.0]), jnp.zeros(2)))
+    assert np.all(d == 0.0)
