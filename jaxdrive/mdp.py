@@ -13,23 +13,88 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import numbers
 import time
 from pathlib import Path
 
 import numpy as np
 
 from jaxdrive import io
-from jaxdrive.errors import ParameterError, check_range
+from jaxdrive.errors import ParameterError, UsageError, check_int, check_range
+from jaxdrive.kernels import traffic as _traffic
 
-FEATURES = ("accelerate", "brake", "maintain", "left_turn", "right_turn", "hv_position", "overtake",
-            "tailgate", "accident")
-TV_PROBS = (0.2522, 0.2126, 0.1494, 0.1936, 0.1922)
-STYLES = {
-    "overtaking": (0.075, -0.625, 0.0, -0.05, -0.05, 0.0, 0.05, 0.0, -0.15),  # Table III w1
-    "tailgating": (0.05, -0.5, 0.0, -0.025, -0.025, 0.0, 0.025, 0.225, -0.15),  # Table III w2
-}
-PREDICATE_PREFIX = {"overtaking": "O", "tailgating": "T"}
+# One source of truth is kernels/traffic; these are re-exports.
+FEATURES = _traffic.FEATURE_NAMES
+TV_PROBS = _traffic.TV_PROBS
+STYLES = _traffic.STYLES
+PREDICATE_PREFIX = _traffic.STYLE_PREDICATE_PREFIX
+DEFAULT_HYPER = _traffic.DEFAULT_HYPER
 CHECKPOINT = "checkpoint.npz"
+
+# Valid ranges, one table for `jaxdrive train` and `jaxdrive sweep`: (lo, hi, lo_open, hi_open, integer).
+# γ ≤ 0.999: a horizon 1/(1-γ) of at most 1000 steps (value iteration converges in ~3·10^4 sweeps);
+# |w| ≤ 1e6: Q ≤ 9·1e6/(1-γ) ≈ 1e10 stays exact-ish in float32; episode_len ≤ 10^5 steps
+# (kappa_mode is exact below 2^20); kappa_period ≤ 10^4 steps per curvature mode.
+HYPER_RANGES = {
+    "epsilon": (0.0, 1.0, False, False, False),
+    "alpha": (0.0, 1.0, True, False, False),
+    "gamma": (0.0, 0.999, False, False, False),
+    "episode_len": (1, 100_000, False, False, True),
+    "init_density": (0.0, 1.0, False, False, False),
+    "kappa_period": (1, 10_000, False, False, True),
+}
+WEIGHT_LIMIT = 1e6
+TV_PROB_LIMIT = 1e6
+MAX_STEPS = 1_000_000  # synchronous steps per run
+MAX_ENVS = 1 << 20  # rollouts per learner (~40 MB of rollout state)
+MAX_TRANSITIONS = 10**10  # steps × envs: about 10 min at 1.7e7 transitions/s on a 2-core CPU
+MAX_SEED = 2**31 - 1
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool)
+
+
+def check_hyper(**hyper) -> dict:
+    """Validate hyper-parameters against ``HYPER_RANGES`` (+ ``tv_probs``); returns {name: float/int/tuple}."""
+    out = {}
+    for name, v in hyper.items():
+        if name == "tv_probs":
+            out[name] = check_tv_probs(v)
+            continue
+        if name not in HYPER_RANGES:
+            raise ParameterError(name, f"one of {sorted(HYPER_RANGES) + ['tv_probs']}", name)
+        lo, hi, lo_open, hi_open, integer = HYPER_RANGES[name]
+        if isinstance(v, np.ndarray) and v.ndim == 0:
+            v = v.item()
+        if not _is_number(v):
+            raise ParameterError(name, "a number", v)
+        out[name] = check_int(name, v, lo, hi) if integer else check_range(name, v, lo, hi, lo_open, hi_open)
+    return out
+
+
+def check_tv_probs(p) -> tuple:
+    """5 finite non-negative TV move weights (maintain, accelerate, brake, left, right), maintain > 0."""
+    vals = list(p) if isinstance(p, list | tuple | np.ndarray) else None
+    if vals is None or len(vals) != 5 or not all(_is_number(x) for x in vals):
+        raise ParameterError("tv_probs", "5 numbers (maintain, accelerate, brake, left, right)", p)
+    for name, x in zip(_traffic.ACTION_NAMES, vals):
+        check_range(f"tv_probs.{name}", x, 0, TV_PROB_LIMIT)
+    if vals[0] <= 0:
+        raise ParameterError("tv_probs.maintain", "> 0 (a TV must be able to stay)", vals[0])
+    return tuple(float(x) for x in vals)
+
+
+def check_weights(weights, name="weights") -> np.ndarray:
+    """9 finite numbers with |w| ≤ WEIGHT_LIMIT (strings, bools, NaN, inf refused) → float64 array."""
+    vals = list(weights) if isinstance(weights, list | tuple | np.ndarray) else None
+    if vals is None or len(vals) != len(FEATURES):
+        raise ParameterError(name, f"{len(FEATURES)} numbers in order {list(FEATURES)}", weights)
+    for f, v in zip(FEATURES, vals):
+        if not _is_number(v):
+            raise ParameterError(f"{name}.{f}", "a number", v)
+        check_range(f"{name}.{f}", v, -WEIGHT_LIMIT, WEIGHT_LIMIT)
+    return np.asarray(vals, np.float64)
 
 
 def style_weights(style: str, weights=None) -> np.ndarray:
@@ -39,8 +104,8 @@ def style_weights(style: str, weights=None) -> np.ndarray:
             raise ParameterError("style", f"one of {sorted(STYLES)}", style)
         return np.asarray(STYLES[style], np.float64)
     if isinstance(weights, str | Path):
-        from jaxdrive.errors import UsageError
-
+        if str(weights).strip() == "":
+            raise UsageError("--weights: an empty path is not a weights file")
         try:
             weights = json.loads(Path(weights).read_text())
         except (OSError, ValueError) as e:
@@ -52,43 +117,36 @@ def style_weights(style: str, weights=None) -> np.ndarray:
         base = dict(zip(FEATURES, STYLES.get(style, STYLES["overtaking"])))
         base.update(weights)
         weights = [base[f] for f in FEATURES]
-    w = np.asarray(weights, dtype=float)
-    if w.shape != (len(FEATURES),):
-        raise ParameterError("weights", f"{len(FEATURES)} numbers in order {list(FEATURES)}", w.tolist())
-    for f, v in zip(FEATURES, w):
-        check_range(f"weights.{f}", v)
-    return w
+    return check_weights(weights)
 
 
-def make_params(weights, epsilon=0.08, alpha=0.75, gamma=0.5, episode_len=200, init_density=0.3,
-                kappa_period=5, tv_probs=TV_PROBS):
-    """Validated ``kernels.traffic.MDPParams`` (every field traced)."""
+def make_params(weights, tv_probs=TV_PROBS, **hyper):
+    """Validated ``kernels.traffic.MDPParams`` (every field traced); ``hyper`` as in ``DEFAULT_HYPER``."""
     import jax.numpy as jnp
 
     from jaxdrive.kernels.traffic import MDPParams
 
-    check_range("epsilon", epsilon, 0, 1)
-    check_range("alpha", alpha, 0, 1, lo_open=True)
-    check_range("gamma", gamma, 0, 1, hi_open=True)
-    check_range("init_density", init_density, 0, 1)
-    if int(episode_len) != episode_len or episode_len < 1:
-        raise ParameterError("episode_len", "a positive integer", episode_len)
-    if int(kappa_period) != kappa_period or kappa_period < 1:
-        raise ParameterError("kappa_period", "a positive integer", kappa_period)
-    p = np.asarray(tv_probs, float)
-    if p.shape != (5,) or np.any(~np.isfinite(p)) or np.any(p < 0) or p[0] <= 0:
-        raise ParameterError("tv_probs", "5 non-negative numbers with maintain > 0", p.tolist())
+    h = check_hyper(**{**DEFAULT_HYPER, **hyper, "tv_probs": tv_probs})
+    p = np.asarray(h["tv_probs"], float)
     p = p / p.sum()
-    w = style_weights("", weights) if not isinstance(weights, np.ndarray) else weights
-    return MDPParams(jnp.asarray(p, jnp.float32), jnp.asarray(w, jnp.float32), jnp.float32(epsilon),
-                     jnp.float32(alpha), jnp.float32(gamma), jnp.int32(episode_len), jnp.float32(init_density),
-                     jnp.int32(kappa_period))
+    w = style_weights("", weights) if not isinstance(weights, np.ndarray) else check_weights(weights)
+    return MDPParams(jnp.asarray(p, jnp.float32), jnp.asarray(w, jnp.float32), jnp.float32(h["epsilon"]),
+                     jnp.float32(h["alpha"]), jnp.float32(h["gamma"]), jnp.int32(h["episode_len"]),
+                     jnp.float32(h["init_density"]), jnp.int32(h["kappa_period"]))
 
 
 def check_n_lanes(n_lanes):
-    if int(n_lanes) != n_lanes or not 2 <= n_lanes <= 6:
-        raise ParameterError("n_lanes", "an integer in [2, 6] (the 5 × n window is a 32-bit mask)", n_lanes)
-    return int(n_lanes)
+    return check_int("n_lanes", n_lanes, 2, 6)  # the 5 × n window is a 32-bit mask
+
+
+def check_run_size(steps, envs):
+    """Steps and rollouts of one learner, bounded by ``MAX_STEPS``, ``MAX_ENVS`` and ``MAX_TRANSITIONS``."""
+    steps = check_int("steps", steps, 1, MAX_STEPS)
+    envs = check_int("envs", envs, 1, MAX_ENVS)
+    if steps * envs > MAX_TRANSITIONS:
+        raise ParameterError("steps", f"such that steps × envs ≤ {MAX_TRANSITIONS:.0e} transitions (~10 min)",
+                             steps)
+    return steps, envs
 
 
 # ------------------------------------------------------------------------------------------ exact
@@ -100,10 +158,46 @@ class SolveResult:
     q_lane: np.ndarray  # (3, n_lanes, 256, 5) float64
     policy: np.ndarray  # (3, 320) greedy actions (first argmax)
     failures: dict  # predicate -> list of (kappa, s)
+    reachable: np.ndarray | None = None  # (320,) bool, state indices that exist for this lane count
 
 
-def solve(style="overtaking", weights=None, n_lanes=5, gamma=0.5, iters=200) -> SolveResult:
-    """Exact optimal Q of the expected-state model by value iteration in float64 (SPEC §1)."""
+VI_TOL = 1e-12  # value iteration stops when its error bound is below VI_TOL·max(1, max|Q|)
+VI_MAX_ITERS = 100_000
+
+
+def solve_batch(weights, gamma, n_lanes: int):
+    """Exact solutions of L learners in one float64 call → (q (L,3,320,5), optimal (L,3,320,5), reachable (320,)).
+
+    ``weights`` (L, 9), ``gamma`` (L,) already validated; equals ``solve`` for each row bit for bit.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    with jax.enable_x64(True):
+        q, opt, reach = _solve_batched(n_lanes)(jnp.asarray(weights, jnp.float64), jnp.asarray(gamma, jnp.float64))
+        q, opt, reach = jax.device_get((q, opt, reach))
+    return np.asarray(q), np.asarray(opt), np.asarray(reach)[0]
+
+
+_SOLVERS = {}
+
+
+def _solve_batched(n_lanes):
+    import jax
+
+    from jaxdrive.kernels import qlearning as QL
+
+    if n_lanes not in _SOLVERS:
+        def one(w, g):
+            ql = QL.value_iteration(w, g, n_lanes, VI_MAX_ITERS, tol=VI_TOL)
+            return QL.project_exact(ql, n_lanes, rtol=1e-9)
+
+        _SOLVERS[n_lanes] = jax.jit(jax.vmap(one))
+    return _SOLVERS[n_lanes]
+
+
+def solve(style="overtaking", weights=None, n_lanes=5, gamma=0.5) -> SolveResult:
+    """Exact optimal Q of the expected-state model by value iteration in float64 to ``VI_TOL`` (SPEC §1)."""
     import jax
     import jax.numpy as jnp
 
@@ -111,13 +205,14 @@ def solve(style="overtaking", weights=None, n_lanes=5, gamma=0.5, iters=200) -> 
 
     w = style_weights(style, weights)
     n_lanes = check_n_lanes(n_lanes)
-    check_range("gamma", gamma, 0, 1, hi_open=True)
+    gamma = check_hyper(gamma=gamma)["gamma"]
     with jax.enable_x64(True):
-        ql = QL.value_iteration(jnp.asarray(w, jnp.float64), jnp.float64(gamma), n_lanes, iters)
-        q, opt, _ = QL.project_exact(ql, n_lanes, rtol=1e-9)
-        q, opt, ql = jax.device_get((q, opt, ql))
+        ql = QL.value_iteration(jnp.asarray(w, jnp.float64), jnp.float64(gamma), n_lanes, VI_MAX_ITERS, tol=VI_TOL)
+        q, opt, reach = QL.project_exact(ql, n_lanes, rtol=1e-9)
+        q, opt, ql, reach = jax.device_get((q, opt, ql, reach))
     policy = np.argmax(q, axis=-1).astype(np.int32)
-    return SolveResult(np.asarray(q), np.asarray(opt), np.asarray(ql), policy, failing_states(policy))
+    return SolveResult(np.asarray(q), np.asarray(opt), np.asarray(ql), policy, failing_states(policy),
+                       np.asarray(reach))
 
 
 def failing_states(policy) -> dict:
@@ -128,6 +223,15 @@ def failing_states(policy) -> dict:
     return {k: [tuple(map(int, ix)) for ix in np.argwhere(np.asarray(v))] for k, v in fails.items()}
 
 
+def agreement_counts(q, visits, optimal, reachable=None) -> tuple:
+    """(ok visited, visited, ok reachable, reachable) of ``kernels.qlearning.policy_agreement`` as ints."""
+    from jaxdrive.kernels import qlearning as QL
+
+    reachable = np.ones(320, bool) if reachable is None else np.asarray(reachable)
+    return tuple(int(x) for x in QL.policy_agreement(np.asarray(q), np.asarray(visits), np.asarray(optimal),
+                                                      reachable))
+
+
 def evaluate(q, visits, style="overtaking", weights=None, n_lanes=5, gamma=0.5, exact=None) -> dict:
     """Behaviour failure counts and agreement of the greedy policy with the exact solution."""
     exact = exact or solve(style, weights, n_lanes, gamma)
@@ -136,7 +240,7 @@ def evaluate(q, visits, style="overtaking", weights=None, n_lanes=5, gamma=0.5, 
     policy = np.where(visited, greedy, -1).astype(np.int32)
     fails = failing_states(policy)
     ok = np.take_along_axis(exact.optimal, greedy[..., None], -1)[..., 0]
-    n_vis = int(visited.sum())
+    okv, n_vis, _, _ = agreement_counts(q, visits, exact.optimal, exact.reachable)
     own = PREDICATE_PREFIX.get(style)
     return {
         "style_failures": sum(len(v) for k, v in fails.items() if own and k.startswith(own)),
@@ -144,7 +248,7 @@ def evaluate(q, visits, style="overtaking", weights=None, n_lanes=5, gamma=0.5, 
         "behaviour_failures": {k: len(v) for k, v in fails.items()},
         "failing_states": fails,
         "visited_states": n_vis,
-        "agreement_with_exact": float(ok[visited].mean()) if n_vis else 0.0,
+        "agreement_with_exact": okv / n_vis if n_vis else 0.0,
         "disagreeing_states": [tuple(map(int, ix)) for ix in np.argwhere(visited & ~ok)],
     }
 
@@ -168,6 +272,45 @@ def _state_to_arrays(state) -> dict:
     st = jax.device_get(state)
     return {"q": st.q, "visits": st.visits, "occ": st.env.occ, "lane": st.env.lane, "t": st.env.t,
             "phase": st.env.phase, "seeds": st.seeds, "step": st.step, "episodes": st.episodes}
+
+
+# name → (dtype kind, shape given envs); a checkpoint must match exactly to be resumed
+def _checkpoint_layout(envs):
+    return {"q": ("f", (3, 320, 5)), "visits": ("i", (3, 320, 5)), "occ": ("u", (envs,)), "lane": ("i", (envs,)),
+            "t": ("i", (envs,)), "phase": ("i", (envs,)), "seeds": ("u", (envs,)), "step": ("i", ()),
+            "episodes": ("i", ())}
+
+
+def read_checkpoint(path, envs) -> dict:
+    """Arrays of a learner checkpoint, checked for readability, keys, dtypes, shapes and finite Q."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as d:
+            arrays = {k: np.asarray(d[k]) for k in d.files}
+    except Exception as e:  # noqa: BLE001 - a damaged file of any kind is a usage error naming it
+        raise UsageError(f"--resume: checkpoint {str(path)!r} is damaged ({type(e).__name__}: {e})") from None
+    for k, (kind, shape) in _checkpoint_layout(envs).items():
+        if k not in arrays:
+            raise UsageError(f"--resume: checkpoint {str(path)!r} lacks the array {k!r}")
+        v = arrays[k]
+        if v.dtype.kind != kind or v.shape != shape:
+            raise UsageError(f"--resume: checkpoint {str(path)!r}: {k!r} has dtype {v.dtype} shape {v.shape}, "
+                             f"expected kind {kind!r} shape {shape}")
+    if not np.all(np.isfinite(arrays["q"])) or int(arrays["step"]) < 0:
+        raise UsageError(f"--resume: checkpoint {str(path)!r} holds a non-finite Q table or a negative step")
+    return arrays
+
+
+def read_run_config(path) -> dict:
+    """config.json of a run folder (a dict), or a UsageError naming the file."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise UsageError(f"--resume: cannot read {str(path)!r} ({type(e).__name__}: {e})") from None
+    if not isinstance(doc, dict):
+        raise UsageError(f"--resume: {str(path)!r} is not a JSON object")
+    return doc
 
 
 def _arrays_to_state(d):
@@ -194,6 +337,12 @@ def _stepper(n_steps, n_lanes, bootstrap):
     return _COMPILED[key]
 
 
+def check_bootstrap(bootstrap):
+    if bootstrap not in ("expected", "sampled"):
+        raise ParameterError("bootstrap", "'expected' or 'sampled'", bootstrap)
+    return bootstrap
+
+
 def train(style="overtaking", steps=1500, envs=1024, seed=0, bootstrap="expected", weights=None, n_lanes=5,
           out=None, resume=False, chunk=250, progress=True, max_chunks=None, evaluate_policy=True,
           **hyper) -> TrainResult:
@@ -201,7 +350,7 @@ def train(style="overtaking", steps=1500, envs=1024, seed=0, bootstrap="expected
 
     With ``out`` a checkpoint (full learner state) is written atomically after every chunk and ``resume``
     continues from it; the result equals an uninterrupted run. ``max_chunks`` stops early (testing hook).
-    ``hyper``: epsilon, alpha, gamma, episode_len, init_density, kappa_period, tv_probs.
+    ``hyper``: epsilon, alpha, gamma, episode_len, init_density, kappa_period, tv_probs (``HYPER_RANGES``).
     """
     import jax
 
@@ -210,40 +359,35 @@ def train(style="overtaking", steps=1500, envs=1024, seed=0, bootstrap="expected
     t0 = time.perf_counter()
     w = style_weights(style, weights)
     n_lanes = check_n_lanes(n_lanes)
-    for name, v in (("steps", steps), ("envs", envs), ("chunk", chunk)):
-        if int(v) != v or v < 1:
-            raise ParameterError(name, "a positive integer", v)
-    if bootstrap not in ("expected", "sampled"):
-        raise ParameterError("bootstrap", "'expected' or 'sampled'", bootstrap)
+    steps, envs = check_run_size(steps, envs)
+    seed = check_int("seed", seed, 0, MAX_SEED)
+    chunk = check_int("chunk", chunk, 1, MAX_STEPS)
+    check_bootstrap(bootstrap)
     params = make_params(w, **hyper)
-    config = {"style": style, "weights": w.tolist(), "steps": int(steps), "envs": int(envs), "seed": int(seed),
+    config = {"style": style, "weights": w.tolist(), "steps": steps, "envs": envs, "seed": seed,
               "bootstrap": bootstrap, "n_lanes": n_lanes, "hyper": {k: np.asarray(v).tolist()
                                                                     for k, v in hyper.items()}}
     state = None
-    out = Path(out) if out is not None else None
+    out = io.check_output_path("--out", out, kind="dir") if out is not None else None
     if resume:
         if out is None or not (out / CHECKPOINT).exists():
-            from jaxdrive.errors import UsageError
-
             raise UsageError(f"--resume: no {CHECKPOINT} in {out}")
-        old = json.loads((out / "config.json").read_text())
+        old = read_run_config(out / "config.json")
         same = {k: v for k, v in old.items() if k != "steps"} == {k: v for k, v in config.items() if k != "steps"}
         if not same:
-            from jaxdrive.errors import UsageError
-
-            raise UsageError("--resume: the run in --out has a different configuration (only --steps may differ)")
-        with np.load(out / CHECKPOINT) as d:
-            state = _arrays_to_state({k: d[k] for k in d.files})
+            raise UsageError(f"--resume: the run in {str(out)!r} has a different configuration "
+                             "(only --steps may differ)")
+        state = _arrays_to_state(read_checkpoint(out / CHECKPOINT, envs))
     if state is None:
-        state = QL.init_learner(jax.random.key(int(seed)), int(envs), params, n_lanes)
-    if out is not None:
+        state = QL.init_learner(jax.random.key(seed), envs, params, n_lanes)
+    if out is not None:  # only now, with the run known to be possible
         io.write_json(out / "config.json", config)
     done_steps = int(state.step)
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=int(steps) * int(envs), initial=min(done_steps, steps) * int(envs), unit="tr",
+        bar = tqdm(total=steps * envs, initial=min(done_steps, steps) * envs, unit="tr",
                    unit_scale=True, desc=f"train {style}", leave=False)
     n_chunks = 0
     while done_steps < steps and (max_chunks is None or n_chunks < max_chunks):
@@ -253,14 +397,14 @@ def train(style="overtaking", steps=1500, envs=1024, seed=0, bootstrap="expected
         done_steps += k
         n_chunks += 1
         if bar is not None:
-            bar.update(k * int(envs))
+            bar.update(k * envs)
         if out is not None:
             io.write_npz(out / CHECKPOINT, **_state_to_arrays(state))
     if bar is not None:
         bar.close()
     wall = time.perf_counter() - t0
     q, visits = np.asarray(state.q), np.asarray(state.visits)
-    metrics = {"transitions": int(state.step) * int(envs), "episodes": int(state.episodes),
+    metrics = {"transitions": int(state.step) * envs, "episodes": int(state.episodes),
                "wall_seconds": wall, "steps_done": int(state.step)}
     if evaluate_policy:
         ev = evaluate(q, visits, style, weights=w, n_lanes=n_lanes, gamma=float(params.gamma))
@@ -273,21 +417,28 @@ def train(style="overtaking", steps=1500, envs=1024, seed=0, bootstrap="expected
 
 
 def load_policy(path) -> np.ndarray:
-    """Q table (3, 320, 5) from a train --out directory (its q.npz), a .npz (key "q") or a .npy file."""
-    from jaxdrive.errors import UsageError
+    """Q table (3, 320, 5) from a train --out directory (its q.npz), a .npz (key "q") or a .npy file.
 
+    Refuses empty paths, non-numeric arrays (strings, objects), wrong shapes and non-finite entries.
+    """
+    if path is None or str(path).strip() == "":
+        raise UsageError("policy: an empty path is not a policy file")
     p = Path(path)
     p = p / "q.npz" if p.is_dir() else p
     if not p.exists():
         raise UsageError(f"policy {str(p)!r} not found")
     try:
         if p.suffix == ".npz":
-            with np.load(p) as d:
+            with np.load(p, allow_pickle=False) as d:
                 q = np.asarray(d["q"] if "q" in d.files else d[d.files[0]])
         else:
             q = np.asarray(np.load(p, allow_pickle=False))
     except Exception as e:  # noqa: BLE001 - any unreadable file is a usage error, not a traceback
         raise UsageError(f"cannot read policy {str(p)!r}: {e}") from None
+    if q.dtype.kind not in "fiu":
+        raise UsageError(f"policy {str(p)!r}: the Q table must be numeric, got dtype {q.dtype}")
     if q.shape != (3, 320, 5):
         raise ParameterError("q", "shape (3, 320, 5)", q.shape)
+    if not np.all(np.isfinite(q)):
+        raise UsageError(f"policy {str(p)!r}: the Q table holds {int(np.sum(~np.isfinite(q)))} non-finite entries")
     return q

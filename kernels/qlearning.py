@@ -59,7 +59,7 @@ def epsilon_greedy(gmask, u_explore, u_pick, epsilon):
     n_greedy = sum(g.astype(jnp.int32) for g in greedy)
     explore = (u_explore < jnp.round(epsilon * 65536.0).astype(jnp.int32)) & (n_greedy < T.N_ACTIONS)
     m = [jnp.where(explore, ~g, g) for g in greedy]
-    k = T._uniform_int(u_pick, jnp.where(explore, T.N_ACTIONS - n_greedy, n_greedy))
+    k = T.uniform_int(u_pick, jnp.where(explore, T.N_ACTIONS - n_greedy, n_greedy))
     a = jnp.int32(T.N_ACTIONS - 1)
     run = jnp.int32(0)
     found = jnp.bool_(False)
@@ -82,7 +82,7 @@ def rollout_step(tables, env: EnvState, seed, step, params, n_lanes: int, bootst
     fam = T.family(env.lane, n_lanes)
     b = T.neighbour_bits(env.occ, env.lane, n_lanes)
     s = T.encode(b, fam)
-    a = epsilon_greedy(g_tab[kappa * T.N_STATES + s], T._u16(words, 0), T._u16(words, 1), params.epsilon)
+    a = epsilon_greedy(g_tab[kappa * T.N_STATES + s], T.u16(words, 0), T.u16(words, 1), params.epsilon)
     r, bad = T.reward_scalar(b, fam, a, kappa, env.lane, params.weights)
     occ2, lane2 = T.env_step(env.occ, env.lane, a, words, params.tv_probs, n_lanes)
     t2 = env.t + 1
@@ -200,10 +200,13 @@ def expected_model(n_lanes: int):
     return ln, bn, bad, jnp.broadcast_to(fam, b.shape), b
 
 
-def value_iteration(weights, gamma, n_lanes: int, iters: int = 200):
+def value_iteration(weights, gamma, n_lanes: int, iters: int = 200, tol=None):
     """Exact optimal Q(κ, lane, b, a) of the expected-state model (SPEC §1 "Exact solution").
 
-    The dtype follows ``weights`` (pass float64 under ``jax.experimental.enable_x64`` for 1e-9 accuracy).
+    The dtype follows ``weights`` (pass float64 under ``jax.enable_x64`` for 1e-9 accuracy). Without ``tol``:
+    exactly ``iters`` Bellman sweeps. With ``tol``: sweeps until the error bound γ/(1-γ)·max|ΔQ| (contraction)
+    is ≤ tol·max(1, max|Q|), at most ``iters``; γ is traced either way. Under vmap each learner stops at its
+    own sweep (the batched while_loop freezes converged members), so batched = single solve bit for bit.
     """
     w = jnp.asarray(weights)
     ln, bn, bad, fam, b = expected_model(n_lanes)
@@ -212,11 +215,25 @@ def value_iteration(weights, gamma, n_lanes: int, iters: int = 200):
                    for k in range(3)])  # (3, n, 256, 5)
     keep = (~bad).astype(w.dtype)
 
-    def body(q, _):
+    def sweep(q):
         v = jnp.max(q, axis=-1)  # (3, n, 256)
-        return r + gamma * keep * v[:, ln, bn], None
+        return r + gamma * keep * v[:, ln, bn]
 
-    return jax.lax.scan(body, jnp.zeros_like(r), None, length=iters)[0]
+    if tol is None:
+        return jax.lax.scan(lambda q, _: (sweep(q), None), jnp.zeros_like(r), None, length=iters)[0]
+    g = jnp.asarray(gamma, w.dtype)
+
+    def cond(c):
+        q, err, i = c
+        return (err > tol * jnp.maximum(1.0, jnp.max(jnp.abs(q)))) & (i < iters)
+
+    def body(c):
+        q, _, i = c
+        qn = sweep(q)
+        return qn, g / jnp.maximum(1.0 - g, 1e-12) * jnp.max(jnp.abs(qn - q)), i + 1
+
+    big = jnp.asarray(jnp.inf, w.dtype)
+    return jax.lax.while_loop(cond, body, (jnp.zeros_like(r), big, jnp.int32(0)))[0]
 
 
 def project_exact(q_lane, n_lanes: int, rtol: float = 1e-6):
@@ -236,3 +253,86 @@ def project_exact(q_lane, n_lanes: int, rtol: float = 1e-6):
     o = jnp.where((fam == 1)[None, :, None], o_int[:, b], opt[:, lane_of, b])
     reachable = (fam != 1) | bool(internal)
     return q, o, jnp.broadcast_to(reachable, (T.N_STATES,))
+
+
+# ------------------------------------------------------------------------- certification and curves
+
+def policy_agreement(q, visits, optimal, reachable):
+    """Counts for "greedy (first argmax) action ∈ exact optimal set" → (ok visited, visited, ok reachable, reachable).
+
+    ``optimal`` (3, 320, 5) bool and ``reachable`` (320,) bool from ``project_exact``; int32 counts over the
+    960 (κ, s) entries. ok visited / visited is ``agreement_with_exact`` of ``jaxdrive train``.
+    """
+    greedy = jnp.argmax(q, axis=-1)
+    ok = jnp.take_along_axis(optimal, greedy[..., None], -1)[..., 0]
+    vis = jnp.sum(visits, axis=-1) > 0
+    reach = jnp.broadcast_to(reachable[None, :], ok.shape)
+
+    def count(m):
+        return jnp.sum(m.astype(jnp.int32))
+
+    return count(ok & vis), count(vis), count(ok & reach), count(reach)
+
+
+def greedy_return(q, params, seeds, n_steps: int, n_lanes: int):
+    """Mean undiscounted return Σ wᵀΦ of the greedy policy of ``q`` over fixed episodes (one per seed).
+
+    Each episode starts from the reset of its seed and runs until an accident, ``params.episode_len`` or
+    ``n_steps`` steps (static). Greedy ties are broken uniformly by the seed's words; same seeds ⇒ same episodes
+    for every learner, so returns compare across a sweep.
+    """
+    qf = q.reshape(-1, T.N_ACTIONS)
+    g_tab = greedy_mask(qf)
+    nw = T.n_words(n_lanes)
+
+    def episode(seed):
+        words = T.rand_words(seed ^ jnp.uint32(0xA511E9B3), 0, nw)
+        occ, lane, phase = T.reset(words, params.init_density, n_lanes, params.kappa_period)
+
+        def body(c, t):
+            occ, lane, alive, ret = c
+            w = T.rand_words(seed, t + 1, nw)
+            kappa = T.kappa_mode(t, phase, params.kappa_period)
+            fam = T.family(lane, n_lanes)
+            b = T.neighbour_bits(occ, lane, n_lanes)
+            s = T.encode(b, fam)
+            a = epsilon_greedy(g_tab[kappa * T.N_STATES + s], T.u16(w, 0), T.u16(w, 1), 0.0)
+            r, bad = T.reward_scalar(b, fam, a, kappa, lane, params.weights)
+            occ2, lane2 = T.env_step(occ, lane, a, w, params.tv_probs, n_lanes)
+            ret = ret + jnp.where(alive, r, 0.0)
+            alive = alive & ~bad & (t + 1 < params.episode_len)
+            return (occ2, lane2, alive, ret), None
+
+        c0 = (occ, lane, jnp.bool_(True), jnp.float32(0.0))
+        return jax.lax.scan(body, c0, jnp.arange(n_steps, dtype=jnp.int32))[0][3]
+
+    return jnp.mean(jax.vmap(episode)(seeds))
+
+
+def train_learner(key, params, optimal, reachable, eval_seeds, n_envs: int, segments: tuple, n_lanes: int,
+                  bootstrap: str = "expected", eval_steps: int = 200):
+    """One learner from ``key``: ``init_learner`` then training in segments, a learning-curve point after each.
+
+    ``segments`` (static) = (k, n_full, rem): n_full segments of k steps then one of rem (0: none); a curve
+    point (agreement on visited, on all states, greedy return) follows every segment. Identical to
+    ``init_learner`` + ``train_steps`` of the same total, bit for bit. vmap over (key, params, optimal) for
+    a sweep. Returns (LearnerState, curves (n_points, 3) float32).
+    """
+    k, n_full, rem = segments
+    st = init_learner(key, n_envs, params, n_lanes)
+
+    def point(st):
+        okv, nv, oka, na = policy_agreement(st.q, st.visits, optimal, reachable)
+        f = jnp.float32
+        return jnp.stack([okv.astype(f) / jnp.maximum(nv, 1).astype(f), oka.astype(f) / na.astype(f),
+                          greedy_return(st.q, params, eval_seeds, eval_steps, n_lanes)])
+
+    def seg(st, _):
+        st = train_steps(st, params, k, n_lanes, bootstrap)
+        return st, point(st)
+
+    st, curves = jax.lax.scan(seg, st, None, length=n_full)
+    if rem:
+        st = train_steps(st, params, rem, n_lanes, bootstrap)
+        curves = jnp.concatenate([curves, point(st)[None]], 0)
+    return st, curves

@@ -39,6 +39,12 @@ NEIGHBOUR_NAMES = ("FL", "FC", "FR", "L", "R", "BL", "BC", "BR")
 TV_PROBS = (0.2522, 0.2126, 0.1494, 0.1936, 0.1922)  # maintain, accelerate, brake, left, right [code]
 W_OVERTAKING = (0.075, -0.625, 0.0, -0.05, -0.05, 0.0, 0.05, 0.0, -0.15)  # Table III w1
 W_TAILGATING = (0.05, -0.5, 0.0, -0.025, -0.025, 0.0, 0.025, 0.225, -0.15)  # Table III w2
+STYLES = {"overtaking": W_OVERTAKING, "tailgating": W_TAILGATING}  # the one table of named styles
+STYLE_PREDICATE_PREFIX = {"overtaking": "O", "tailgating": "T"}  # Section VI-C: O1..O7 / T1..T7
+ACTION_NAMES = ("maintain", "accelerate", "brake", "left", "right")
+# SPEC §1 default hyper-parameters (the fields of MDPParams besides tv_probs / weights)
+DEFAULT_HYPER = {"epsilon": 0.08, "alpha": 0.75, "gamma": 0.5, "episode_len": 200, "init_density": 0.3,
+                 "kappa_period": 5}
 
 
 class MDPParams(NamedTuple):
@@ -55,10 +61,11 @@ class MDPParams(NamedTuple):
 
 
 def default_params(weights=W_OVERTAKING) -> MDPParams:
-    """SPEC §1 defaults (γ = 0.5, α = 0.75, ε = 0.08, 200-step episodes, density 0.3, period 5)."""
+    """SPEC §1 defaults (``DEFAULT_HYPER``: γ = 0.5, α = 0.75, ε = 0.08, 200-step episodes, density 0.3, period 5)."""
+    h = DEFAULT_HYPER
     return MDPParams(jnp.asarray(TV_PROBS, jnp.float32), jnp.asarray(weights, jnp.float32),
-                     jnp.float32(0.08), jnp.float32(0.75), jnp.float32(0.5), jnp.int32(200),
-                     jnp.float32(0.3), jnp.int32(5))
+                     jnp.float32(h["epsilon"]), jnp.float32(h["alpha"]), jnp.float32(h["gamma"]),
+                     jnp.int32(h["episode_len"]), jnp.float32(h["init_density"]), jnp.int32(h["kappa_period"]))
 
 
 def _u32(x):
@@ -99,6 +106,9 @@ def n_words(n_lanes: int) -> int:
 def _uniform_int(u16, m):
     """U{0..m-1} from a 16-bit uniform (bias ≤ m/65536)."""
     return (u16 * m) >> 16
+
+
+uniform_int = _uniform_int  # public name for other kernels
 
 
 # ------------------------------------------------------------------------------------- window ↔ bits
@@ -256,6 +266,9 @@ def _u16(words, i: int):
     """The i-th 16-bit uniform (int32) of a step's words (lo half of word i//2 first)."""
     w = words[i // 2]
     return ((w >> 16) if i % 2 else (w & _u32(0xFFFF))).astype(jnp.int32)
+
+
+u16 = _u16  # public name for other kernels
 
 
 def _key_less(prios, n_lanes: int):

@@ -11,8 +11,8 @@ def add_arguments(p):
     p.add_argument("--style", choices=["overtaking", "tailgating"], default="overtaking")
     p.add_argument("--weights", metavar="FILE.json", help="reward weights: 9 numbers or {feature: value}")
     p.add_argument("--lanes", type=int, default=5, help="number of lanes (2..6)")
-    p.add_argument("--gamma", type=float, default=0.5)
-    p.add_argument("--out", help="optional directory for q.npz and solution.json")
+    p.add_argument("--gamma", type=float, default=0.5, help="discount γ in [0, 0.999]")
+    p.add_argument("--out", help="optional directory for q.npz (q, optimal) and solution.json")
     p.add_argument("--json", action="store_true", help="print the result as one JSON document")
 
 
@@ -21,17 +21,19 @@ def run(args) -> int:
 
     from jaxdrive import io, mdp
 
+    out = io.check_output_path("--out", args.out, kind="dir") if args.out is not None else None
     sol = mdp.solve(args.style, args.weights, n_lanes=args.lanes, gamma=args.gamma)
     own = mdp.PREDICATE_PREFIX[args.style]
     doc = {"style": args.style, "weights": mdp.style_weights(args.style, args.weights).tolist(),
+           "gamma": float(args.gamma), "n_lanes": int(args.lanes),
            "behaviour_failures": {k: len(v) for k, v in sol.failures.items()},
            "style_failures": sum(len(v) for k, v in sol.failures.items() if k.startswith(own)),
-           "ties": int((sol.optimal.sum(-1) > 1).sum()), "agreement_with_exact": 1.0,
+           "ties": int((sol.optimal.sum(-1) > 1).sum()), "reachable_states": int(3 * sol.reachable.sum()),
+           "value_range": [float(np.min(sol.q.max(-1))), float(np.max(sol.q.max(-1)))],
            "policy": sol.policy.tolist()}
-    if args.out:
-        io.write_npz(f"{args.out}/q.npz", q=sol.q, visits=np.ones_like(sol.q, dtype=np.int32),
-                     optimal=sol.optimal)
-        io.write_json(f"{args.out}/solution.json", doc)
+    if out is not None:
+        io.write_npz(out / "q.npz", q=sol.q, optimal=sol.optimal)
+        io.write_json(out / "solution.json", doc)
     if args.json:
         print(json.dumps(io.to_jsonable(doc)))
     else:
