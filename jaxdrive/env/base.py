@@ -1,0 +1,101 @@
+"""The environment contract, written once (gymnax style): ``reset``/``step`` with auto-reset, spaces from params.
+
+A subclass implements ``reset_env(key, params) -> (obs, state)``, ``step_env(key, state, action, params) ->
+(obs, state, reward, terminated, info)`` with ``info["truncated"]`` set, ``default_params`` (a property, as in
+gymnax), ``observation_space(params)`` and ``action_space(params)``. ``self`` holds only static configuration
+(sizes, names) and ``static_key()`` names it; params and state are pytrees, so ``jax.jit(env.step)`` and
+``jax.vmap`` over keys / states / params compile once per static configuration.
+
+``step`` auto-resets: when ``done = terminated | truncated`` it returns the new episode's observation and state
+(one ``select`` per leaf). ``done`` is returned; termination and truncation stay apart in ``info``
+(``info["truncated"]``, ``info["discount"] = 1 - terminated``, as brax / jumanji keep them), so a learner can
+bootstrap through time limits. Adapters that must show the episode's last observation (gymnasium) call
+``step_env`` directly.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+class Discrete(NamedTuple):
+    """{0, …, n-1} (gymnax ``spaces.Discrete``)."""
+
+    n: int
+    shape: tuple = ()
+    dtype: Any = jnp.int32
+
+    def sample(self, key):
+        return jax.random.randint(key, (), 0, self.n, jnp.int32)
+
+    def contains(self, x) -> bool:
+        x = np.asarray(x)
+        return x.shape == () and x.dtype.kind in "iu" and 0 <= int(x) < self.n
+
+
+class Box(NamedTuple):
+    """Bounded box of floats (gymnax ``spaces.Box``)."""
+
+    low: float
+    high: float
+    shape: tuple
+    dtype: Any = jnp.float32
+
+    def sample(self, key):
+        return jax.random.uniform(key, self.shape, self.dtype, self.low, self.high)
+
+    def contains(self, x) -> bool:
+        x = np.asarray(x)
+        return x.shape == tuple(self.shape) and bool(np.all((x >= self.low) & (x <= self.high)))
+
+
+class Environment:
+    """Functional environment base class (gymnax ``Environment``)."""
+
+    def static_key(self) -> tuple:
+        """Hashable static configuration (same key ⇒ same compiled functions)."""
+        raise NotImplementedError
+
+    @property
+    def default_params(self):
+        raise NotImplementedError
+
+    @property
+    def name(self) -> str:
+        return type(self).__name__
+
+    @property
+    def num_actions(self) -> int:
+        return self.action_space(self.default_params).n
+
+    def reset_env(self, key, params):
+        raise NotImplementedError
+
+    def step_env(self, key, state, action, params):
+        raise NotImplementedError
+
+    def observation_space(self, params) -> Box:
+        raise NotImplementedError
+
+    def action_space(self, params) -> Discrete:
+        raise NotImplementedError
+
+    def reset(self, key, params=None):
+        """(obs, state) of a new episode."""
+        return self.reset_env(key, self.default_params if params is None else params)
+
+    def step(self, key, state, action, params=None):
+        """(obs, state, reward, done, info) with auto-reset on ``done`` (info keeps the truncation flag)."""
+        params = self.default_params if params is None else params
+        k_step, k_reset = jax.random.split(key)
+        obs_st, st, reward, terminated, info = self.step_env(k_step, state, action, params)
+        obs_re, st_re = self.reset_env(k_reset, params)
+        done = jnp.logical_or(terminated, info["truncated"])
+        st = jax.tree.map(lambda a, b: jax.lax.select(done, a, b), st_re, st)
+        obs = jax.lax.select(done, obs_re, obs_st)
+        info = {**info, "discount": 1.0 - jnp.asarray(terminated, jnp.float32)}
+        return obs, st, reward, done, info
