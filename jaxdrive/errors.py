@@ -8,7 +8,9 @@ class ParameterError(ValueError):
         self.name = name
         self.requirement = requirement
         self.value = value
-        got = "" if value is None else f" (got {value!r})"
+        r = repr(value)
+        r = r if len(r) <= 80 else f"{r[:60]}...({len(r)} characters)"
+        got = "" if value is None else f" (got {r})"
         super().__init__(f"parameter '{name}' must be {requirement}{got}")
 
 
@@ -16,10 +18,31 @@ class UsageError(Exception):
     """Bad input that is not a numeric parameter (missing file, malformed JSON, damaged run folder, ...)."""
 
 
+def _non_number(value) -> bool:
+    return value is None or isinstance(value, (str, bytes, bool)) or str(getattr(value, "dtype", "")) == "bool"
+
+
+def _scalar(value):
+    """A 0-d or size-1 array as its Python scalar (other values unchanged); None for larger arrays."""
+    if hasattr(value, "dtype") and hasattr(value, "item"):
+        return value.item() if getattr(value, "size", 1) == 1 else None
+    return value
+
+
 def check_finite(name, value):
+    """A finite real number (Python, NumPy, 0-d or size-1 array) as float; strings, bools, None, larger arrays,
+    NaN and ±inf are refused with a ParameterError naming ``name``."""
     import math
 
-    v = float(value)
+    if _non_number(value):
+        raise ParameterError(name, "a finite number", value)
+    x = _scalar(value)
+    if x is None:
+        raise ParameterError(name, "a finite number (a scalar)", value)
+    try:
+        v = float(x)
+    except (TypeError, ValueError, OverflowError):
+        raise ParameterError(name, "a finite number", value) from None
     if not math.isfinite(v):
         raise ParameterError(name, "a finite number", value)
     return v
@@ -43,17 +66,31 @@ def check_range(name, value, lo=None, hi=None, lo_open=False, hi_open=False):
 
 
 def check_int(name, value, lo, hi):
-    """Validate an integer size/count/seed in [lo, hi] (bools, floats with a fraction, huge values refused)."""
+    """Validate an integer size/count/seed in [lo, hi] (bools, strings, floats with a fraction, NaN, inf and
+    out-of-range values refused; integral floats and size-1 arrays accepted); returns a Python int."""
     import math
     import numbers
+    import operator
 
-    if isinstance(value, bool):
-        raise ParameterError(name, f"an integer in [{lo}, {hi}]", value)
-    if not isinstance(value, numbers.Integral):
-        if isinstance(value, numbers.Real) and math.isfinite(value) and float(value).is_integer():
-            value = int(value)
-        else:
-            raise ParameterError(name, f"an integer in [{lo}, {hi}]", value)
-    if not lo <= int(value) <= hi:
-        raise ParameterError(name, f"an integer in [{lo}, {hi}]", value)
-    return int(value)
+    req = f"an integer in [{lo}, {hi}]"
+    if _non_number(value):
+        raise ParameterError(name, req, value)
+    x = _scalar(value)
+    if x is None:
+        raise ParameterError(name, req, value)
+    if isinstance(x, numbers.Integral):
+        iv = int(x)
+    else:
+        try:
+            iv = operator.index(x)
+        except TypeError:
+            try:
+                fv = float(x)
+            except (TypeError, ValueError, OverflowError):
+                raise ParameterError(name, req, value) from None
+            if not (math.isfinite(fv) and fv.is_integer()):
+                raise ParameterError(name, req, value) from None
+            iv = int(fv)
+    if not lo <= iv <= hi:
+        raise ParameterError(name, req, value)
+    return iv

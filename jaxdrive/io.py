@@ -70,32 +70,56 @@ def save_figure(fig, path, dpi=120):
 def check_output_path(name: str, path, kind: str = "file", suffixes=None):
     """Validate an output path before any work starts; returns it as a Path.
 
-    kind="file": not an existing directory, parent creatable and writable, suffix in ``suffixes`` (if given).
-    kind="dir": not an existing non-directory, creatable and writable. An empty string is refused.
+    kind="file": not an existing directory, parent creatable and writable, suffix in ``suffixes`` (if given,
+    case-insensitive). kind="dir": not an existing non-directory, creatable and writable. Refused: an empty
+    or blank string, a NUL byte, a name component longer than the file system allows, an ancestor that is a
+    file, a nearest existing ancestor in which a file cannot actually be created (read-only, /proc, ...).
     Raises UsageError naming the flag/parameter ``name``.
     """
     from jaxdrive.errors import UsageError
 
-    if path is None or str(path).strip() == "":
-        raise UsageError(f"{name}: an empty path is not a valid output location")
-    p = Path(path).expanduser()
     if kind not in ("file", "dir"):
         raise ValueError(kind)
-    if kind == "file":
-        if p.is_dir():
-            raise UsageError(f"{name}: {str(p)!r} is a directory; give a file name")
-        if suffixes is not None and p.suffix.lower() not in suffixes:
-            raise UsageError(f"{name}: {str(p)!r} must end in one of {', '.join(suffixes)}")
-        target = p.parent
-    else:
-        if p.exists() and not p.is_dir():
-            raise UsageError(f"{name}: {str(p)!r} exists and is not a directory")
-        target = p
-    probe = target
-    while not probe.exists():  # the nearest existing ancestor must be a writable directory
-        probe = probe.parent
-    if not probe.is_dir():
-        raise UsageError(f"{name}: {str(probe)!r} is not a directory, so {str(p)!r} cannot be created")
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise UsageError(f"{name}: {str(probe)!r} is not writable")
+    if path is None or not isinstance(path, (str, os.PathLike)) or str(path).strip() == "":
+        raise UsageError(f"{name}: an empty path is not a valid output location")
+    if "\x00" in str(path):
+        raise UsageError(f"{name}: {str(path)!r} contains a NUL byte")
+    p = Path(path).expanduser()
+    try:
+        if kind == "file":
+            if p.is_dir():
+                raise UsageError(f"{name}: {str(p)!r} is a directory; give a file name")
+            if p.exists() and not p.is_file():
+                raise UsageError(f"{name}: {str(p)!r} exists and is not a regular file (device, pipe, socket)")
+            if suffixes is not None and p.suffix.lower() not in tuple(s.lower() for s in suffixes):
+                raise UsageError(f"{name}: {str(p)!r} must end in one of {', '.join(suffixes)}")
+            target = p.parent
+        else:
+            if p.exists() and not p.is_dir():
+                raise UsageError(f"{name}: {str(p)!r} exists and is not a directory")
+            target = p
+        probe = target
+        while not probe.exists():  # the nearest existing ancestor must be a writable directory
+            probe = probe.parent
+        if not probe.is_dir():
+            raise UsageError(f"{name}: {str(probe)!r} is not a directory, so {str(p)!r} cannot be created")
+        if not os.access(probe, os.W_OK | os.X_OK):
+            raise UsageError(f"{name}: {str(probe)!r} is not writable")
+        try:  # os.access passes for root and ignores read-only mounts: create (and remove) a real file
+            fd, tmp = tempfile.mkstemp(dir=probe, prefix=".jaxdrive-probe-")
+            os.close(fd)
+            os.unlink(tmp)
+        except OSError as e:
+            raise UsageError(f"{name}: {str(probe)!r} is not writable ({e.strerror})") from None
+        try:
+            name_max = os.pathconf(probe, "PC_NAME_MAX")
+        except (OSError, ValueError):
+            name_max = 255
+        long = [c for c in p.parts if len(os.fsencode(c)) > name_max]
+        if long:
+            raise UsageError(f"{name}: the name {long[0][:40]!r}... is too long (max {name_max} bytes)")
+        if kind == "file" and len(os.fsencode(p.name)) + 16 > name_max:  # room for the atomic write's temp name
+            raise UsageError(f"{name}: the file name {p.name[:40]!r}... is too long (max {name_max - 16} bytes)")
+    except OSError as e:
+        raise UsageError(f"{name}: {str(p)!r} cannot be used: {e.strerror or e}") from None
     return p

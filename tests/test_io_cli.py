@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from jaxdrive import cli, io
-from jaxdrive.errors import ParameterError, check_range
+from jaxdrive.errors import ParameterError, UsageError, check_int, check_range
 
 
 def test_write_json_atomic_roundtrip(tmp_path):
@@ -67,3 +67,120 @@ def test_cli_help_lists_commands(capsys):
 def test_cli_without_command_prints_help(capsys):
     assert cli.main([]) == 2
     assert "usage" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------- output paths (every family of issue 10)
+@pytest.mark.parametrize("make,kind,suffixes,needle", [
+    (lambda d: d, "file", None, "is a directory"),
+    (lambda d: "", "file", None, "empty path"),
+    (lambda d: "  ", "dir", None, "empty path"),
+    (lambda d: d / "f.txt" / "x.png", "file", None, "is not a directory"),
+    (lambda d: d / "f.txt", "dir", None, "is not a directory"),
+    (lambda d: d / "x.jpg", "file", (".png", ".pdf"), "must end in one of .png, .pdf"),
+    (lambda d: d / "x", "file", (".png",), "must end in one of .png"),
+    (lambda d: "/proc/jaxdrive-test/x.png", "file", None, "not writable"),
+    (lambda d: d / ("a" * 300 + ".png"), "file", None, "too long"),
+    (lambda d: str(d / "x") + "\x00.png", "file", None, "NUL"),
+    (lambda d: "/dev/null", "file", None, "not a regular file"),
+])
+def test_check_output_path_refuses_with_flag_name(tmp_path, make, kind, suffixes, needle):
+    (tmp_path / "f.txt").write_text("x")
+    with pytest.raises(UsageError) as e:
+        io.check_output_path("--plot", make(tmp_path), kind, suffixes)
+    assert str(e.value).startswith("--plot:") and needle in str(e.value)
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["f.txt"]  # nothing created, no probe left behind
+
+
+def test_check_output_path_accepts_creatable_paths(tmp_path):
+    assert io.check_output_path("--out", tmp_path / "a" / "b", "dir") == tmp_path / "a" / "b"
+    assert io.check_output_path("--plot", tmp_path / "n" / "X.PNG", "file", (".png",)).name == "X.PNG"
+    assert not (tmp_path / "a").exists() and not (tmp_path / "n").exists()  # validation creates nothing
+
+
+@pytest.mark.parametrize("value", [10**30, "5", True, None, float("nan"), float("inf"), 2.5, np.array([1, 2])])
+def test_check_int_refuses_non_integers(value):
+    with pytest.raises(ParameterError, match="'seed' must be an integer in"):
+        check_int("seed", value, 0, 2**31 - 1)
+
+
+def test_check_int_accepts_integral_values():
+    assert [check_int("n", v, 0, 10) for v in (3, 3.0, np.int64(3), np.array(3), np.array([3]))] == [3] * 5
+
+
+@pytest.mark.parametrize("value", ["1.5", b"1", True, None, float("nan"), -float("inf"), 10**400, np.ones(2)])
+def test_check_range_refuses_non_numbers(value):
+    with pytest.raises(ParameterError, match="'dt' must be a finite number"):
+        check_range("dt", value, 0, 1)
+
+
+def test_parameter_error_shortens_huge_values():
+    msg = str(ParameterError("n", "an integer in [1, 10]", 10**400))
+    assert len(msg) < 160 and "401 characters" in msg
+
+
+# ---------------------------------------------------------------- broken pipes and full stdout
+class _BrokenStdout:
+    def __init__(self, exc):
+        self.exc = exc
+
+    def write(self, s):
+        raise self.exc
+
+    def flush(self):
+        raise self.exc
+
+
+def _commands():
+    return sorted(cli.build_parser()._subparsers._group_actions[0].choices)
+
+
+@pytest.mark.parametrize("cmd", _commands())
+def test_every_subcommand_ends_quietly_on_broken_pipe(monkeypatch, capsys, cmd):
+    monkeypatch.setattr(sys, "stdout", _BrokenStdout(BrokenPipeError(32, "Broken pipe")))
+    assert cli.main([cmd, "--help"]) == cli.EXIT_PIPE
+    assert capsys.readouterr().err == ""
+
+
+def test_full_stdout_one_line_and_nonzero(monkeypatch, capsys):
+    import errno
+
+    monkeypatch.setattr(sys, "stdout", _BrokenStdout(OSError(errno.ENOSPC, "No space left on device")))
+    assert cli.main(["plan", "--json", "--n", "101"]) == cli.EXIT_IO
+    err = capsys.readouterr().err
+    assert err.strip() == "jaxdrive plan: error: cannot write to standard output: No space left on device"
+    assert cli.main(["plan", "--help"]) == cli.EXIT_IO
+    assert capsys.readouterr().err.strip() == "jaxdrive: error: cannot write to standard output: No space left on device"
+
+
+def test_other_os_errors_keep_their_traceback(monkeypatch):
+    """Only failed writes to stdout are handled: any other OSError inside a command is a bug and propagates."""
+    import errno
+
+    from jaxdrive.commands import plan
+
+    def boom(args):
+        raise OSError(errno.ENOSPC, "No space left on device", "/some/file")
+
+    monkeypatch.setattr(plan, "run", boom)
+    with pytest.raises(OSError):
+        cli.main(["plan"])
+
+
+def _jaxdrive(*argv, stdout):
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    return subprocess.Popen([sys.executable, "-m", "jaxdrive.cli", *argv], stdout=stdout, stderr=subprocess.PIPE,
+                            text=True, env=env)
+
+
+def test_real_closed_pipe_and_dev_full_no_traceback():
+    """`jaxdrive --version | (exit)` and `> /dev/full` as a shell runs them, on real file descriptors: non-zero,
+    no traceback, nothing from the interpreter's final flush (the command path is covered in-process above)."""
+    proc = _jaxdrive("--version", stdout=subprocess.PIPE)
+    proc.stdout.close()  # the reader goes away before anything is written
+    err = proc.stderr.read()
+    assert proc.wait(timeout=120) == cli.EXIT_PIPE and err == ""
+    with open("/dev/full", "w") as full:
+        proc = _jaxdrive("--version", stdout=full)
+        err = proc.stderr.read()
+        assert proc.wait(timeout=120) == cli.EXIT_IO
+    assert err.strip() == "jaxdrive: error: cannot write to standard output: No space left on device"

@@ -7,30 +7,36 @@ import math
 import sys
 
 HELP = "plan a Bézier lane change (Algorithm 1 'quadratic' or Algorithm 2 'quartic') and measure it"
+N_MAX = 1_000_001  # dense samples (a 1e6-point table is ~50 MB of float32 work; more measures nothing new)
+PLOT_SUFFIXES = (".png", ".pdf", ".svg")
 
 
 def add_arguments(p):
     p.add_argument("--algorithm", choices=["quartic", "quadratic"], default="quartic",
                    help="quartic = Algorithm 2 (4th-order, C2), quadratic = Algorithm 1 (joint quadratic)")
-    p.add_argument("--width", "-W", type=float, default=4.0, help="lane width W in m (default 4)")
-    p.add_argument("--kappa-max", "-k", type=float, default=0.1, help="maximum curvature in 1/m (default 0.1)")
+    p.add_argument("--width", "-W", type=float, default=4.0, help="lane width W in m, in [0.1, 100] (default 4)")
+    p.add_argument("--kappa-max", "-k", type=float, default=0.1,
+                   help="maximum curvature in 1/m, in [1e-4, 10]; Algorithm 1 also W*kappa < 6*sqrt(3) (default 0.1)")
     p.add_argument("--variant", choices=["corrected", "paper"], default="corrected",
                    help="Algorithm 2: corrected tangent (default) or as printed in the paper")
     p.add_argument("--side", choices=["left", "right"], default="left", help="lane change direction")
     p.add_argument("--start", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "PSI"),
-                   help="start pose: position in m, heading in rad (default 0 0 0)")
-    p.add_argument("--n", type=int, default=4001, help="samples on the dense path (default 4001)")
+                   help="start pose: |X|, |Y| <= 1e6 m, |PSI| <= 2*pi rad (default 0 0 0)")
+    p.add_argument("--n", type=int, default=4001, help=f"samples on the dense path, in [5, {N_MAX}] (default 4001)")
     p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
-    p.add_argument("--plot", metavar="FILE.png", help="write a figure of the path and its curvature")
+    p.add_argument("--plot", metavar="FILE.png",
+                   help=f"write a figure of the path and its curvature ({', '.join(PLOT_SUFFIXES)})")
 
 
 def run(args) -> int:
-    from jaxdrive.errors import UsageError
+    from jaxdrive.errors import check_int
+    from jaxdrive.io import check_output_path, save_figure
 
-    if args.n < 5:
-        raise UsageError("--n must be at least 5")
+    # every input validated before any work (jaxdrive.path.validate states the physical ranges)
+    check_int("n", args.n, 5, N_MAX)
+    if args.plot is not None:
+        check_output_path("--plot", args.plot, "file", suffixes=PLOT_SUFFIXES)
     from jaxdrive import path as jp
-    from jaxdrive.io import save_figure
 
     side = 1.0 if args.side == "left" else -1.0
     start = tuple(float(v) for v in args.start)
@@ -45,7 +51,7 @@ def run(args) -> int:
         "parameters": jp.plan_parameters(plan),
         "control_points": [[[float(c) for c in p] for p in piece] for piece in plan.pieces.tolist()],
     }
-    if args.plot:
+    if args.plot is not None:
         import matplotlib
 
         matplotlib.use("Agg")
@@ -88,7 +94,7 @@ def run(args) -> int:
             f"end {meas['end_heading_error_deg']:+.4f} deg",
             f"  curvature at the ends: start {meas['start_curvature']:+.4g}, end {meas['end_curvature']:+.4g} 1/m",
         ]
-        if args.plot:
+        if args.plot is not None:
             lines.append(f"  plot written to {args.plot}")
         print("\n".join(lines))
         if not math.isclose(meas["max_curvature"], args.kappa_max, rel_tol=1e-3):
