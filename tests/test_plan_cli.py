@@ -53,8 +53,26 @@ def test_plan_human_output(capsys):
     (["--kappa-max", "0"], "kappa_max"), (["--kappa-max", "-1"], "kappa_max"), (["--width", "0"], "width"),
     (["--width", "nan"], "width"), (["--kappa-max", "nan"], "kappa_max"),
     (["--algorithm", "quadratic", "--kappa-max", "3"], "kappa_max"),
+    (["--width", "1e30"], "width"), (["--width", "1e-30"], "width"), (["--width", "-4"], "width"),
+    (["--kappa-max", "1e30"], "kappa_max"), (["--kappa-max", "1e-30"], "kappa_max"),
+    (["--n", str(10**30)], "n"), (["--n", "4"], "n"), (["--start", "0", "0", "1e30"], "start"),
+    (["--start", "nan", "0", "0"], "start"), (["--start", "1e30", "0", "0"], "start"),
 ])
 def test_plan_bad_input_exits_2_without_traceback(capsys, argv, name):
     assert main(["plan", *argv]) == 2
     err = capsys.readouterr().err
     assert f"'{name}'" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("make,needle", [
+    (lambda d: str(d), "is a directory"), (lambda d: "", "empty path"), (lambda d: str(d / "p.jpg"), "must end in"),
+    (lambda d: str(d / "f.txt" / "p.png"), "is not a directory"),
+])
+def test_plan_bad_plot_path_fails_before_work(capsys, tmp_path, monkeypatch, make, needle):
+    from jaxdrive import path as jp
+
+    (tmp_path / "f.txt").write_text("x")
+    monkeypatch.setattr(jp, "plan_lane_change", lambda *a, **k: pytest.fail("planned before validating --plot"))
+    assert main(["plan", "--plot", make(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("jaxdrive plan: error: --plot:") and needle in err and "Traceback" not in err
