@@ -1,0 +1,54 @@
+"""`jaxdrive safety`: Monte Carlo safety campaign of a policy over a scenario distribution (jaxdrive.safety)."""
+
+from __future__ import annotations
+
+HELP = "safety campaign: collision probability and rates with 95% intervals, naive or importance sampling"
+
+
+def add_arguments(p):
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--scenario-dist", default=None, help="scenario distribution spec (.json or .toml)")
+    src.add_argument("--scenario", default=None,
+                     help="a named preset: highway-idm, cut-in, hard-brake, wet, jam, random-traffic")
+    p.add_argument("--policy", default=None, help="train --out folder (or .npz/.npy) with a Q table (3, 320, 5); "
+                   "default: the exact overtaking policy")
+    p.add_argument("--out", required=True, help="campaign folder (manifest, Parquet parts, result.json, REPORT.md)")
+    size = p.add_mutually_exclusive_group()
+    size.add_argument("--scenes", type=int, default=None, help="number of scenes (default 1024)")
+    size.add_argument("--rel-halfwidth", type=float, default=None,
+                      help="stop once the 95%% interval half-width is at most this fraction of the estimate")
+    p.add_argument("--max-scenes", type=int, default=10**7, help="cap for --rel-halfwidth (default 10^7)")
+    p.add_argument("--seconds", type=int, default=60, help="simulated seconds per scene (default 60)")
+    p.add_argument("--method", default="naive", choices=["naive", "importance"],
+                   help="naive Monte Carlo or cross-entropy importance sampling")
+    p.add_argument("--seed", type=int, default=0, help="campaign seed (scene i depends only on seed and i)")
+    p.add_argument("--chunk", type=int, default=512, help="scenes per compiled chunk / Parquet part (default 512)")
+    p.add_argument("--ce-rounds", type=int, default=6, help="cross-entropy rounds (importance; default 6)")
+    p.add_argument("--ce-scenes", type=int, default=None, help="scenes per CE round (default max(chunk, 1000))")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted campaign in --out")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON line (last line of stdout)")
+
+
+def run(args) -> int:
+    import json
+    import sys
+
+    from jaxdrive import io
+    from jaxdrive import scenario_dist as sd
+
+    dist = sd.load(args.scenario_dist) if args.scenario_dist is not None else sd.preset(args.scenario)
+    io.check_output_path("--out", args.out, kind="dir")
+    from jaxdrive.safety import run_campaign
+
+    scenes = args.scenes if args.scenes is not None or args.rel_halfwidth is not None else 1024
+    res = run_campaign(dist, args.out, policy=args.policy, scenes=scenes, rel_halfwidth=args.rel_halfwidth,
+                       seconds=args.seconds, method=args.method, seed=args.seed, resume=args.resume,
+                       chunk=args.chunk, max_scenes=args.max_scenes, ce_rounds=args.ce_rounds,
+                       ce_scenes=args.ce_scenes, progress=True)
+    p = res["collision_probability"]
+    print(f"{res['scenes']} scenes ({res['method']}): {res['collisions']} with an HV collision; collision "
+          f"probability {p['estimate']:.3g} [{p['low']:.3g}, {p['high']:.3g}] ({p['method']}); report "
+          f"{args.out}/REPORT.md", file=sys.stderr)
+    if args.json:
+        print(json.dumps(res))
+    return 0
