@@ -475,10 +475,13 @@ class Accumulator:
                 est += P * r
                 var += P * P * v
             ps = None
-            if ok:
+            if ok and var > 0:
                 h = Z95 * math.sqrt(var)
                 ps = {"estimate": est, "low": max(0.0, est - h), "high": est + h,
                       "method": "post-stratified (nominal stratum probabilities), normal 95%"}
+            elif ok:  # no collision in any stratum: the normal interval degenerates; use the overall bound
+                ps = {**self.probability(method), "estimate": est,
+                      "method": "post-stratified; no collisions, so the overall interval"}
             out[name] = {"strata": rows, "post_stratified": ps}
         return out
 
@@ -785,7 +788,8 @@ def _result(dist, acc, method, cfg, proposal, ce_log, ce_used, listed, store, wa
            f"{NEAR_MISS_GAP} m", "unsafe_actions_vetoed": int(acc.c["vetoes_raw"]), "rates": rates,
            "distributions": acc.distributions(cfg["seed"]), "strata": acc.per_stratum(method),
            "collision_list": listed, "convergence": [list(t) for t in acc.trace],
-           "histograms": {k: {"edges": HIST[k].tolist(), "weights": acc.hist[k].tolist()} for k in HIST},
+           "histograms": {k: {"edges": HIST[k].tolist(), "weights": acc.hist[k].tolist()} for k in HIST
+                          if acc.hist[k].sum() > 0},
            "wall_seconds": wall, "runner": cfg["runner"],
            "scene_seconds_per_wall_second": (store.sim_scenes * cfg["seconds"] / store.sim_wall)
            if store.sim_wall > 0 else None}
