@@ -1,6 +1,8 @@
-"""Functional env API: reset/step shapes, jit + vmap, auto-reset, MDP reward against Table III by hand,
-the continuous env executing the commanded action, and the gymnasium wrapper."""
+"""The gymnax-style contract: GridEnv against a hand-written reference of the MDP's observation and Table III
+rewards, termination vs truncation, auto-reset, jit / jit(vmap), no retrace when only values change; SimEnv
+executing (and rewarding) the executed action."""
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -9,72 +11,154 @@ import pytest
 from jaxdrive.env import GridEnv, SimEnv
 from jaxdrive.errors import ParameterError
 
+W1 = dict(accelerate=0.075, brake=-0.625, maintain=0.0, left=-0.05, right=-0.05, accident=-0.15)
 
-def test_grid_env_jit_vmap_and_rewards():
+
+def ref_obs(occ, lane, t, phase, n_lanes, period=5):
+    """Observation by hand: neighbour cells of the 5 × n window bitmask, lane / (n-1), curvature one-hot."""
+    occ, lane = int(occ), int(lane)
+    bits = []
+    for dr in (-1, 0, 1):
+        for dl in (-1, 0, 1):
+            if dr == dl == 0:
+                continue
+            r, c = 2 + dr, lane + dl
+            bits.append(float(0 <= c < n_lanes and (occ >> (r * n_lanes + c)) & 1))
+    kappa = ((int(t) + int(phase)) // period) % 3
+    return np.array(bits + [lane / (n_lanes - 1)] + [float(k == kappa) for k in range(3)], np.float32)
+
+
+def test_grid_reset_step_match_reference_and_table3():
     env = GridEnv(5)
-    p = env.default_params()
+    p = env.default_params
     keys = jax.random.split(jax.random.PRNGKey(0), 64)
     obs, st = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(keys, p)
-    assert obs.shape == (64, env.obs_size) and obs.dtype == jnp.float32
-    step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, None, None)))
-    obs2, st2, r, done, info = step(keys, st, jnp.int32(1), p)
-    # batched rows equal single-environment steps
-    one = jax.jit(env.step)
-    for i in (0, 17, 63):
+    assert obs.shape == (64, 12) and obs.dtype == jnp.float32
+    for i in (0, 5, 63):
+        np.testing.assert_array_equal(np.asarray(obs[i]), ref_obs(st.occ[i], st.lane[i], st.t[i], st.phase[i], 5))
+    step_env = jax.jit(jax.vmap(env.step_env, in_axes=(0, 0, None, None)))
+    obs2, st2, r, term, info = step_env(keys, st, jnp.int32(1), p)  # accelerate
+    fc = np.asarray(obs[:, 1]) == 1
+    # accelerate: w_accelerate, plus the accident weight when FC is occupied (Table III, SPEC §1)
+    np.testing.assert_allclose(np.asarray(r), np.where(fc, W1["accelerate"] + W1["accident"], W1["accelerate"]),
+                               atol=1e-7)
+    assert np.array_equal(np.asarray(term), fc) and not np.any(np.asarray(info["truncated"]))
+    assert np.all(np.asarray(st2.t) == 1)
+    for i in (0, 5, 63):  # the step's observation is the next state's, also when the episode ended
+        np.testing.assert_array_equal(np.asarray(obs2[i]),
+                                      ref_obs(st2.occ[i], st2.lane[i], st2.t[i], st2.phase[i], 5))
+    # batched rows equal single-environment steps (bitwise)
+    one = jax.jit(env.step_env)
+    for i in (0, 17):
         o1, _, r1, d1, _ = one(keys[i], jax.tree.map(lambda a, i=i: a[i], st), jnp.int32(1), p)
         assert np.array_equal(np.asarray(o1), np.asarray(obs2[i])) and float(r1) == float(r[i])
-        assert bool(d1) == bool(done[i])
-    # accelerate: reward 0.075 (w1) when FC is free (+0.0 tailgate weight); accident -0.15 + 0.075 otherwise
-    fc = np.asarray(obs[:, 1])  # neighbour bits FL FC FR L R BL BC BR
-    expect = np.where(fc == 1, 0.075 - 0.15, 0.075)
-    np.testing.assert_allclose(np.asarray(r), expect, atol=1e-6)
-    assert np.array_equal(np.asarray(done), fc == 1)  # accident ends the episode
-    assert np.array_equal(np.asarray(info["accident"]), fc == 1)
-    assert np.all(np.asarray(st2.t)[fc == 1] == 0)  # auto-reset
-    with pytest.raises(ParameterError):
-        GridEnv(9)
+    # brake: w_brake (+ accident when BC occupied)
+    _, _, rb, tb, _ = step_env(keys, st, jnp.int32(2), p)
+    bc = np.asarray(obs[:, 6]) == 1
+    np.testing.assert_allclose(np.asarray(rb), np.where(bc, W1["brake"] + W1["accident"], W1["brake"]), atol=1e-7)
+    assert np.array_equal(np.asarray(tb), bc)
 
 
-def test_sim_env_reset():
+def test_grid_time_limit_truncates_and_step_auto_resets():
+    env = GridEnv(4)
+    p = env.make_params(max_steps=3)
+    obs, st = env.reset(jax.random.PRNGKey(2), p)
+    step_env, step = jax.jit(env.step_env), jax.jit(env.step)
+    for k in range(3):  # maintain is always safe: the episode ends by the time limit only
+        obs, st, r, term, info = step_env(jax.random.PRNGKey(10 + k), st, 0, p)
+        assert not bool(term) and bool(info["truncated"]) == (k == 2)
+    assert int(st.t) == 3
+    np.testing.assert_array_equal(np.asarray(obs), ref_obs(st.occ, st.lane, st.t, st.phase, 4))
+    # the auto-resetting step: done = terminated | truncated, the new episode's state, discount 1 (not terminal)
+    _, st0 = env.reset(jax.random.PRNGKey(3), p)
+    st0 = st0._replace(t=jnp.int32(2))
+    obs_n, st_n, _, done, info = step(jax.random.PRNGKey(4), st0, 0, p)
+    assert bool(done) and bool(info["truncated"]) and float(info["discount"]) == 1.0
+    assert int(st_n.t) == 0
+    np.testing.assert_array_equal(np.asarray(obs_n), ref_obs(st_n.occ, st_n.lane, st_n.t, st_n.phase, 4))
+
+
+def test_grid_accident_terminates_with_discount_zero():
+    env = GridEnv(5)
+    p = env.default_params
+    keys = jax.random.split(jax.random.PRNGKey(7), 256)
+    obs, st = jax.vmap(env.reset, in_axes=(0, None))(keys, p)
+    left_edge = np.asarray(st.lane) == 0
+    assert left_edge.any()
+    _, st2, r, done, info = jax.jit(jax.vmap(env.step, in_axes=(0, 0, None, None)))(keys, st, jnp.int32(3), p)
+    # a left turn from lane 0 leaves the road: accident, terminated (discount 0), reset state
+    assert np.all(np.asarray(done)[left_edge]) and np.all(np.asarray(info["discount"])[left_edge] == 0.0)
+    np.testing.assert_allclose(np.asarray(r)[left_edge], W1["left"] + W1["accident"], atol=1e-7)
+    assert np.all(np.asarray(st2.t)[left_edge] == 0) and not np.any(np.asarray(info["truncated"]))
+
+
+def test_grid_no_retrace_and_spaces():
+    env = GridEnv(5)
+    step = jax.jit(jax.vmap(chex.assert_max_traces(env.step, n=1), in_axes=(0, 0, 0, None)))
+    keys = jax.random.split(jax.random.PRNGKey(1), 8)
+    obs, st = jax.vmap(env.reset, in_axes=(0, None))(keys, env.default_params)
+    space = env.observation_space(env.default_params)
+    for p in (env.default_params, env.make_params("tailgating", max_steps=7, init_density=0.5)):
+        for k in range(3):
+            a = jax.vmap(env.action_space(p).sample)(jax.random.split(jax.random.PRNGKey(k), 8))
+            obs, st, r, done, info = step(jax.random.split(jax.random.PRNGKey(k + 5), 8), st, a, p)
+            assert all(space.contains(o) for o in np.asarray(obs))
+    assert env.action_space(None).n == 5 and space.shape == (12,) and (space.low, space.high) == (0.0, 1.0)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), 9, 1, 2.5, "5", True])
+def test_grid_bad_n_lanes(bad):
+    with pytest.raises(ParameterError, match="n_lanes"):
+        GridEnv(bad)
+
+
+@pytest.mark.parametrize("kw,name", [({"max_steps": 0}, "max_steps"), ({"max_steps": float("nan")}, "max_steps"),
+                                     ({"max_steps": 2.5}, "max_steps"), ({"style": "fast"}, "style"),
+                                     ({"init_density": 1.5}, "init_density"), ({"kappa_period": 0}, "kappa_period")])
+def test_grid_bad_params(kw, name):
+    with pytest.raises(ParameterError, match=name):
+        GridEnv(5).make_params(**kw)
+
+
+def test_sim_env_bad_input():
     env = SimEnv("sparse", n_vehicles=4)
-    p = env.default_params()
-    obs, st = jax.jit(env.reset)(jax.random.PRNGKey(1), p)
-    assert obs.shape == (env.obs_size,) and np.all(np.isfinite(np.asarray(obs)))
-    assert bool(st.sim.valid[0]) and int(st.step) == 0
-    np.testing.assert_allclose(float(obs[-1]), float(st.sim.x[0, 0]) / float(p.sim.hv_v_max), rtol=1e-6)
+    for kw, name in (({"max_steps": 0}, "max_steps"), ({"collision_penalty": float("nan")}, "collision_penalty"),
+                     ({"style": ""}, "style")):
+        with pytest.raises(ParameterError, match=name):
+            env.make_params(**kw)
+    with pytest.raises(ParameterError, match="scenario"):
+        SimEnv("nowhere")
+    with pytest.raises(ParameterError, match="n_vehicles"):
+        SimEnv("sparse", n_vehicles=float("nan"))
+    with pytest.raises(ParameterError, match="n_lanes"):
+        SimEnv("sparse", n_vehicles=4, n_lanes=7)
 
 
 @pytest.mark.slow
-def test_sim_env_executes_action_and_no_retrace():
-    import chex
-
+def test_sim_env_reset():
     env = SimEnv("sparse", n_vehicles=4)
-    p = env.default_params(max_steps=3)
+    p = env.default_params
     obs, st = jax.jit(env.reset)(jax.random.PRNGKey(1), p)
-    assert obs.shape == (env.obs_size,)
-    step = jax.jit(chex.assert_max_traces(env.step, n=1))
-    v0 = float(st.sim.x[0, 0])
-    rs = []
-    for k in range(3):
-        obs, st, r, done, info = step(jax.random.PRNGKey(k), st, jnp.int32(1), p)  # accelerate
-        rs.append(float(r))
-        if k < 2:
-            assert int(info["executed_action"]) == 1 or int(info["executed_action"]) == 0
-            assert float(info["speed"]) > v0
-    assert bool(done)  # max_steps reached -> auto-reset
-    assert int(st.step) == 0
-    assert np.all(np.isfinite(np.asarray(obs)))
+    assert obs.shape == (13,) and env.observation_space(p).contains(np.asarray(obs))
+    assert bool(st.sim.valid[0]) and int(st.step) == 0
+    np.testing.assert_allclose(float(obs[12]), float(st.sim.x[0, 0]) / float(p.sim.hv_v_max), rtol=1e-6)
+    lane = int(st.sim.lane[0])
+    assert float(obs[8]) == lane / 4
 
 
-def test_gymnasium_wrapper():
-    gym_mod = pytest.importorskip("gymnasium")
-    from jaxdrive.gym import JaxdriveGymEnv
-
-    e = JaxdriveGymEnv()
-    assert isinstance(e, gym_mod.Env)
-    obs, info = e.reset(seed=3)
-    assert e.observation_space.contains(obs)
-    obs, r, term, trunc, info = e.step(0)
-    assert isinstance(r, float) and obs.shape == e.observation_space.shape
-    with pytest.raises(ValueError):
-        e.step(7)
+@pytest.mark.slow
+def test_sim_env_rewards_executed_action_and_time_limit():
+    env = SimEnv("fig14-brake", n_vehicles=6)
+    p = env.make_params(max_steps=2)
+    obs, st = jax.jit(env.reset)(jax.random.PRNGKey(1), p)
+    step_env = jax.jit(chex.assert_max_traces(env.step_env, n=1))
+    # HV in lane 1 with a truck beside it on the right: a right turn is vetoed, maintain is executed
+    assert float(obs[4]) == 1.0  # R occupied
+    obs, st, r, term, info = step_env(jax.random.PRNGKey(0), st, jnp.int32(4), p)
+    assert int(info["executed_action"]) == 0
+    # reward of maintain (w = 0, tailgate weight 0 in w1), not of the requested right turn (-0.05 - 0.15)
+    assert float(r) == 0.0 and not bool(info["accident"])
+    assert not bool(term) and not bool(info["truncated"])
+    obs, st, r, term, info = step_env(jax.random.PRNGKey(1), st, jnp.int32(0), p)
+    assert bool(info["truncated"]) and not bool(term) and int(st.step) == 2
+    assert env.observation_space(p).contains(np.asarray(obs))

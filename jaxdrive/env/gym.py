@@ -164,6 +164,11 @@ class JaxdriveEnv(_Render, gymnasium.Env):
             self.render()
         return obs, float(r), bool(term), bool(trunc), info
 
+    @property
+    def state(self):
+        """The functional environment's current state (a pytree on the device)."""
+        return self._state
+
     def render(self):
         if self.render_mode is None or self._state is None:
             return None
