@@ -324,10 +324,11 @@ def default_score(out: dict) -> np.ndarray:
 
 # ----------------------------------------------------------------------------------- streaming statistics
 
-def _wq(x, w, q, axis=-1):
+def weighted_quantile(x, w, q, axis=-1):
     """Weighted inverted-CDF quantile along ``axis`` (x, w broadcast; vectorised for scipy.stats.bootstrap)."""
-    x = np.moveaxis(np.asarray(x, float), axis, -1)
-    w = np.broadcast_to(np.moveaxis(np.asarray(w, float), axis, -1), x.shape)
+    x = np.asarray(x, float)
+    w = np.moveaxis(np.broadcast_to(np.asarray(w, float), x.shape), axis, -1)
+    x = np.moveaxis(x, axis, -1)
     o = np.argsort(x, axis=-1)
     xs, ws = np.take_along_axis(x, o, -1), np.take_along_axis(w, o, -1)
     cw = np.cumsum(ws, -1)
@@ -485,10 +486,13 @@ class Accumulator:
             out[name] = {"strata": rows, "post_stratified": ps}
         return out
 
-    def distributions(self, seed: int) -> dict:
+    def distributions(self, seed: int, qs=(0.01, 0.05, 0.5), boot: int = 4000) -> dict:
+        """Quantiles of min TTC / min gap / peak deceleration (weighted to the nominal) with percentile-bootstrap
+        95% intervals (scipy.stats.bootstrap on the first ``boot`` reservoir scenes, a hash-random subset)."""
         from scipy.stats import bootstrap
 
         out = {}
+        qs = np.asarray(qs)
         for k in ("min_ttc", "min_gap", "peak_decel"):
             x, w = self.res[k], self.res["w"]
             m = np.isfinite(x)
@@ -496,18 +500,20 @@ class Accumulator:
                 out[k] = None
                 continue
             x, w = x[m], w[m]
-            qs = {}
-            for q in (0.01, 0.05, 0.5):
-                est = float(_wq(x, w, q))
-                if np.ptp(x) > 0:
-                    ci = bootstrap((np.arange(len(x)),), lambda i, axis=-1, q=q, x=x, w=w: _wq(x[i], w[i], q, axis),
-                                   n_resamples=499, method="percentile", vectorized=True,
-                                   rng=np.random.default_rng(seed)).confidence_interval
-                    lo, hi = float(ci.low), float(ci.high)
-                else:
-                    lo = hi = est
-                qs[f"p{int(round(q * 100)):02d}"] = {"estimate": est, "low": lo, "high": hi}
-            out[k] = {"quantiles": qs, "sample": int(m.sum()), "finite_fraction": float(m.mean()),
+            est = np.array([weighted_quantile(x, w, q) for q in qs])
+            xb, wb = x[:boot], w[:boot]
+            if np.ptp(xb) > 0 and len(xb) > 2:
+                stat = lambda i, axis=-1, xb=xb, wb=wb: np.stack(
+                    [weighted_quantile(xb[i], wb[i], q, axis) for q in qs])
+                ci = bootstrap((np.arange(len(xb)),), stat, n_resamples=499, method="percentile", vectorized=True,
+                               rng=np.random.default_rng(seed)).confidence_interval
+                lo, hi = np.asarray(ci.low), np.asarray(ci.high)
+            else:
+                lo = hi = est
+            out[k] = {"quantiles": {f"p{int(round(q * 100)):02d}": {"estimate": float(e), "low": float(a),
+                                                                     "high": float(b)}
+                                    for q, e, a, b in zip(qs, est, lo, hi)},
+                      "sample": int(m.sum()), "finite_fraction": float(m.mean()),
                       "method": "weighted quantiles of a hash-selected reservoir, percentile bootstrap 95%"}
         return out
 
