@@ -110,7 +110,7 @@ def check_output_path(name: str, path, kind: str = "file", suffixes=None):
             os.close(fd)
             os.unlink(tmp)
         except OSError as e:
-            raise UsageError(f"{name}: {str(probe)!r} is not writable ({e.strerror})") from None
+            raise UsageError(f"{name}: cannot create files in {str(probe)!r} ({e.strerror})") from None
         try:
             name_max = os.pathconf(probe, "PC_NAME_MAX")
         except (OSError, ValueError):

@@ -78,7 +78,7 @@ def test_cli_without_command_prints_help(capsys):
     (lambda d: d / "f.txt", "dir", None, "is not a directory"),
     (lambda d: d / "x.jpg", "file", (".png", ".pdf"), "must end in one of .png, .pdf"),
     (lambda d: d / "x", "file", (".png",), "must end in one of .png"),
-    (lambda d: "/proc/jaxdrive-test/x.png", "file", None, "not writable"),
+    (lambda d: "/proc/jaxdrive-test/x.png", "file", None, "cannot create files in '/proc'"),
     (lambda d: d / ("a" * 300 + ".png"), "file", None, "too long"),
     (lambda d: str(d / "x") + "\x00.png", "file", None, "NUL"),
     (lambda d: "/dev/null", "file", None, "not a regular file"),
@@ -149,7 +149,8 @@ def test_full_stdout_one_line_and_nonzero(monkeypatch, capsys):
     err = capsys.readouterr().err
     assert err.strip() == "jaxdrive plan: error: cannot write to standard output: No space left on device"
     assert cli.main(["plan", "--help"]) == cli.EXIT_IO
-    assert capsys.readouterr().err.strip() == "jaxdrive: error: cannot write to standard output: No space left on device"
+    err = capsys.readouterr().err
+    assert err.strip() == "jaxdrive: error: cannot write to standard output: No space left on device"
 
 
 def test_other_os_errors_keep_their_traceback(monkeypatch):
