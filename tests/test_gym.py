@@ -164,7 +164,10 @@ def test_sb3_check_env():
     from stable_baselines3.common.env_checker import check_env
 
     check_env(gymnasium.make("jaxdrive/Grid-v0").unwrapped, warn=True)
-    del sb3
+    model = sb3.DQN("MlpPolicy", gymnasium.make("jaxdrive/Grid-v0", max_steps=20), learning_starts=50, seed=0)
+    model.learn(200)  # SB3 drives the env through reset/step with its own action arrays
+    a, _ = model.predict(np.zeros(12, np.float32), deterministic=True)
+    assert 0 <= int(a) < 5
 
 
 @pytest.mark.slow
