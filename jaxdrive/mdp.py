@@ -174,7 +174,8 @@ def solve_batch(weights, gamma, n_lanes: int):
     import jax.numpy as jnp
 
     with jax.enable_x64(True):
-        q, opt, reach = _solve_batched(n_lanes)(jnp.asarray(weights, jnp.float64), jnp.asarray(gamma, jnp.float64))
+        _, q, opt, reach = _solve_batched(n_lanes)(jnp.asarray(weights, jnp.float64),
+                                                   jnp.asarray(gamma, jnp.float64))
         q, opt, reach = jax.device_get((q, opt, reach))
     return np.asarray(q), np.asarray(opt), np.asarray(reach)[0]
 
@@ -190,7 +191,7 @@ def _solve_batched(n_lanes):
     if n_lanes not in _SOLVERS:
         def one(w, g):
             ql = QL.value_iteration(w, g, n_lanes, VI_MAX_ITERS, tol=VI_TOL)
-            return QL.project_exact(ql, n_lanes, rtol=1e-9)
+            return (ql, *QL.project_exact(ql, n_lanes, rtol=1e-9))
 
         _SOLVERS[n_lanes] = jax.jit(jax.vmap(one))
     return _SOLVERS[n_lanes]
@@ -201,18 +202,15 @@ def solve(style="overtaking", weights=None, n_lanes=5, gamma=0.5) -> SolveResult
     import jax
     import jax.numpy as jnp
 
-    from jaxdrive.kernels import qlearning as QL
-
     w = style_weights(style, weights)
     n_lanes = check_n_lanes(n_lanes)
     gamma = check_hyper(gamma=gamma)["gamma"]
     with jax.enable_x64(True):
-        ql = QL.value_iteration(jnp.asarray(w, jnp.float64), jnp.float64(gamma), n_lanes, VI_MAX_ITERS, tol=VI_TOL)
-        q, opt, reach = QL.project_exact(ql, n_lanes, rtol=1e-9)
-        q, opt, ql, reach = jax.device_get((q, opt, ql, reach))
+        ql, q, opt, reach = _solve_batched(n_lanes)(jnp.asarray(w[None], jnp.float64),
+                                                    jnp.asarray([gamma], jnp.float64))
+        ql, q, opt, reach = (np.asarray(x)[0] for x in jax.device_get((ql, q, opt, reach)))
     policy = np.argmax(q, axis=-1).astype(np.int32)
-    return SolveResult(np.asarray(q), np.asarray(opt), np.asarray(ql), policy, failing_states(policy),
-                       np.asarray(reach))
+    return SolveResult(q, opt, ql, policy, failing_states(policy), reach)
 
 
 def failing_states(policy) -> dict:

@@ -211,8 +211,14 @@ def value_iteration(weights, gamma, n_lanes: int, iters: int = 200, tol=None):
     w = jnp.asarray(weights)
     ln, bn, bad, fam, b = expected_model(n_lanes)
     a = jnp.arange(T.N_ACTIONS)[None, None, :]
-    r = jnp.stack([jnp.tensordot(T.features(b, fam, a, k).transpose(1, 2, 3, 0).astype(w.dtype), w, 1)
-                   for k in range(3)])  # (3, n, 256, 5)
+    def rew(k):  # Σ_f w_f Φ_f summed in a fixed order: the same bits batched or not
+        phi = T.features(b, fam, a, k).astype(w.dtype)
+        r = phi[0] * w[..., 0]
+        for f in range(1, T.N_FEATURES):
+            r = r + phi[f] * w[..., f]
+        return r
+
+    r = jnp.stack([rew(k) for k in range(3)])  # (3, n, 256, 5)
     keep = (~bad).astype(w.dtype)
 
     def sweep(q):
@@ -275,7 +281,7 @@ def policy_agreement(q, visits, optimal, reachable):
 
 
 def greedy_return(q, params, seeds, n_steps: int, n_lanes: int):
-    """Mean undiscounted return Σ wᵀΦ of the greedy policy of ``q`` over fixed episodes (one per seed).
+    """Undiscounted returns Σ wᵀΦ (one per seed) of the greedy policy of ``q`` on fixed episodes.
 
     Each episode starts from the reset of its seed and runs until an accident, ``params.episode_len`` or
     ``n_steps`` steps (static). Greedy ties are broken uniformly by the seed's words; same seeds ⇒ same episodes
@@ -306,7 +312,7 @@ def greedy_return(q, params, seeds, n_steps: int, n_lanes: int):
         c0 = (occ, lane, jnp.bool_(True), jnp.float32(0.0))
         return jax.lax.scan(body, c0, jnp.arange(n_steps, dtype=jnp.int32))[0][3]
 
-    return jnp.mean(jax.vmap(episode)(seeds))
+    return jax.vmap(episode)(seeds)
 
 
 def train_learner(key, params, optimal, reachable, eval_seeds, n_envs: int, segments: tuple, n_lanes: int,
@@ -314,25 +320,25 @@ def train_learner(key, params, optimal, reachable, eval_seeds, n_envs: int, segm
     """One learner from ``key``: ``init_learner`` then training in segments, a learning-curve point after each.
 
     ``segments`` (static) = (k, n_full, rem): n_full segments of k steps then one of rem (0: none); a curve
-    point (agreement on visited, on all states, greedy return) follows every segment. Identical to
-    ``init_learner`` + ``train_steps`` of the same total, bit for bit. vmap over (key, params, optimal) for
-    a sweep. Returns (LearnerState, curves (n_points, 3) float32).
+    point follows every segment: the ``policy_agreement`` counts (n_points, 4) int32 and the greedy returns on
+    the ``eval_seeds`` episodes (n_points, M) float32 (ratios and means are left to the host, so no float
+    reduction depends on the batch). Identical to ``init_learner`` + ``train_steps`` of the same total, bit
+    for bit. vmap over (key, params, optimal) for a sweep. Returns (LearnerState, counts, returns).
     """
     k, n_full, rem = segments
     st = init_learner(key, n_envs, params, n_lanes)
 
     def point(st):
-        okv, nv, oka, na = policy_agreement(st.q, st.visits, optimal, reachable)
-        f = jnp.float32
-        return jnp.stack([okv.astype(f) / jnp.maximum(nv, 1).astype(f), oka.astype(f) / na.astype(f),
-                          greedy_return(st.q, params, eval_seeds, eval_steps, n_lanes)])
+        counts = jnp.stack(policy_agreement(st.q, st.visits, optimal, reachable))
+        return counts, greedy_return(st.q, params, eval_seeds, eval_steps, n_lanes)
 
     def seg(st, _):
         st = train_steps(st, params, k, n_lanes, bootstrap)
         return st, point(st)
 
-    st, curves = jax.lax.scan(seg, st, None, length=n_full)
+    st, (counts, rets) = jax.lax.scan(seg, st, None, length=n_full)
     if rem:
         st = train_steps(st, params, rem, n_lanes, bootstrap)
-        curves = jnp.concatenate([curves, point(st)[None]], 0)
-    return st, curves
+        c, r = point(st)
+        counts, rets = jnp.concatenate([counts, c[None]], 0), jnp.concatenate([rets, r[None]], 0)
+    return st, counts, rets

@@ -1,0 +1,36 @@
+"""`jaxdrive sweep`: many Q-learners trained in one compiled call per chunk, each certified (issue 12)."""
+
+from __future__ import annotations
+
+import json
+import sys
+
+HELP = "policy sweep: train and certify many Q-learners over the axes of a JSON/TOML spec"
+
+
+def add_arguments(p):
+    p.add_argument("spec", metavar="SPEC", help="sweep spec (.json or .toml): axes and how to cover them")
+    p.add_argument("--out", required=True, help="output folder (results.parquet/.csv, curves.*, policies.npy, "
+                                                "figures/, chunks/ checkpoints)")
+    p.add_argument("--resume", action="store_true", help="continue a killed sweep from its chunk checkpoints")
+    p.add_argument("--no-figures", action="store_true", help="skip the figures")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON line")
+
+
+def run(args) -> int:
+    from jaxdrive import io, sweep
+
+    spec = sweep.load_spec(args.spec)
+    summary = sweep.run_sweep(spec, args.out, resume=args.resume, progress=True)
+    if not args.no_figures:
+        from jaxdrive import sweep_plots
+
+        summary["figures"] = sweep_plots.sweep_figures(args.out)
+    if args.json:
+        print(json.dumps(io.to_jsonable(summary)))
+    else:
+        a = summary["agreement_with_exact"]
+        print(f"{summary['n_learners']} learners in {summary['wall_seconds']:.1f} s; agreement with exact "
+              f"{a['mean']:.4f} (min {a['min']:.4f}); {summary['learners_with_zero_style_failures']} with 0 "
+              f"style failures; wrote {args.out}", file=sys.stdout)
+    return 0

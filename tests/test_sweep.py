@@ -1,0 +1,170 @@
+"""`jaxdrive sweep` (issue 12): spec parsing, row order, bit-for-bit agreement with `jaxdrive train`,
+independence from chunk/device mates, batched value iteration, no recompiles, clear errors before work."""
+
+import itertools
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from jaxdrive import cli, mdp, sweep
+
+W1 = [0.075, -0.625, 0, -0.05, -0.05, 0, 0.05, 0, -0.15]
+W2 = [0.05, -0.5, 0, -0.025, -0.025, 0, 0.025, 0.225, -0.15]
+# the issue's example spec, sized down (steps / envs) so that the suite stays fast
+EXAMPLE = {"style": "overtaking", "steps": 20, "envs": 32, "curve_every": 10, "eval_episodes": 4,
+           "axes": {"weights": [W1, W2], "alpha": [0.75], "seed": [0, 1]}}
+TOML = """style = "overtaking"
+steps = 20
+envs = 32
+curve_every = 10
+eval_episodes = 4
+[axes]
+weights = [[0.075, -0.625, 0, -0.05, -0.05, 0, 0.05, 0, -0.15],
+           [0.05, -0.5, 0, -0.025, -0.025, 0, 0.025, 0.225, -0.15]]
+alpha = [0.75]
+seed = [0, 1]
+"""
+
+
+def test_example_spec_json_toml_rows_and_bit_for_bit_with_train(tmp_path):
+    (tmp_path / "s.json").write_text(json.dumps(EXAMPLE))
+    (tmp_path / "s.toml").write_text(TOML)
+    a, b = sweep.load_spec(tmp_path / "s.json"), sweep.load_spec(tmp_path / "s.toml")
+    assert a.raw == b.raw and a.n_learners == 4
+    s = sweep.run_sweep(a, tmp_path / "out", progress=False)
+    assert s["complete"] and s["n_learners"] == 4
+    t = pq.read_table(tmp_path / "out" / "results.parquet").to_pydict()
+    rows = list(itertools.product(range(2), [0.75], [0, 1]))  # itertools.product order, last axis fastest
+    assert [(w, al, sd) for w, al, sd in zip(t["weights_index"], t["alpha"], t["seed"])] == rows
+    pol = np.load(tmp_path / "out" / "policies.npy")
+    assert pol.shape == (4, 3, 320) and pol.dtype.kind == "i"
+    csv = (tmp_path / "out" / "results.csv").read_text().splitlines()[0]
+    assert "agreement_with_exact" in csv
+    for i, (w, _, seed) in enumerate(rows):
+        r = mdp.train(weights=[W1, W2][w], steps=20, envs=32, seed=seed, progress=False)
+        m = r.metrics
+        np.testing.assert_array_equal(pol[i], m["policy"])
+        assert t["agreement_with_exact"][i] == m["agreement_with_exact"]
+        assert t["visited_states"][i] == m["visited_states"] and t["episodes"][i] == m["episodes"]
+        assert [t[f"fail_{p}"][i] for p in sweep.PREDICATES] == [m["behaviour_failures"][p] for p in sweep.PREDICATES]
+        assert t["style_failures"][i] == m["style_failures"]  # overtaking predicates for both weight rows
+    curves = pq.read_table(tmp_path / "out" / "curves.parquet").to_pydict()
+    assert len(curves["learner"]) == 4 * 2 and curves["steps"][:2] == [10, 20]
+    # the last curve point is the final policy: its agreement equals the table's
+    assert np.asarray(curves["agreement_with_exact"])[1::2].tolist() == t["agreement_with_exact"]
+
+
+def test_q_tables_equal_train_and_chunk_mates_do_not_matter(tmp_path):
+    spec = sweep.load_spec({**EXAMPLE, "axes": {"mix": {"styles": ["overtaking", "tailgating"],
+                                                       "values": [0, 0.5]}, "gamma": [0.5, 0.8]}})
+    idx = np.arange(spec.n_learners)
+    full = sweep.run_chunk(spec, (5, 32, "expected"), sweep.learner_configs(spec, idx))
+    one = sweep.run_chunk(spec, (5, 32, "expected"), sweep.learner_configs(spec, idx[[3]]))
+    for k in ("q", "policy", "counts", "returns", "fails", "episodes"):
+        np.testing.assert_array_equal(full[k][3], one[k][0])
+    cfg = sweep.learner_configs(spec, idx)
+    w = 0.5 * np.asarray(W1) + 0.5 * np.asarray(W2)  # mix 0.5, gamma 0.8 (row 1 × 2 + 1)
+    np.testing.assert_allclose(cfg["weights"][3], w, rtol=0, atol=1e-15)
+    assert cfg["gamma"][3] == 0.8
+    r = mdp.train(weights=cfg["weights"][3].tolist(), steps=20, envs=32, seed=0, gamma=0.8, progress=False,
+                  evaluate_policy=False)
+    np.testing.assert_array_equal(full["q"][3], r.q)
+
+
+def test_resume_and_chunk_size_give_identical_results(tmp_path):
+    spec = {**EXAMPLE, "chunk": 1}
+    part = sweep.run_sweep(spec, tmp_path / "a", progress=False, max_chunks=2)
+    assert not part["complete"] and part["chunks_done"] == 2
+    assert sweep.run_sweep(spec, tmp_path / "a", resume=True, progress=False)["complete"]
+    sweep.run_sweep(EXAMPLE, tmp_path / "b", progress=False)  # one chunk of 4
+    np.testing.assert_array_equal(np.load(tmp_path / "a" / "policies.npy"), np.load(tmp_path / "b" / "policies.npy"))
+    ta = pq.read_table(tmp_path / "a" / "results.parquet").to_pydict()
+    tb = pq.read_table(tmp_path / "b" / "results.parquet").to_pydict()
+    assert ta == tb
+    (tmp_path / "a" / "chunks" / "g000_c000001.npz").write_bytes(b"garbage")
+    with pytest.raises(Exception, match="g000_c000001.npz"):
+        sweep.run_sweep(spec, tmp_path / "a", resume=True, progress=False)
+
+
+def test_batched_value_iteration_equals_single_solve():
+    ws = np.asarray([W1, W2, [0.1, -0.3, 0.05, -0.2, 0.1, 0.02, 0.3, -0.1, -1.0]])
+    gs = np.asarray([0.5, 0.9, 0.2])
+    for n_lanes in (3, 5):
+        q, opt, reach = mdp.solve_batch(ws, gs, n_lanes)
+        for i in range(3):
+            s = mdp.solve(weights=ws[i].tolist(), gamma=float(gs[i]), n_lanes=n_lanes)
+            np.testing.assert_array_equal(q[i], s.q)
+            np.testing.assert_array_equal(opt[i], s.optimal)
+            np.testing.assert_array_equal(reach, s.reachable)
+
+
+def test_traced_values_do_not_recompile():
+    spec = sweep.load_spec(EXAMPLE)
+    idx = np.arange(4)
+    sweep.run_chunk(spec, (5, 32, "expected"), sweep.learner_configs(spec, idx))
+    n = sweep.TRACES["train"]
+    other = sweep.load_spec({**EXAMPLE, "axes": {"weights": [W2, W1], "alpha": [0.3], "gamma": [0.7],
+                                                 "epsilon": [0.2], "tv_probs": [[1, 1, 1, 1, 1]],
+                                                 "init_density": [0.1], "episode_len": [150], "seed": [3, 4]}})
+    sweep.run_chunk(other, (5, 32, "expected"), sweep.learner_configs(other, idx))
+    assert sweep.TRACES["train"] == n
+
+
+@pytest.mark.parametrize("axes, word", [
+    ({"speed": [1]}, "unknown axis"),
+    ({"alpha": []}, "axes.alpha"),
+    ({"alpha": {"grid": [0.9, 0.1], "num": 3}}, "axes.alpha"),
+    ({"weights": [["a", 0, 0, 0, 0, 0, 0, 0, 0]]}, "weights.accelerate"),
+    ({"gamma": [0.5, 1.0]}, "gamma"),
+    ({"seed": {"range": [0, 200]}, "alpha": {"grid": [0.1, 1], "num": 600}}, "max_learners"),
+    ({"mix": {"styles": ["overtaking", "tailgating"], "values": [1.5]}}, "axes.mix"),
+])
+def test_bad_specs_are_clear_errors_before_work(tmp_path, capsys, axes, word):
+    (tmp_path / "s.json").write_text(json.dumps({**EXAMPLE, "axes": axes}))
+    assert cli.main(["sweep", str(tmp_path / "s.json"), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert word in err and "Traceback" not in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_unwritable_out_and_bad_files(tmp_path, capsys):
+    (tmp_path / "s.json").write_text(json.dumps(EXAMPLE))
+    (tmp_path / "file").write_text("x")
+    assert cli.main(["sweep", str(tmp_path / "s.json"), "--out", str(tmp_path / "file" / "o")]) == 2
+    assert cli.main(["sweep", str(tmp_path / "s.json"), "--out", ""]) == 2
+    (tmp_path / "bad.toml").write_text("steps = = 3")
+    assert cli.main(["sweep", str(tmp_path / "bad.toml"), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "--out" in err and "bad.toml" in err and "Traceback" not in err
+
+
+_CHILD = """
+import json, sys
+import jax
+import numpy as np
+from jaxdrive import sweep
+assert jax.local_device_count() == 2
+spec = json.loads(sys.argv[1])
+s = sweep.run_sweep(spec, sys.argv[2], progress=False)
+print(json.dumps({"devices": s["devices"]}))
+"""
+
+
+@pytest.mark.slow
+def test_two_host_devices_give_the_same_rows(tmp_path):
+    spec = {**EXAMPLE, "axes": {"weights": [W1, W2], "seed": [0, 1, 2]}}
+    sweep.run_sweep(spec, tmp_path / "one", progress=False)
+    env = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"}
+    p = subprocess.run([sys.executable, "-c", _CHILD, json.dumps(spec), str(tmp_path / "two")], env=env,
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert json.loads(p.stdout.strip().splitlines()[-1])["devices"] == 2
+    np.testing.assert_array_equal(np.load(tmp_path / "one" / "policies.npy"),
+                                  np.load(tmp_path / "two" / "policies.npy"))
+    assert (pq.read_table(tmp_path / "one" / "results.parquet").to_pydict()
+            == pq.read_table(tmp_path / "two" / "results.parquet").to_pydict())
