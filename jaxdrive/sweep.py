@@ -622,3 +622,30 @@ def run_sweep(spec, out_dir, resume: bool = False, progress: bool = True, max_ch
                    wall_seconds=time.perf_counter() - t0, out=str(writer.out))
     io.write_json(writer.out / "summary.json", summary)
     return summary
+
+
+def axis_column(ax: Axis) -> str:
+    """The results-table column that carries an axis's value."""
+    if ax.name in ("weights", "tv_probs"):
+        return f"{ax.name}_index"
+    if ax.name == "mix":
+        return f"mix_{ax.styles[-1]}"
+    if ax.name.startswith("weights."):
+        return "w_" + ax.name.split(".", 1)[1]
+    if ax.name.startswith("tv_probs."):
+        return "tv_" + ax.name.split(".", 1)[1]
+    return ax.name
+
+
+def load_results(out_dir) -> tuple:
+    """(spec, results table as dict of arrays, curves as dict of arrays) of a finished sweep folder."""
+    import pyarrow.parquet as pq
+
+    out = Path(out_dir)
+    try:
+        spec = load_spec(json.loads((out / "spec.json").read_text())["spec"])
+        res = {k: np.asarray(v) for k, v in pq.read_table(out / "results.parquet").to_pydict().items()}
+        cur = {k: np.asarray(v) for k, v in pq.read_table(out / "curves.parquet").to_pydict().items()}
+    except (OSError, ValueError, KeyError) as e:
+        raise UsageError(f"{str(out)!r} is not a finished sweep folder ({type(e).__name__}: {e})") from None
+    return spec, res, cur
