@@ -1,0 +1,124 @@
+"""Safety-campaign throughput: scene-seconds per wall-second of `jaxdrive safety` (naive, default fidelity:
+rolling single-track, RK4, dt = 10 ms, 16 vehicle slots) at 4096 scenes, against the raw batched simulator on
+the same scenes and, when highway-env is importable, a highway-env loop over scenes at matched frequency
+(simulation 100 Hz, policy 1 Hz, same seconds per scene). Compile time is reported separately.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+
+def bench_campaign(scenes, seconds, chunk):
+    """Full campaign pipeline (sampling, simulator, Parquet parts, statistics), compile excluded by a warm-up."""
+    from jaxdrive import safety
+    from jaxdrive import scenario_dist as sd
+
+    dist = sd.preset("random-traffic")
+    runner = safety.SimRunner(None, dist, seconds, chunk)
+    tmp = tempfile.mkdtemp(prefix="bench_safety_")
+    try:
+        t0 = time.perf_counter()
+        safety.run_campaign(dist, f"{tmp}/warm", runner=runner, scenes=chunk, seconds=seconds, chunk=chunk,
+                            progress=False, report=False)
+        compile_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        res = safety.run_campaign(dist, f"{tmp}/run", runner=runner, scenes=scenes, seconds=seconds, chunk=chunk,
+                                  seed=1, progress=False, report=False)
+        wall = time.perf_counter() - t0
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return scenes * seconds / wall, {"compile_s": round(compile_s, 1), "wall_s": round(wall, 2), "seconds": seconds,
+                                     "chunk": chunk, "collisions": res["collisions"]}
+
+
+def bench_sim(scenes, seconds, chunk):
+    """The same scenes through one compiled sim call per chunk (no sampling, Parquet or statistics)."""
+    import jax
+
+    from jaxdrive import safety, sim
+    from jaxdrive import scenario_dist as sd
+
+    dist = sd.preset("random-traffic")
+    runner = safety.SimRunner(None, dist, seconds, chunk)
+    f = sim.compiled(runner.cfg, seconds, True, min(chunk, sim.CHUNK))
+    idx = np.arange(chunk)
+    keys, scene = runner.scenes(dist.sample(1, 0, idx), sd.scene_seed(1, 0, idx))
+    args = (keys, scene, runner.sc.params, runner.sc.road, runner.q)
+    t0 = time.perf_counter()
+    jax.block_until_ready(f(*args))
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for _ in range(-(-scenes // chunk)):
+        jax.block_until_ready(f(*args))
+    wall = time.perf_counter() - t0
+    return scenes * seconds / wall, {"compile_s": round(compile_s, 1), "wall_s": round(wall, 2), "seconds": seconds}
+
+
+def bench_highway_env(scenes, seconds, budget_s):
+    """highway-fast-v0 with IDLE actions, one episode per scene of ``seconds`` at 100 Hz / 1 Hz; stops after
+    ``budget_s`` and reports the scenes it ran."""
+    try:
+        import gymnasium as gym
+        import highway_env  # noqa: F401
+    except ImportError:
+        return None
+    env = gym.make("highway-fast-v0")
+    env.unwrapped.configure({"simulation_frequency": 100, "policy_frequency": 1, "duration": seconds})
+    t0 = time.perf_counter()
+    done = 0
+    for s in range(scenes):
+        env.reset(seed=s)
+        for _ in range(seconds):
+            _, _, term, trunc, _ = env.step(1)
+            if term or trunc:
+                break
+        done += 1
+        if time.perf_counter() - t0 > budget_s:
+            break
+    wall = time.perf_counter() - t0
+    cfg = env.unwrapped.config
+    return done * seconds / wall, {"scenes_run": done, "wall_s": round(wall, 2), "seconds": seconds,
+                                   "simulation_frequency": cfg["simulation_frequency"],
+                                   "policy_frequency": cfg["policy_frequency"], "vehicles": cfg["vehicles_count"] + 1,
+                                   "note": "crashed episodes end early (counted as full scenes)"}
+
+
+def main(argv=None):
+    from jaxdrive import benchmark
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--scenes", type=int, default=None, help="default 4096 (quick 256)")
+    ap.add_argument("--seconds", type=int, default=None, help="simulated seconds per scene (default 60, quick 5)")
+    ap.add_argument("--chunk", type=int, default=512)
+    a = ap.parse_args(argv)
+    n = a.scenes or (256 if a.quick else 4096)
+    secs = a.seconds or (5 if a.quick else 60)
+    chunk = min(a.chunk, n)
+    out = sys.stderr if a.json else sys.stdout
+    results = []
+    per_s, extra = bench_campaign(n, secs, chunk)
+    results.append(benchmark.result("jax-campaign", n, per_s, **extra))
+    per_s, extra = bench_sim(n, secs, chunk)
+    results.append(benchmark.result("jax-sim", n, per_s, **extra))
+    hw = bench_highway_env(n, secs, 20.0 if a.quick else 120.0)
+    keys = {"scene_seconds_per_s": results[0]["per_s"], "campaign_overhead": results[1]["per_s"] / results[0]["per_s"]}
+    if hw is None:
+        print("highway-env not importable: peer skipped", file=out)
+    else:
+        results.append(benchmark.result("highway-env", n, hw[0], **hw[1]))
+        keys["highway_env_scene_seconds_per_s"] = hw[0]
+        keys["ratio_vs_highway_env"] = results[0]["per_s"] / hw[0]
+    benchmark.emit("scene_seconds", results, a.json, issue=13, bench="safety", scenes=n, seconds=secs, **keys)
+
+
+if __name__ == "__main__":
+    main()
