@@ -1,0 +1,77 @@
+"""Continuous highway traffic simulator of Section VI (SPEC.md §8): policy -> dynamic cells -> maneuver ->
+Algorithm-2 path -> speed / ORT control -> nonlinear single-track dynamics, for the HV and every TV.
+
+A package of small modules, each composing the kernels:
+
+- ``config``: static SimConfig (shapes, dt per vehicle mode, flags) and traced SimParams (batchable per scene)
+- ``design``: vehicle types (one VehicleParams batched along a type axis), gain schedules
+  (tracking.design_gains) and lane-change path tables; ``make_params``
+- ``state``: Scene, SimState, Metrics, Record, ``init_state``
+- ``scenes``: the safe-spawn rule, ``random_scene``, ``fixed_scene``
+- ``decide``: the decision instant (kernels.cells occupancy, the MDP's safety veto, maneuvers)
+- ``physics``: one block of control + vehicle steps (kernels.control, kernels.vehicle)
+- ``metrics``: collisions (kernels.geometry SAT), gaps, TTC, onsets; ``summarize``
+- ``rollout``: lax.scan over blocks and decisions, ``step_with_action``, batching, chunking, sharding
+
+Time structure: a *decision* every ``decision_period`` (1 s), then *blocks* of ``block_period`` (0.1 s:
+leaders, collisions and metrics) of *physics steps* of ``dt``. Vehicle model ``mode="rolling"`` (default,
+dt 10 ms) or ``"full"`` (wheel-speed state of eq. 25, dt 1 ms): ``config.default_dt``.
+
+Determinism: same key => bit-identical results whatever the batch size or chunking (the transcendental
+functions on the simulation path are lane-independent: kernels.tire.atan, control.wrap_pi, road's atan2).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxdrive.errors import ParameterError
+from jaxdrive.kernels import traffic
+from jaxdrive.kernels.geometry import box_corners, leaders, sat_overlap  # noqa: F401
+from jaxdrive.kernels.traffic import ACCELERATE, BRAKE, LEFT, MAINTAIN, RIGHT  # noqa: F401
+from jaxdrive.sim.config import DT_DEFAULT, DT_MAX, HV, SimConfig, SimParams, check_dt, default_dt, stack_params  # noqa: F401
+from jaxdrive.sim.decide import decide, hv_view, occupancy, safe_actions  # noqa: F401
+from jaxdrive.sim.design import (  # noqa: F401
+    GAIN_SPEEDS,
+    LC_KAPPAS,
+    MOTORCYCLE,
+    SEDAN,
+    TRUCK,
+    TYPE_NAMES,
+    TYPE_PROBS,
+    TYPE_TABLE,
+    VehicleTypes,
+    make_params,
+    vehicle_types,
+)
+from jaxdrive.sim.metrics import summarize  # noqa: F401
+from jaxdrive.sim.rollout import CHUNK, block, compiled, compiled_sharded, period, rollout, simulate, step_with_action  # noqa: F401
+from jaxdrive.sim.scenes import fixed_scene, random_scene, spawn_clear  # noqa: F401
+from jaxdrive.sim.state import Metrics, Record, Scene, SimState, init_state  # noqa: F401
+
+
+@functools.lru_cache(maxsize=8)
+def _overtaking_q_np(n_lanes: int):
+    from jaxdrive import mdp
+
+    return np.asarray(mdp.solve("overtaking", n_lanes=n_lanes).q, np.float32)
+
+
+def overtaking_q(n_lanes: int = 5):
+    """Exact optimal Q (3, 320, 5) of the overtaking weights w1 (jaxdrive.mdp.solve), float32."""
+    if isinstance(n_lanes, bool) or int(n_lanes) != n_lanes or not 2 <= int(n_lanes) <= 6:
+        raise ParameterError("n_lanes", "an integer in [2, 6] (MDP window)", n_lanes)
+    return jnp.asarray(_overtaking_q_np(int(n_lanes)))
+
+
+def check_q(q):
+    """Validate a Q table: shape (3, 320, 5), finite; returned as float32."""
+    a = np.asarray(q)
+    if a.shape != (3, traffic.N_STATES, traffic.N_ACTIONS):
+        raise ParameterError("policy Q", f"an array of shape (3, {traffic.N_STATES}, 5)", a.shape)
+    if not np.issubdtype(a.dtype, np.number) or not np.all(np.isfinite(a)):
+        raise ParameterError("policy Q", "finite numbers", "non-finite entries")
+    return jnp.asarray(a, jnp.float32)

@@ -1,0 +1,197 @@
+"""Static SimConfig (shapes, step counts, flags: changing one recompiles) and traced SimParams (every
+physical constant, rate, threshold and design table: one compiled function serves any values).
+
+SimParams can be batched per scene: stack instances along a leading axis (``stack_params``) and run them
+with ``rollout.compiled(..., batched_params=True)``, e.g. one traffic density, friction or TV-model mix
+per scene of a sweep.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import numpy as np
+
+from jaxdrive.errors import ParameterError, check_finite, check_int
+from jaxdrive.kernels import vehicle as veh
+from jaxdrive.params import pytree_dataclass
+
+HV = 0  # slot of the host vehicle
+INTEGRATORS = ("rk4", "heun")
+BEYOND_PEAK = ("literal", "saturate")
+# Physics step per vehicle mode [s]: the default and the RK4 stability bound (rolling rear wheel is stable
+# at 5-10 ms; the wheel-speed state of eq. (25) is stiff).
+DT_DEFAULT = {"rolling": 0.01, "full": 0.001}
+DT_MAX = {"rolling": 0.02, "full": 0.002}
+
+
+def default_dt(mode: str) -> float:
+    """The physics step used for a vehicle mode when none is given (the one rule of CLI, sim and env)."""
+    if mode not in DT_DEFAULT:
+        raise ParameterError("mode", f"one of {veh.MODES}", mode)
+    return DT_DEFAULT[mode]
+
+
+def check_dt(dt, mode: str) -> float:
+    """Validated physics step for ``mode``: in (0, DT_MAX[mode]]."""
+    hi = DT_MAX[mode] if mode in DT_MAX else default_dt(mode)
+    v = check_finite("dt", dt) if not isinstance(dt, str) else None
+    if v is None or not 0 < v <= hi:
+        raise ParameterError("dt", f"in (0, {hi:g}] s for mode {mode!r} (RK4 stability)", dt)
+    return v
+
+
+def _is_multiple(a, b):
+    r = a / b
+    return abs(r - round(r)) < 1e-6 and round(r) >= 1
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Static configuration. ``dt=None`` takes ``default_dt(mode)``."""
+
+    n_vehicles: int = 16  # HV + max TVs
+    dt: float | None = None  # physics step [s]
+    decision_period: float = 1.0  # [s]
+    block_period: float = 0.1  # leader / collision / metric period [s]
+    mode: str = "rolling"  # vehicle model, "rolling" | "full"
+    beyond_peak: str = "literal"  # magic formula beyond the peak slip (kernels.tire)
+    record: bool = False  # keep per-block snapshots for rendering
+    integrator: str = "rk4"  # "rk4" (kernels.vehicle.rk4_step) | "heun" (2-stage, half the cost)
+    spawn_tries: int = 8  # candidate draws per TV slot when placing a random scene
+
+    def __post_init__(self):
+        object.__setattr__(self, "n_vehicles", check_int("n_vehicles", self.n_vehicles, 2, 4096))
+        object.__setattr__(self, "spawn_tries", check_int("spawn_tries", self.spawn_tries, 1, 64))
+        if self.mode not in veh.MODES:
+            raise ParameterError("mode", f"one of {veh.MODES}", self.mode)
+        if self.integrator not in INTEGRATORS:
+            raise ParameterError("integrator", "'rk4' or 'heun'", self.integrator)
+        if self.beyond_peak not in BEYOND_PEAK:
+            raise ParameterError("beyond_peak", "'literal' or 'saturate'", self.beyond_peak)
+        object.__setattr__(self, "dt", default_dt(self.mode) if self.dt is None else check_dt(self.dt, self.mode))
+        for name in ("decision_period", "block_period"):
+            v = getattr(self, name)
+            if isinstance(v, (str, bool)) or not math.isfinite(float(v)) or not float(v) > 0:
+                raise ParameterError(name, "a finite number > 0 s", v)
+        if not _is_multiple(self.block_period, self.dt):
+            raise ParameterError("block_period", f"a whole multiple of dt = {self.dt:g} s", self.block_period)
+        if not _is_multiple(self.decision_period, self.block_period):
+            raise ParameterError("decision_period", f"a whole multiple of block_period = {self.block_period:g} s",
+                                 self.decision_period)
+
+    @property
+    def steps_per_block(self) -> int:
+        return int(round(self.block_period / self.dt))
+
+    @property
+    def blocks_per_decision(self) -> int:
+        return int(round(self.decision_period / self.block_period))
+
+
+_NESTED = ("ctrl", "tyre", "types")  # validated by their own classes
+
+
+@pytree_dataclass
+class SimParams:
+    """Traced simulator parameters. Scalars may be arrays with a leading scene axis (see module doc)."""
+
+    ctrl: Any = None  # params.ControllerParams
+    tyre: Any = None  # params.TyreParams
+    types: Any = None  # design.VehicleTypes: sedan, truck, motorcycle along a leading axis
+    gains_G: Any = None  # (3, n_v, 4) ORT feedback over design.GAIN_SPEEDS per type
+    gains_H: Any = None  # (3, n_v) ORT feedforward
+    lc_table: Any = None  # (n_k, M, 3) Algorithm-2 lateral offset / heading / curvature on a uniform grid
+    lc_len: Any = None  # (n_k,) longitudinal length of each path [m]
+    lc_kappa: Any = None  # (n_k,) kappa_bar of each path
+    type_probs: Any = None  # (3,) spawn type probabilities
+    tv_probs: Any = None  # (5,) MDP TV action probabilities
+    lane_width: float = 4.0  # the lane width the paths were planned for [m]
+    hv_headway: float = 1.2  # Delta T of eq. (3) [s]
+    tv_headway: float = 0.7  # Delta T of eq. (4) [s]
+    cell_dt: float = 1.0  # Delta t of eq. (4) (HV's view) [s]
+    tv_cell_dt: float = 3.0  # Delta t of the TVs' own (safety-filter) cells and of lane-change checks [s]
+    standstill_gap: float = 2.0  # gap at standstill of eq. (22) [m]
+    hv_v_max: float = 30.0  # HV's top set-point [m/s]
+    kappa_design: float = 0.1  # design kappa_bar of a lane change [1/m]
+    kappa_margin: float = 0.8  # kappa_bar <= margin mu g / V^2
+    lookahead: float = 30.0  # curvature-mode look-ahead [m]
+    kappa_threshold: float = 1e-3  # |kappa| below = straight [1/m]
+    spawn: float = 1.0  # 1 = TVs enter and leave around the HV, 0 = closed scene
+    tv_random: float = 1.0  # 1 = TVs draw random actions, 0 = TVs only maintain
+    spawn_prob: float = 0.5  # per free slot and decision
+    spawn_min: float = 90.0  # spawn distance range from the HV (ahead or behind) [m]
+    spawn_max: float = 170.0
+    spawn_margin: float = 5.0  # extra clearance of a new vehicle beyond its safe following distance [m]
+    spawn_decel: float = 2.5  # deceleration assumed to close a speed difference at spawn [m/s^2]
+    despawn: float = 200.0  # TVs further than this from the HV leave [m]
+    hv_hold: float = 1.0  # HV maneuver duration (= decision period) [s]
+    tv_maintain_hold: float = 3.0  # [s]
+    brake_hold: float = 1.0  # [s]
+    brake_light: float = -0.5  # brake light on below this commanded acceleration [m/s^2]
+    hard_brake: float = -4.0  # hard braking threshold [m/s^2]
+    lc_done_dist: float = 0.1  # lane change ends within this lateral error [m]
+    lc_done_angle: float = 0.0524  # ... and heading error [rad] (3 deg)
+    lc_timeout: float = 80.0  # a lane change not done this far past its path's end is force-closed [m]
+
+    def __post_init__(self):
+        vals = {}
+        for f in dataclasses.fields(self):
+            val = getattr(self, f.name)
+            if f.name in _NESTED or val is None or isinstance(val, jax.core.Tracer):
+                continue
+            try:
+                a = np.asarray(val, float)
+            except (TypeError, ValueError):
+                raise ParameterError(f"SimParams.{f.name}", "a finite number (or array)", val) from None
+            if isinstance(val, (str, bool)) or not np.all(np.isfinite(a)):
+                raise ParameterError(f"SimParams.{f.name}", "finite", val)
+            vals[f.name] = a
+        self._validate(vals)
+
+    def replace(self, **kw) -> SimParams:
+        """Copy with fields replaced (validated; unknown names are a ParameterError)."""
+        names = {f.name for f in dataclasses.fields(self)}
+        for k in kw:
+            if k not in names:
+                raise ParameterError(k, "a SimParams field", kw[k])
+        return dataclasses.replace(self, **kw)
+
+    @staticmethod
+    def _need(v, name, cond, requirement):
+        if name in v and not np.all(cond(v[name])):
+            a = v[name]
+            raise ParameterError(f"SimParams.{name}", requirement, a.item() if a.ndim == 0 else a.tolist())
+
+    def _validate(self, v):
+        for name in ("hv_headway", "tv_headway", "cell_dt", "tv_cell_dt", "hv_v_max", "kappa_design",
+                     "kappa_margin", "spawn_max", "despawn", "hv_hold", "tv_maintain_hold", "brake_hold",
+                     "lane_width", "lc_done_dist", "lc_done_angle", "spawn_decel", "lc_timeout"):
+            self._need(v, name, lambda x: x > 0, "> 0")
+        self._need(v, "standstill_gap", lambda x: x >= 0, ">= 0 m")
+        self._need(v, "spawn_margin", lambda x: x >= 0, ">= 0 m")
+        self._need(v, "hv_v_max", lambda x: x <= 40.0, "<= 40 m/s (gain schedule range)")
+        self._need(v, "spawn_prob", lambda x: (x >= 0) & (x <= 1), "in [0, 1]")
+        self._need(v, "spawn", lambda x: (x == 0) | (x == 1), "0 or 1")
+        self._need(v, "tv_random", lambda x: (x == 0) | (x == 1), "0 or 1")
+        self._need(v, "kappa_margin", lambda x: x <= 1, "<= 1 (kappa_bar within mu g / V^2)")
+        for name in ("type_probs", "tv_probs"):
+            self._need(v, name, lambda x: np.all(x >= 0) & np.all(np.abs(np.sum(x, -1) - 1) < 1e-5),
+                       "non-negative weights summing to 1 (make_params normalises)")
+        if "spawn_min" in v and "spawn_max" in v and not np.all(
+                (0 < v["spawn_min"]) & (v["spawn_min"] < v["spawn_max"])):
+            raise ParameterError("SimParams.spawn_min", "in (0, spawn_max)", v["spawn_min"].tolist())
+        if "despawn" in v and "spawn_max" in v and not np.all(v["despawn"] > v["spawn_max"]):
+            raise ParameterError("SimParams.despawn", "> spawn_max", v["despawn"].tolist())
+
+
+def stack_params(params_list) -> SimParams:
+    """Per-scene SimParams stacked along a leading axis (all built with the same table sizes)."""
+    import jax.numpy as jnp
+
+    if not params_list:
+        raise ParameterError("params_list", "a non-empty list of SimParams", params_list)
+    return jax.tree.map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *params_list)

@@ -1,0 +1,201 @@
+"""Decision instant (every SimConfig.decision_period): far TVs leave and free slots respawn, then every
+vehicle (HV first, a sequential scan so two vehicles never claim the same gap in the same instant) reads its
+dynamic cells (kernels.cells, eqs. 3-4), picks an MDP action (HV: greedy Q or an explicit action; TVs: the
+MDP's TV probabilities restricted to what their stricter cells allow), the cells' safety veto replaces an
+unsafe action by maintain, and the action starts a maneuver (SPEC.md §8): a speed set-point
+(kernels.control.speed_target) held for a while, or an Algorithm-2 lane change."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from jaxdrive import road as rd
+from jaxdrive.kernels import cells, traffic
+from jaxdrive.kernels import control as ctl
+from jaxdrive.kernels import vehicle as veh
+from jaxdrive.kernels.traffic import ACCELERATE, BRAKE, LEFT, MAINTAIN, RIGHT
+from jaxdrive.params import GRAVITY
+from jaxdrive.sim.config import HV, SimConfig, SimParams
+from jaxdrive.sim.physics import headways
+from jaxdrive.sim.scenes import draw_lane, draw_type, spawn_clear
+from jaxdrive.sim.state import SimState, vehicle_state
+
+
+def occupancy(i, s, v, length, headway, lanes, acc, valid, n_lanes, lane_i, cell_dt, brake_light=-0.5):
+    """Dynamic-cell occupancy (eqs. 3-4) of vehicle i's 3x3 block -> 8 neighbour bits (FL..BR, off-road 0).
+
+    Adapter over kernels.cells.occupancy: ego i is the "HV" of the grid (cell L = dT_i V_i + l_i, eq. 3);
+    every other valid vehicle j is a "TV" with its own headway dT_j, lanes min..max of ``lanes[j]`` (own,
+    target, measured), cell L_j = dT_j V_j + l_j + |dV| dt centred at s_j + dV dt / 2, extended backward by
+    its braking distance (-a_j) dt^2 / 2 when its brake light is lit (a_j < brake_light). A vehicle in the
+    ego's own lane in the middle row counts as front (ahead) or back (behind).
+    """
+    N = s.shape[0]
+    W = 1.0  # lanes are passed as indices: ego "d" = lane centre in lane-width units
+    brake = acc < brake_light
+    tvs = cells.Vehicles(s=s, d=jnp.zeros_like(s), v=v, length=length, width=jnp.zeros_like(s),
+                         signal=jnp.zeros_like(s), brake=brake.astype(s.dtype))
+    ego = cells.Vehicles(s=s[i], d=lane_i + 0.5, v=v[i], length=length[i], width=0.0, signal=0.0, brake=0.0)
+    cp = cells.CellParams(dT_hv=headway[i], dT_tv=headway, dt=cell_dt, a_brake=jnp.maximum(-acc, 0.0))
+    others = valid & (jnp.arange(N) != i)
+    occ, _ = cells.occupancy(ego, tvs, others, W, n_lanes, cp, lanes=(jnp.min(lanes, -1), jnp.max(lanes, -1)),
+                             fold_own_lane=True)
+    return cells.neighbour_bits(occ)
+
+
+def safe_actions(b, lane, n_lanes):
+    """(5,) bool: actions the 8 neighbour bits allow (the MDP's accident rule, kernels.traffic.unsafe)."""
+    fam = traffic.family(lane, n_lanes)
+    return ~jax.vmap(lambda a: traffic.unsafe(b, fam, a))(jnp.arange(traffic.N_ACTIONS))
+
+
+def lane_sets(lane, target, lane_measured):
+    """(N, 3) lanes a vehicle occupies: origin, target and the lane its CG is in."""
+    return jnp.stack([lane, target, lane_measured], axis=-1)
+
+
+def hv_view(state: SimState, params: SimParams, road: rd.Road):
+    """What the HV's policy sees now: (neighbour bits, curvature mode, lane, full MDP state index)."""
+    s, d, _ = rd.global_to_frenet(road, state.x[:, veh.X], state.x[:, veh.Y])
+    N = s.shape[0]
+    lanes = lane_sets(state.lane, state.target, rd.lane_of(road, d))
+    length = params.types.length[state.vtype]
+    lane = state.lane[HV]
+    bits = occupancy(HV, s, state.x[:, veh.VX], length, headways(params, N), lanes, state.acc, state.valid,
+                     road.n_lanes, lane, params.cell_dt, params.brake_light)
+    kappa = rd.curvature_mode(road, s[HV], params.lookahead, params.kappa_threshold)
+    idx = kappa * traffic.N_STATES + traffic.encode(bits, traffic.family(lane, road.n_lanes))
+    return bits, kappa, lane, idx
+
+
+def decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimConfig, hv_action=None):
+    """Decision instant: despawn/respawn TVs, then every vehicle (HV first) picks and starts a maneuver.
+
+    The HV takes the first argmax of ``q[kappa, index]``, or ``hv_action`` (int, may be traced) if given;
+    state.hv_action is the action executed (after the veto; the running maneuver while one is busy)."""
+    del cfg
+    N = state.x.shape[0]
+    n_lanes = road.n_lanes
+    types = params.types
+    s, d, th = rd.global_to_frenet(road, state.x[:, veh.X], state.x[:, veh.Y])
+    v = state.x[:, veh.VX]
+    is_hv = jnp.arange(N) == HV
+    far = jnp.abs(s - s[HV]) > params.despawn
+    valid = state.valid & ~(far & ~is_hv)
+    lanes0 = lane_sets(state.lane, state.target, rd.lane_of(road, d))
+    kappa = rd.curvature_mode(road, s[HV], params.lookahead, params.kappa_threshold)
+    keys = jax.random.split(key, N)
+    headway = headways(params, N)
+    mu_g = params.tyre.D * GRAVITY
+
+    carry0 = dict(x=state.x, s=s, v=v, valid=valid, vtype=state.vtype, length=types.length[state.vtype],
+                  lanes=lanes0, lane=state.lane, target=state.target, maneuver=state.maneuver,
+                  timer=state.timer, v_set=state.v_set, lc_k=state.lc_k, lc_s0=state.lc_s0, lc_d0=state.lc_d0,
+                  acc=state.acc, n_lc=jnp.zeros((), jnp.int32), n_tv_lc=jnp.zeros((), jnp.int32),
+                  n_unsafe=jnp.zeros((), jnp.int32), hv_bits=state.hv_bits, hv_index=state.hv_index,
+                  hv_action=state.hv_action)
+
+    def body(c, i):
+        k_spawn, k_pos, k_act, k_pol = jax.random.split(keys[i], 4)
+        c = dict(c)
+        # ---- respawn slot i (TVs only), outside the HV's view
+        u = jax.random.uniform(k_spawn, (6,))
+        dist = params.spawn_min + u[1] * (params.spawn_max - params.spawn_min)
+        s_new = c["s"][HV] + jnp.where(u[0] < 0.5, dist, -dist)
+        lane_new = draw_lane(u[2], n_lanes)
+        t_new = draw_type(u[3], params.type_probs)
+        vmin, vmax = types.v_min[t_new], types.v_max[t_new]
+        v_new = vmin + u[4] * (vmax - vmin)
+        len_new = types.length[t_new]
+        clear = spawn_clear(s_new, v_new, lane_new, len_new, c["s"], c["v"], c["lanes"], c["valid"], c["length"],
+                            params)
+        do_spawn = (i != HV) & ~c["valid"][i] & (params.spawn > 0.5) & (u[5] < params.spawn_prob) & clear
+        Xn, Yn, thn = rd.frenet_to_global(road, s_new, rd.lane_center(road, lane_new))
+        x_new = vehicle_state(v_new, Xn, Yn, thn, types.vehicle.wheel_radius[t_new])
+        sp = lambda name, val: c[name].at[i].set(jnp.where(do_spawn, val, c[name][i]))
+        c["x"] = c["x"].at[i].set(jnp.where(do_spawn, x_new, c["x"][i]))
+        for name, val in (("s", s_new), ("v", v_new), ("valid", True), ("vtype", t_new), ("length", len_new),
+                          ("lane", lane_new), ("target", lane_new), ("maneuver", MAINTAIN), ("timer", 0.0),
+                          ("v_set", v_new), ("acc", 0.0)):
+            c[name] = sp(name, val)
+        c["lanes"] = c["lanes"].at[i].set(jnp.where(do_spawn, jnp.full(3, lane_new), c["lanes"][i]))
+        # ---- decision of vehicle i: own view (HV: cell_dt) and the stricter tv_cell_dt view both must allow it
+        lane_i = c["lane"][i]
+        busy = (c["target"][i] != lane_i) | (c["timer"][i] > 0.0)
+        decide_i = c["valid"][i] & ~busy
+        cell_i = jnp.where(i == HV, params.cell_dt, params.tv_cell_dt)
+        view = lambda dt: occupancy(i, c["s"], c["v"], c["length"], headway, c["lanes"], c["acc"], c["valid"],
+                                    n_lanes, lane_i, dt, params.brake_light)
+        bits_view, bits_strict = view(cell_i), view(params.tv_cell_dt)
+        safe = safe_actions(bits_view, lane_i, n_lanes) & safe_actions(bits_strict, lane_i, n_lanes)
+        idx = traffic.encode(bits_view, traffic.family(lane_i, n_lanes))
+        a_hv = (jnp.argmax(q[kappa, idx]) if hv_action is None else jnp.asarray(hv_action)).astype(jnp.int32)
+        w = params.tv_probs * safe
+        w = jnp.where(params.tv_random > 0.5, w, jnp.eye(traffic.N_ACTIONS)[MAINTAIN])
+        a_tv = jax.random.categorical(k_act, jnp.log(jnp.maximum(w, 1e-30)))
+        a_tv = jnp.where(safe[a_tv], a_tv, MAINTAIN)
+        a_raw = jnp.where(i == HV, a_hv, a_tv)
+        ok = safe[a_raw] & (a_raw >= 0) & (a_raw < traffic.N_ACTIONS)  # an invalid action counts as unsafe
+        a = jnp.where(ok, a_raw, MAINTAIN)
+        # ---- start the maneuver: speed set-point (never overriding the gap of eq. 22) or a lane change
+        vi = c["v"][i]
+        vt = c["vtype"][i]
+        v_top = jnp.where(i == HV, params.hv_v_max, types.v_max[vt])
+        v_low = jnp.where(i == HV, 0.0, types.v_min[vt])
+        lc = (a == LEFT) | (a == RIGHT)
+        base = jnp.where(a == ACCELERATE, jnp.maximum(c["v_set"][i], vi), vi)
+        target_v = ctl.speed_target(jnp.where(lc, MAINTAIN, a), base, params.ctrl)
+        v_set = jnp.where(a == BRAKE, jnp.maximum(target_v, v_low), jnp.minimum(target_v, v_top))
+        hold = jnp.where((i != HV) & (a == MAINTAIN), params.tv_maintain_hold, params.hv_hold)
+        hold = jnp.where(a == BRAKE, params.brake_hold, hold)
+        tgt = lane_i + jnp.where(a == LEFT, -1, jnp.where(a == RIGHT, 1, 0))
+        kbar = jnp.minimum(params.kappa_design, params.kappa_margin * mu_g / jnp.maximum(vi, 1.0) ** 2)
+        lc_k = jnp.clip(jnp.sum(params.lc_kappa <= kbar) - 1, 0, params.lc_kappa.shape[0] - 1).astype(jnp.int32)
+        upd = lambda name, val: c[name].at[i].set(jnp.where(decide_i, val, c[name][i]))
+        c["maneuver"] = upd("maneuver", a)
+        c["v_set"] = upd("v_set", v_set)
+        c["timer"] = upd("timer", jnp.where(lc, 0.0, hold))
+        c["target"] = upd("target", tgt)
+        c["lc_k"] = upd("lc_k", jnp.where(lc, lc_k, c["lc_k"][i]))
+        c["lc_s0"] = upd("lc_s0", jnp.where(lc, c["s"][i], c["lc_s0"][i]))
+        c["lc_d0"] = upd("lc_d0", jnp.where(lc, rd.lane_center(road, lane_i), c["lc_d0"][i]))
+        c["lanes"] = c["lanes"].at[i, 1].set(jnp.where(decide_i, tgt, c["lanes"][i, 1]))
+        is0 = decide_i & (i == HV)
+        c["n_lc"] = c["n_lc"] + (is0 & lc)
+        c["n_tv_lc"] = c["n_tv_lc"] + (decide_i & (i != HV) & lc)
+        c["n_unsafe"] = c["n_unsafe"] + (is0 & ~ok)
+        c["hv_bits"] = jnp.where(i == HV, bits_view, c["hv_bits"])
+        c["hv_index"] = jnp.where(i == HV, kappa * traffic.N_STATES + idx, c["hv_index"])
+        c["hv_action"] = jnp.where(i == HV, jnp.where(busy, c["maneuver"][i], a), c["hv_action"])
+        return c, None
+
+    c, _ = jax.lax.scan(body, carry0, jnp.arange(N))
+    m = state.metrics
+    m = m._replace(lane_changes=m.lane_changes + c["n_lc"], tv_lane_changes=m.tv_lane_changes + c["n_tv_lc"],
+                   unsafe_actions=m.unsafe_actions + c["n_unsafe"])
+    fresh = c["valid"] != state.valid  # a vehicle that just left or (re)spawned cannot be in an old overlap
+    overlap = state.overlap & ~fresh[:, None] & ~fresh[None, :]
+    return state._replace(x=c["x"], valid=c["valid"], vtype=c["vtype"], lane=c["lane"], target=c["target"],
+                          maneuver=c["maneuver"], timer=c["timer"], v_set=c["v_set"], lc_k=c["lc_k"],
+                          lc_s0=c["lc_s0"], lc_d0=c["lc_d0"], acc=c["acc"], overlap=overlap,
+                          hv_bits=c["hv_bits"], hv_index=c["hv_index"], hv_action=c["hv_action"], metrics=m)
+
+
+def close_lane_changes(state: SimState, params: SimParams, road: rd.Road, s, d, th):
+    """Lane changes that ended: past the path's end within lc_done_dist / lc_done_angle of the target lane
+    centre (done), or lc_timeout beyond it (force-closed in the measured lane). Returns (lane, target,
+    maneuver, changing-before, timed out)."""
+    changing = state.target != state.lane
+    u = s - state.lc_s0
+    lc_len = params.lc_len[state.lc_k]
+    psi_rel = ctl.wrap_angle(state.x[:, veh.PSI] - th)
+    done = changing & (u >= lc_len) & (jnp.abs(d - rd.lane_center(road, state.target)) < params.lc_done_dist) & (
+        jnp.abs(psi_rel) < params.lc_done_angle)
+    timeout = changing & (u > lc_len + params.lc_timeout)
+    new_lane = jnp.where(timeout, rd.lane_of(road, d), state.target)
+    close = done | timeout
+    lane = jnp.where(close, new_lane, state.lane)
+    target = jnp.where(close, new_lane, state.target)
+    maneuver = jnp.where(close, MAINTAIN, state.maneuver)
+    return lane, target, maneuver, changing, timeout

@@ -1,0 +1,107 @@
+"""One block of physics steps for every vehicle of a scene, maneuvers and leaders fixed: Frenet projection,
+lateral reference (lane centre or the Algorithm-2 path in (s, d)), ORT steering (31)-(33) with the gain
+schedule of design.GAIN_SPEEDS, speed / gap control (22)-(26) with saturation (24)/(30) from kernels.control,
+then one step of the single-track model (kernels.vehicle)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from jaxdrive import road as rd
+from jaxdrive.kernels import control as ctl
+from jaxdrive.kernels import tire
+from jaxdrive.kernels import vehicle as veh
+from jaxdrive.sim.config import HV, SimConfig, SimParams
+from jaxdrive.sim.design import GAIN_SPEEDS
+from jaxdrive.sim.state import SimState
+
+
+def integrate(x, u, vp, tyre, cfg: SimConfig):
+    """One step dt of the single-track model (5), (25): RK4 (kernels.vehicle.rk4_step) or Heun's method."""
+    if cfg.integrator == "rk4":
+        return veh.rk4_step(x, u, cfg.dt, vp, tyre, mode=cfg.mode, beyond_peak=cfg.beyond_peak)
+    f = lambda x_: veh.single_track(x_, u, vp, tyre, mode=cfg.mode, beyond_peak=cfg.beyond_peak)
+    k1 = f(x)
+    k2 = f(x + cfg.dt * k1)
+    return x + 0.5 * cfg.dt * (k1 + k2)
+
+
+def headways(params: SimParams, n: int):
+    """(n,) time headway Delta T per slot: eq. (3) for the HV, eq. (4) for the TVs."""
+    return jnp.where(jnp.arange(n) == HV, params.hv_headway, params.tv_headway)
+
+
+def scheduled_gains(G_tab, H_tab, vx):
+    """ORT gains at speed vx per vehicle: linear interpolation on the uniform grid GAIN_SPEEDS (clamped).
+
+    G_tab (N, n_v, 4), H_tab (N, n_v), vx (N,) -> G (N, 4), H (N,)."""
+    gi = jnp.asarray(GAIN_SPEEDS, jnp.float32)
+    rows = jnp.arange(vx.shape[0])
+    gv = jnp.clip((vx - gi[0]) / (gi[1] - gi[0]), 0.0, gi.shape[0] - 1.001)
+    g0 = jnp.floor(gv).astype(jnp.int32)
+    gw = gv - g0
+    G = G_tab[rows, g0] * (1.0 - gw[:, None]) + G_tab[rows, g0 + 1] * gw[:, None]
+    H = H_tab[rows, g0] * (1.0 - gw) + H_tab[rows, g0 + 1] * gw
+    return G, H
+
+
+def physics(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, leader, n_steps: int):
+    """n_steps physics steps with fixed maneuvers and leaders; returns (x, commanded acceleration)."""
+    N = state.x.shape[0]
+    ty = params.types.of(state.vtype)
+    vp, length = ty.vehicle, ty.length
+    headway = headways(params, N)
+    changing = state.target != state.lane
+    side = jnp.sign(state.target - state.lane) * -1.0  # lane index grows to the right: left change = +1
+    d_lane = rd.lane_center(road, state.lane)
+    lc_tab = params.lc_table[state.lc_k]  # (N, M, 3)
+    lc_len = params.lc_len[state.lc_k]
+    M = params.lc_table.shape[1]
+    G_tab = params.gains_G[state.vtype]  # (N, n_v, 4)
+    H_tab = params.gains_H[state.vtype]
+    has_leader = leader >= 0
+    lj = jnp.maximum(leader, 0)
+    len_pair = 0.5 * (length + length[lj])
+    lead_1h = lj[:, None] == jnp.arange(N)[None, :]
+    pick = lambda a: jnp.sum(jnp.where(lead_1h, a[None, :], 0.0), -1)  # leader's value (gather-free)
+    ctrl = params.ctrl
+    rows = jnp.arange(N)
+
+    def step(carry, _):
+        x, acc = carry
+        s, d, th = rd.global_to_frenet(road, x[:, veh.X], x[:, veh.Y])
+        vx = x[:, veh.VX]
+        # lateral reference: lane centre or the lane-change path (in (s, d))
+        u = jnp.clip((s - state.lc_s0) / lc_len, 0.0, 1.0) * (M - 1)
+        i0 = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, M - 2)
+        w = (u - i0)[:, None]
+        row = lc_tab[rows, i0] * (1.0 - w) + lc_tab[rows, i0 + 1] * w  # (N, 3)
+        d_ref = jnp.where(changing, state.lc_d0 + side * row[:, 0], d_lane)
+        th_p = jnp.where(changing, side * row[:, 1], 0.0)
+        k_p = jnp.where(changing, side * row[:, 2], 0.0)
+        rho = rd.curvature_at(road, s) + k_p
+        # preview errors (31) against the reference, ORT steering (32)
+        psi_rel = ctl.wrap_angle(x[:, veh.PSI] - th)
+        dpsi = th_p - psi_rel
+        e = d - d_ref
+        dy = -(e - vp.preview * jnp.sin(dpsi))
+        beta = tire.atan(x[:, veh.VY] / jnp.maximum(vx, tire.SPEED_EPS))
+        G, H = scheduled_gains(G_tab, H_tab, vx)
+        xe = jnp.stack([beta, x[:, veh.R], dy, dpsi], -1)
+        delta = jnp.clip(jnp.sum(G * xe, -1) + H * rho, -ctrl.steer_max, ctrl.steer_max)
+        # longitudinal: set-point and gap keeping (22), saturation (24)/(30), torque (26)
+        a_spd = ctl.speed_accel(vx, state.v_set, ctrl)
+        gap = pick(s) - s - len_pair
+        gap_des = params.standstill_gap + headway * vx
+        a_gap = ctl.gap_accel(0.0, vx, gap, pick(vx), pick(acc), gap_des, ctrl)
+        a_cmd = jnp.where(has_leader, jnp.minimum(a_spd, a_gap), a_spd)
+        a_sat = ctl.saturate_accel(a_cmd, beta, vp, params.tyre, ctrl)
+        torque = ctl.wheel_torque(a_sat, vp)
+        u_in = jnp.stack([delta, torque], -1)
+        xn = jax.vmap(lambda xi, ui, vpi: integrate(xi, ui, vpi, params.tyre, cfg))(x, u_in, vp)
+        xn = jnp.where(state.valid[:, None], xn, x)
+        return (xn, a_sat), None
+
+    (x, acc), _ = jax.lax.scan(step, (state.x, state.acc), None, length=n_steps)
+    return x, acc

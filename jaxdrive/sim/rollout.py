@@ -1,0 +1,124 @@
+"""Time structure of a run (all lax.scan): a decision every decision_period, then blocks of block_period
+(leaders, physics steps of dt, lane-change closing, metrics); one scene per call, vmapped over scenes,
+chunked with lax.map for large batches, optionally sharded over devices."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxdrive import road as rd
+from jaxdrive.kernels import geometry
+from jaxdrive.kernels import vehicle as veh
+from jaxdrive.sim.config import SimConfig, SimParams
+from jaxdrive.sim.decide import close_lane_changes, decide, lane_sets
+from jaxdrive.sim.metrics import measure
+from jaxdrive.sim.physics import physics
+from jaxdrive.sim.state import Record, Scene, SimState, init_state
+
+CHUNK = 512  # scenes per vmapped chunk in batched runs (cache-sized working set; ~10% faster at 4096 on CPU)
+
+
+def _frenet(x, road):
+    return rd.global_to_frenet(road, x[:, veh.X], x[:, veh.Y])
+
+
+def block(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig):
+    """One block: leaders, steps_per_block physics steps, then lane-change closing, collisions and metrics."""
+    s, d, _ = _frenet(state.x, road)
+    leader = geometry.leaders(s, lane_sets(state.lane, state.target, rd.lane_of(road, d)), state.valid)
+    state = state._replace(leader=leader)
+    x, acc = physics(state, params, road, cfg, leader, cfg.steps_per_block)
+    state = state._replace(x=x, acc=acc, t=state.t + cfg.block_period)
+    s, d, th = _frenet(x, road)
+    ty = params.types.of(state.vtype)
+    lane, target, maneuver, changing, timeout = close_lane_changes(state, params, road, s, d, th)
+    state = measure(state, params, road, s, d, ty.length, ty.width, changing, lane, target, timeout,
+                    cfg.block_period)
+    state = state._replace(lane=lane, target=target, maneuver=maneuver,
+                           timer=jnp.maximum(state.timer - cfg.block_period, 0.0))
+    rec = None
+    if cfg.record:
+        signal = jnp.sign(state.lane - state.target).astype(jnp.int32)  # +1 = towards lane 0 = left
+        rec = Record(pose=x[:, [veh.X, veh.Y, veh.PSI]], s=s, d=d, v=x[:, veh.VX], valid=state.valid,
+                     vtype=state.vtype, signal=signal, brake=state.acc < params.brake_light, hv_bits=state.hv_bits,
+                     hv_action=state.hv_action, t=state.t)
+    return state, rec
+
+
+def period(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimConfig, hv_action=None):
+    """One decision period: decision instant, then blocks_per_decision blocks. Returns (state, records|None)."""
+    state = decide(state, key, params, road, q, cfg, hv_action)
+    return jax.lax.scan(lambda st, _: block(st, params, road, cfg), state, None, length=cfg.blocks_per_decision)
+
+
+def step_with_action(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimConfig, action):
+    """One decision period with the HV's MDP action given explicitly (0 maintain, 1 accelerate, 2 brake,
+    3 left, 4 right; int or traced int32) instead of the greedy choice of ``q``; ``q`` is then unused (pass
+    any (3, 320, 5) table, e.g. zeros).
+
+    Returns ``(state, executed_action, records)``: ``executed_action`` is the action actually executed at
+    this decision, i.e. ``action`` unless the dynamic cells' safety veto replaced it by maintain (or the
+    action is outside 0..4), or the running maneuver (lane change or hold) while the HV was still busy and
+    did not decide. Also in ``state.hv_action``; ``state.metrics.unsafe_actions`` counts the vetoes.
+    Same key, state and action => the same result as ``period`` with a Q whose greedy action is ``action``."""
+    state, rec = period(state, key, params, road, q, cfg, hv_action=action)
+    return state, state.hv_action, rec
+
+
+def rollout(key, state: SimState, params: SimParams, road: rd.Road, q, cfg: SimConfig, n_decisions: int):
+    """lax.scan over n_decisions periods; decision k uses fold_in(key, k). Returns (state, records|None)."""
+
+    def body(st, k):
+        return period(st, jax.random.fold_in(key, k), params, road, q, cfg)
+
+    state, recs = jax.lax.scan(body, state, jnp.arange(n_decisions))
+    if recs is not None:
+        recs = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), recs)
+    return state, recs
+
+
+def simulate(key, scene: Scene, params: SimParams, road: rd.Road, q, cfg: SimConfig, n_decisions: int):
+    """Single scene from its initial Scene: (final state, records). jit with static cfg/n_decisions; vmap."""
+    return rollout(key, init_state(scene, params, road), params, road, q, cfg, n_decisions)
+
+
+def _batched(cfg: SimConfig, n_decisions: int, chunk: int, batched_params: bool = False):
+    """vmap(simulate) over (key, scene[, params]); batches larger than ``chunk`` run as lax.map over chunks."""
+    one = lambda key, scene, params, road, q: simulate(key, scene, params, road, q, cfg, n_decisions)
+    p_ax = 0 if batched_params else None
+    vm = jax.vmap(one, in_axes=(0, 0, p_ax, None, None))
+
+    def f(keys, scenes, params, road, q):
+        if chunk <= 0 or keys.shape[0] <= chunk:
+            return vm(keys, scenes, params, road, q)
+        if batched_params:
+            return jax.lax.map(lambda a: one(a[0], a[1], a[2], road, q), (keys, scenes, params), batch_size=chunk)
+        return jax.lax.map(lambda a: one(a[0], a[1], params, road, q), (keys, scenes), batch_size=chunk)
+
+    return f
+
+
+@functools.lru_cache(maxsize=16)
+def compiled(cfg: SimConfig, n_decisions: int, batched: bool, chunk: int = CHUNK, batched_params: bool = False):
+    """jit(simulate) or jit(vmap(simulate)) over (key, scene) with shared params/road/q (chunked, see CHUNK);
+    ``batched_params=True``: params carry a leading scene axis too (config.stack_params)."""
+    if not batched:
+        return jax.jit(lambda key, scene, params, road, q: simulate(key, scene, params, road, q, cfg, n_decisions))
+    return jax.jit(_batched(cfg, n_decisions, chunk, batched_params))
+
+
+@functools.lru_cache(maxsize=8)
+def compiled_sharded(cfg: SimConfig, n_decisions: int, chunk: int = CHUNK):
+    """jit(shard_map(batched simulate)): scenes split over all local devices (e.g. host CPUs exposed with
+    ``XLA_FLAGS=--xla_force_host_platform_device_count=<cores>``); the batch must divide by the device count."""
+    from jax.sharding import Mesh
+    from jax.sharding import PartitionSpec as P
+
+    mesh = Mesh(np.asarray(jax.devices()), ("scenes",))
+    f = jax.shard_map(_batched(cfg, n_decisions, chunk), mesh=mesh, in_specs=(P("scenes"), P("scenes"), P(), P(), P()),
+                      out_specs=P("scenes"), check_vma=False)
+    return jax.jit(f)

@@ -1,0 +1,121 @@
+"""Simulator state pytrees: the initial Scene, the running SimState with its Metrics, per-block Records.
+
+One scene has N slots (fixed shape, padded): slot 0 is the HV (config.HV), slots 1..N-1 TVs with a
+validity mask.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxdrive import road as rd
+from jaxdrive.sim.config import SimParams
+
+
+class Scene(NamedTuple):
+    """Initial scene (N slots, slot 0 = HV): Frenet position, lane, speed, type, validity."""
+
+    s: jax.Array
+    lane: jax.Array
+    v: jax.Array
+    vtype: jax.Array
+    valid: jax.Array
+
+
+class Metrics(NamedTuple):
+    """Per-scene safety / behaviour metrics (SPEC.md §8); counts are onsets, minima are inf when unmeasured."""
+
+    collisions: jax.Array  # all colliding pairs (onsets)
+    hv_collisions: jax.Array  # pairs involving the HV
+    tv_caused: jax.Array  # collisions whose responsible vehicle is a TV
+    hv_caused: jax.Array  # collisions whose responsible vehicle is the HV
+    first_collision_t: jax.Array  # time of the first collision (inf if none)
+    lane_changes: jax.Array  # HV lane changes started
+    tv_lane_changes: jax.Array
+    unsafe_actions: jax.Array  # HV actions the cells marked unsafe (replaced by maintain)
+    lc_timeouts: jax.Array  # lane changes force-closed
+    hard_brakes: jax.Array  # HV decelerations below hard_brake (onsets)
+    lane_departures: jax.Array  # HV off its lane centre by > W/2 while not changing lane (onsets)
+    off_road: jax.Array  # HV body beyond the road edge (onsets)
+    min_gap: jax.Array  # HV bumper gap to its leader [m] (inf: never had a leader)
+    min_ttc: jax.Array  # HV time-to-collision to its leader [s] (inf: never closing in)
+    speed_sum: jax.Array
+    n_samples: jax.Array
+    distance: jax.Array  # HV arc length travelled [m]
+
+
+class SimState(NamedTuple):
+    x: jax.Array  # (N, 7) vehicle states (kernels.vehicle layout)
+    valid: jax.Array  # (N,) bool
+    vtype: jax.Array  # (N,) int32
+    lane: jax.Array  # (N,) current (origin) lane
+    target: jax.Array  # (N,) target lane (= lane when not changing)
+    maneuver: jax.Array  # (N,) current action 0..4
+    timer: jax.Array  # (N,) remaining hold [s]
+    v_set: jax.Array  # (N,) speed set-point [m/s]
+    lc_k: jax.Array  # (N,) lane-change path index
+    lc_s0: jax.Array  # (N,) path start s
+    lc_d0: jax.Array  # (N,) path start d (origin lane centre)
+    acc: jax.Array  # (N,) last commanded acceleration
+    leader: jax.Array  # (N,) leader slot or -1
+    overlap: jax.Array  # (N, N) bool, pairs overlapping at the last block
+    flags: jax.Array  # (3,) HV onset flags: hard brake, lane departure, off-road
+    v_prev: jax.Array  # HV speed at the previous block
+    s_start: jax.Array  # HV s at reset
+    t: jax.Array  # time [s]
+    hv_bits: jax.Array  # HV neighbour bits at the last decision
+    hv_index: jax.Array  # HV full state index (kappa*320 + s) at the last decision
+    hv_action: jax.Array  # HV executed action at the last decision
+    metrics: Metrics
+
+
+class Record(NamedTuple):
+    """Per-block snapshot (with SimConfig.record)."""
+
+    pose: jax.Array  # (N, 3) X, Y, psi
+    s: jax.Array  # (N,)
+    d: jax.Array
+    v: jax.Array
+    valid: jax.Array
+    vtype: jax.Array
+    signal: jax.Array  # (N,) +1 left, -1 right, 0 off
+    brake: jax.Array  # (N,) bool
+    hv_bits: jax.Array
+    hv_action: jax.Array
+    t: jax.Array
+
+
+def metrics0() -> Metrics:
+    z = jnp.zeros((), jnp.int32)
+    inf = jnp.asarray(jnp.inf, jnp.float32)
+    zf = jnp.zeros((), jnp.float32)
+    return Metrics(z, z, z, z, inf, z, z, z, z, z, z, z, inf, inf, zf, z, zf)
+
+
+def vehicle_state(v, X, Y, psi, wheel_radius):
+    """(..., 7) states driving straight at speed v with rolling wheels (kernels.vehicle layout)."""
+    z = jnp.zeros_like(v)
+    return jnp.stack([v, z, z, v * (1.0 / wheel_radius), X, Y, psi], axis=-1)
+
+
+def init_state(scene: Scene, params: SimParams, road: rd.Road) -> SimState:
+    """SimState from a Scene: vehicles on their lane centres, heading along the road, rolling wheels."""
+    N = scene.s.shape[0]
+    s = jnp.asarray(scene.s, jnp.float32)
+    lane = jnp.asarray(scene.lane, jnp.int32)
+    v = jnp.asarray(scene.v, jnp.float32)
+    vtype = jnp.asarray(scene.vtype, jnp.int32)
+    valid = jnp.asarray(scene.valid, bool)
+    d = rd.lane_center(road, lane)
+    X, Y, th = rd.frenet_to_global(road, s, d)
+    x = vehicle_state(v, X, Y, th, params.types.vehicle.wheel_radius[vtype])
+    z = jnp.zeros_like(v)
+    zi = jnp.zeros(N, jnp.int32)
+    return SimState(x=x, valid=valid, vtype=vtype, lane=lane, target=lane, maneuver=zi, timer=z, v_set=v,
+                    lc_k=zi, lc_s0=s, lc_d0=d, acc=z, leader=zi - 1, overlap=jnp.zeros((N, N), bool),
+                    flags=jnp.zeros(3, bool), v_prev=v[0], s_start=s[0], t=jnp.zeros((), jnp.float32),
+                    hv_bits=jnp.zeros((), jnp.int32), hv_index=jnp.zeros((), jnp.int32),
+                    hv_action=jnp.zeros((), jnp.int32), metrics=metrics0())
