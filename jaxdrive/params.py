@@ -4,7 +4,9 @@ Every numeric field is a traced pytree leaf, so one compiled kernel serves a who
 (``vmap`` over a batched params object) and gradients flow to any field. Fields marked
 ``static`` are compile-time configuration. JAX rebuilds these objects without calling
 ``__init__`` (no validation of tracers or of ``in_axes`` placeholders); a user building one
-with concrete numbers always gets validated.
+with concrete numbers (float, int or a concrete array, elementwise) always gets validated:
+type (a real number, not a string/bool/None), finiteness, the field's physical range and the
+consistency of fields that pass one by one but not together (ParameterError names the field).
 """
 
 from __future__ import annotations
@@ -56,6 +58,24 @@ def pytree_dataclass(cls):
     return cls
 
 
+def _as_real(owner, name, v):
+    """v as a float ndarray, or ParameterError: strings, bools, None, complex and object arrays are refused."""
+    a = np.asarray(v)
+    if isinstance(v, str | bytes | bool | np.bool_) or a.dtype.kind not in "iuf":
+        raise ParameterError(f"{owner}.{name}", "a real number or numeric array", _show_any(v))
+    a = a.astype(float)
+    if not np.all(np.isfinite(a)):
+        raise ParameterError(f"{owner}.{name}", "finite", _show_any(v))
+    return a
+
+
+def _show_any(v):
+    try:
+        return _show(v)
+    except (TypeError, ValueError):
+        return repr(v)
+
+
 class _Validated:
     def __post_init__(self):
         vals = {}
@@ -63,17 +83,31 @@ class _Validated:
             v = getattr(self, f.name)
             if f.metadata.get("static") or not _is_concrete(v):
                 continue
-            a = np.asarray(v, dtype=float)
-            if not np.all(np.isfinite(a)):
-                raise ParameterError(f"{type(self).__name__}.{f.name}", "finite", v)
-            vals[f.name] = a
+            vals[f.name] = _as_real(type(self).__name__, f.name, v)
         self._validate(vals)
 
     def _validate(self, v):  # pragma: no cover - overridden
         pass
 
     def replace(self, **kw):
+        """Copy with fields replaced (validated again); unknown fields and string values are refused."""
+        names = {f.name: f for f in dataclasses.fields(self)}
+        for k, v in kw.items():
+            if k not in names:
+                raise ParameterError(f"{type(self).__name__}.{k}", f"one of the fields {sorted(names)}", k)
+            if not names[k].metadata.get("static") and isinstance(v, str | bytes):
+                raise ParameterError(f"{type(self).__name__}.{k}", "a number or array, not a string", v)
         return dataclasses.replace(self, **kw)
+
+    def _range(self, v, name, lo, hi, unit="", lo_open=False, hi_open=False):
+        """Require lo <(=) v[name] <(=) hi (elementwise), message '[lo, hi] unit'."""
+        if name not in v:
+            return
+        x = v[name]
+        ok = (x > lo if lo_open else x >= lo) & (x < hi if hi_open else x <= hi)
+        req = f"in {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}" + (f" {unit}" if unit else "")
+        if not np.all(ok):
+            raise ParameterError(f"{type(self).__name__}.{name}", req, _show(x))
 
     def _need(self, v, name, cond, requirement):
         if name in v and not np.all(cond(v[name])):
@@ -85,9 +119,19 @@ def _show(a):
     return a.item() if a.ndim == 0 else a.tolist()
 
 
+# h <= 0.4 L: L - h mu* >= 0.2 L for mu* <= 2, so eq. (30) bounds stay <= 5 mu* m g l_f / L < 10 m g
+CG_HEIGHT_MAX_RATIO = 0.4
+AXLE_SHARE_RANGE = (0.1, 0.9)  # l_f / L, l_r / L: an axle with < 10 % of the load makes eq. (30) ~ 0
+
+
 @pytree_dataclass
 class VehicleParams(_Validated):
-    """Single-track vehicle, Table II."""
+    """Single-track vehicle, Table II, and the brake-force distribution (not in the paper).
+
+    Ranges (validated): mass (0, 1e5] kg, yaw_inertia (0, 1e7] kg m^2, wheel_inertia (0, 100] kg m^2,
+    lf, lr (0, 20] m with lf + lr = wheelbase and each in [0.1, 0.9] wheelbase, cg_height [0, 0.4 wheelbase],
+    preview [0, 50] m, wheel_radius (0, 2] m, gravity (0, 30] m/s^2, brake_front [0, 1].
+    """
 
     mass: float = 850.0  # m [kg]
     yaw_inertia: float = 1401.0  # I_z [kg m^2]
@@ -99,17 +143,21 @@ class VehicleParams(_Validated):
     preview: float = 1.0  # l_s, preview distance of eq. (31) [m]
     wheel_radius: float = 0.311  # R_w [m]
     gravity: float = GRAVITY
+    # front share of the brake force with brakes="both" (kernels/vehicle.py); road cars ~0.6-0.7 [choice]
+    brake_front: float = 0.65
 
     def _validate(self, v):
-        self._need(v, "mass", lambda x: x > 0, "> 0 kg")
-        self._need(v, "yaw_inertia", lambda x: x > 0, "> 0 kg m^2")
-        self._need(v, "wheel_inertia", lambda x: x > 0, "> 0 kg m^2")
-        self._need(v, "lf", lambda x: x > 0, "> 0 m")
-        self._need(v, "lr", lambda x: x > 0, "> 0 m")
-        self._need(v, "cg_height", lambda x: x >= 0, ">= 0 m")
-        self._need(v, "preview", lambda x: x >= 0, ">= 0 m")
-        self._need(v, "wheel_radius", lambda x: x > 0, "> 0 m")
-        self._need(v, "gravity", lambda x: x > 0, "> 0 m/s^2")
+        self._range(v, "mass", 0.0, 1e5, "kg", lo_open=True)
+        self._range(v, "yaw_inertia", 0.0, 1e7, "kg m^2", lo_open=True)
+        self._range(v, "wheel_inertia", 0.0, 100.0, "kg m^2", lo_open=True)
+        self._range(v, "lf", 0.0, 20.0, "m", lo_open=True)
+        self._range(v, "lr", 0.0, 20.0, "m", lo_open=True)
+        self._range(v, "wheelbase", 0.0, 40.0, "m", lo_open=True)
+        self._range(v, "cg_height", 0.0, 10.0, "m")
+        self._range(v, "preview", 0.0, 50.0, "m")
+        self._range(v, "wheel_radius", 0.0, 2.0, "m", lo_open=True)
+        self._range(v, "gravity", 0.0, 30.0, "m/s^2", lo_open=True)
+        self._range(v, "brake_front", 0.0, 1.0)
         if {"lf", "lr", "wheelbase"} <= v.keys():
             if not np.allclose(v["lf"] + v["lr"], v["wheelbase"], rtol=0, atol=1e-6):
                 raise ParameterError(
@@ -117,7 +165,14 @@ class VehicleParams(_Validated):
                     f"equal to lf + lr = {_show(v['lf'] + v['lr'])} m",
                     _show(v["wheelbase"]),
                 )
-            self._need(v, "cg_height", lambda h: h < v["wheelbase"], "< wheelbase (eq. 28 needs L > h mu)")
+            lo, hi = AXLE_SHARE_RANGE
+            for name in ("lf", "lr"):
+                self._need(v, name, lambda x: (x >= lo * v["wheelbase"]) & (x <= hi * v["wheelbase"]),
+                           f"in [{lo:g}, {hi:g}] x wheelbase (an axle carrying under {lo:.0%} of the load makes "
+                           "the eq. (30) force bounds ~ 0)")
+            self._need(v, "cg_height", lambda h: h <= CG_HEIGHT_MAX_RATIO * v["wheelbase"],
+                       f"<= {CG_HEIGHT_MAX_RATIO:g} x wheelbase = {_show(CG_HEIGHT_MAX_RATIO * v['wheelbase'])} m "
+                       "(higher, L - h mu* of eqs. (28)/(30) nears 0 and the force bounds blow up)")
 
     @property
     def fz_front(self):
@@ -130,9 +185,20 @@ class VehicleParams(_Validated):
         return self.mass * self.gravity * self.lf / self.wheelbase
 
 
+# Road peak friction coefficients mu* [-], Wong, Theory of Ground Vehicles (4th ed., Table 1.3, peak values):
+# asphalt/concrete dry 0.8-0.9, asphalt wet 0.5-0.7, snow hard-packed 0.2, ice 0.1.
+ROAD_FRICTION = {"dry": 0.9, "wet": 0.6, "snow": 0.2, "ice": 0.1}
+ROAD_MU_RANGE = (0.05, 1.5)  # documented valid range of a road mu* (road_tyre)
+
+
 @pytree_dataclass
 class TyreParams(_Validated):
-    """Pacejka magic formula eq. (7), Table II."""
+    """Pacejka magic formula eq. (7), Table II, and the road friction scaling mu_scale (Pacejka's lambda_mu):
+    peak friction mu* = D mu_scale (kernels.tire.peak_mu). Build a road with road_tyre(mu) or a preset name.
+
+    Ranges (validated): B (0, 100], C (1, 10], D (0, 2], E [-10, 1], Sh, Sv [-0.5, 0.5], mu_scale (0, 5] with
+    D mu_scale in (0, 2].
+    """
 
     B: float = 3.9  # stiffness factor
     C: float = 5.4  # shape factor
@@ -140,12 +206,37 @@ class TyreParams(_Validated):
     E: float = 0.0  # curvature factor
     Sh: float = 0.0  # horizontal shift
     Sv: float = 0.0  # vertical shift
+    mu_scale: float = 1.0  # road friction scaling of D (1 = the paper's tyre)
 
     def _validate(self, v):
-        self._need(v, "B", lambda x: x > 0, "> 0")
+        self._range(v, "B", 0.0, 100.0, lo_open=True)
         self._need(v, "C", lambda x: x > 1, "> 1 (C <= 1 has no finite peak slip tan(pi/2C)/B)")
-        self._need(v, "D", lambda x: (x > 0) & (x <= 2), "in (0, 2]")
+        self._range(v, "C", 1.0, 10.0, lo_open=True)
+        self._range(v, "D", 0.0, 2.0, lo_open=True)
         self._need(v, "E", lambda x: x <= 1, "<= 1")
+        self._range(v, "E", -10.0, 1.0)
+        self._range(v, "Sh", -0.5, 0.5)
+        self._range(v, "Sv", -0.5, 0.5)
+        self._range(v, "mu_scale", 0.0, 5.0, lo_open=True)
+        if {"D", "mu_scale"} <= v.keys():
+            self._need(v, "mu_scale", lambda x: (x * v["D"] > 0) & (x * v["D"] <= 2.0),
+                       "with D x mu_scale (the peak friction mu*) in (0, 2]")
+
+
+def road_tyre(mu, tyre: TyreParams | None = None) -> TyreParams:
+    """tyre (default: Table II) on a road of peak friction mu* = mu: mu_scale = mu / D. mu is a number or
+    concrete array in ROAD_MU_RANGE, or a preset name of ROAD_FRICTION ("dry", "wet", "snow", "ice")."""
+    tyre = TyreParams() if tyre is None else tyre
+    if isinstance(mu, str):
+        if mu not in ROAD_FRICTION:
+            raise ParameterError("road friction", f"one of {sorted(ROAD_FRICTION)} or a number", mu)
+        mu = ROAD_FRICTION[mu]
+    a = _as_real("road", "mu", mu)
+    lo, hi = ROAD_MU_RANGE
+    if not np.all((a >= lo) & (a <= hi)):
+        raise ParameterError("road.mu", f"in [{lo:g}, {hi:g}] (peak road friction)", _show(a))
+    return tyre.replace(mu_scale=np.asarray(mu, float) / np.asarray(tyre.D, float) if a.ndim else
+                        float(a) / float(tyre.D))
 
 
 # ORT gains of the authors' code for C_f = 42000, C_r = 81000, V_x = 15 m/s (SPEC.md §6).
@@ -174,13 +265,20 @@ class ControllerParams(_Validated):
     def _validate(self, v):
         self._need(v, "gap_gain", lambda x: x > 0, "> 0 (eq. 22 error dynamics stable)")
         self._need(v, "speed_gain", lambda x: x > 0, "> 0 (eq. 22 error dynamics stable)")
+        self._range(v, "gap_gain", 0.0, 100.0, "1/s^2", lo_open=True)
+        self._range(v, "speed_gain", 0.0, 100.0, "1/s", lo_open=True)
         self._need(v, "accel_max", lambda x: x > 0, "> 0 m/s^2")
+        self._range(v, "accel_max", 0.0, 30.0, "m/s^2", lo_open=True)
         self._need(v, "accel_min", lambda x: x < 0, "< 0 m/s^2")
+        self._range(v, "accel_min", -30.0, 0.0, "m/s^2", hi_open=True)
         self._need(v, "control_period", lambda x: x > 0, "> 0 s")
-        self._need(v, "accel_increment", lambda x: x >= 0, ">= 0 m/s")
+        self._range(v, "control_period", 0.0, 1.0, "s", lo_open=True)
+        self._range(v, "accel_increment", 0.0, 20.0, "m/s")
         self._need(v, "brake_factor", lambda x: (x > 0) & (x <= 1), "in (0, 1]")
         for name in ("lqr_q_beta", "lqr_q_r", "lqr_q_dy", "lqr_q_dpsi"):
             self._need(v, name, lambda x: x >= 0, ">= 0 (LQR state weight)")
+            self._range(v, name, 0.0, 1e6, "(LQR state weight)")
         self._need(v, "lqr_q_dy", lambda x: x > 0, "> 0 (dy must be weighted for the LQR to regulate it)")
         self._need(v, "lqr_r", lambda x: x > 0, "> 0 (LQR input weight)")
+        self._range(v, "lqr_r", 1e-6, 1e6, "(LQR input weight)")
         self._need(v, "steer_max", lambda x: (x > 0) & (x < 1.5), "in (0, 1.5) rad")

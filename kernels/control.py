@@ -29,15 +29,22 @@ from . import vehicle as veh
 # ----------------------------------------------------------------------------------------------- speed
 
 
+ERR_MAX = 1e4  # gap / speed errors of eq. (22) are clipped to +-ERR_MAX [m, m/s] (finite with no leader)
+
+
 def gap_accel(y_b, v_b, y_a, v_a, a_a, gap, ctrl):
-    """Distance-keeping command of eq. (22): dV_B = dV_A + k1 (Y_A - Y_B - dL) + k2 (V_A - V_B)."""
-    e1 = y_a - y_b - gap
-    e2 = v_a - v_b
+    """Distance-keeping command of eq. (22): dV_B = dV_A + k1 (Y_A - Y_B - dL) + k2 (V_A - V_B).
+
+    Domain: finite speeds and accelerations; positions / gap in [-inf, inf] with at most one of them
+    infinite (an absent leader: y_a = inf or gap = inf): e1, e2 are clipped to +-ERR_MAX, so the command is
+    finite (and the same as unclipped for |errors| <= 1e4)."""
+    e1 = jnp.clip(y_a - y_b - gap, -ERR_MAX, ERR_MAX)
+    e2 = jnp.clip(v_a - v_b, -ERR_MAX, ERR_MAX)
     return a_a + ctrl.gap_gain * e1 + ctrl.speed_gain * e2
 
 
 def speed_accel(v_b, v_target, ctrl, a_target=0.0):
-    """Constant-speed set-point (maintain / accelerate / brake), eq. (22) with no gap term."""
+    """Constant-speed set-point (maintain / accelerate / brake), eq. (22) with no gap term. Domain: finite."""
     return a_target + ctrl.speed_gain * (v_target - v_b)
 
 
@@ -47,15 +54,24 @@ def speed_target(action, v_set, ctrl, v_front=float("inf")):
     return jnp.where(action == 1, up, jnp.where(action == 2, ctrl.brake_factor * v_set, v_set))
 
 
-def accel_bounds(beta, vehicle, tyre, ctrl):
-    """(a_min, a_max): friction bounds of eq. (30) divided by m, intersected with the accel limits."""
+def accel_bounds(beta, vehicle, tyre, ctrl, brakes="rear"):
+    """(a_min, a_max): friction bounds of eq. (30) divided by m, intersected with the accel limits.
+
+    brakes="both" (kernels/vehicle.py): braking on both axles reaches -mu* g (mu* = tire.peak_mu), so a_min =
+    max(-mu* g, accel_min); a_max stays eq. (30) (rear-wheel drive). Domain: |beta| < pi/2 (bounds hold their
+    signs beyond eq. (30)'s validity |tan beta| < s*)."""
     f_up, f_lo = tire.rear_force_bounds(beta, vehicle, tyre)
-    return jnp.maximum(f_lo / vehicle.mass, ctrl.accel_min), jnp.minimum(f_up / vehicle.mass, ctrl.accel_max)
+    hi = jnp.minimum(f_up / vehicle.mass, ctrl.accel_max)
+    if brakes == "both":
+        return jnp.maximum(-tire.peak_mu(tyre) * vehicle.gravity + 0.0 * f_lo, ctrl.accel_min), hi
+    if brakes != "rear":
+        raise ValueError(f"brakes must be 'rear' or 'both', got {brakes!r}")
+    return jnp.maximum(f_lo / vehicle.mass, ctrl.accel_min), hi
 
 
-def saturate_accel(a_cmd, beta, vehicle, tyre, ctrl):
-    """sat(dV_B) of eq. (24), bounds of eq. (30) and the acceleration limits."""
-    lo, hi = accel_bounds(beta, vehicle, tyre, ctrl)
+def saturate_accel(a_cmd, beta, vehicle, tyre, ctrl, brakes="rear"):
+    """sat(dV_B) of eq. (24), bounds of eq. (30) (or both-axle braking) and the acceleration limits."""
+    lo, hi = accel_bounds(beta, vehicle, tyre, ctrl, brakes)
     return jnp.clip(a_cmd, lo, hi)
 
 
@@ -68,10 +84,12 @@ def wheel_torque(a_sat, vehicle):
 
 
 def lateral_model(v_x, vehicle, tyre=None, cf=None, cr=None):
-    """(A, B, E, C) of eqs. (9) + (31): x = [beta, r, dy, dpsi], u = delta, w = rho_ref, y = dy."""
+    """(A, B, E, C) of eqs. (9) + (31): x = [beta, r, dy, dpsi], u = delta, w = rho_ref, y = dy.
+
+    Domain: V_x > 0; like veh.linear_model, V_x < 0.1 m/s (incl. 0) is evaluated at 0.1 m/s (finite)."""
     a2, b2 = veh.linear_model(v_x, vehicle, tyre, cf, cr)
     ls = vehicle.preview
-    v = v_x + 0.0 * a2[0, 0]
+    v = jnp.maximum(v_x, tire.SPEED_EPS) + 0.0 * a2[0, 0]
     z = 0.0 * v
     row_dy = jnp.stack([-v, -ls + z, z, v])
     row_dpsi = jnp.stack([z, -1.0 + z, z, z])
@@ -84,7 +102,9 @@ def lateral_model(v_x, vehicle, tyre=None, cf=None, cr=None):
 
 
 def ort_feedforward(A, B, E, C, G):
-    """Regulator equations (33): [A B; C 0][Pi; Gamma] = [-E; 0], H = Gamma - G Pi; returns (H, Pi, Gamma)."""
+    """Regulator equations (33): [A B; C 0][Pi; Gamma] = [-E; 0], H = Gamma - G Pi; returns (H, Pi, Gamma).
+
+    Domain: [A B; C 0] nonsingular, which holds for lateral_model at every V_x (V_x < 0.1 evaluated at 0.1)."""
     n = A.shape[0]
     M = jnp.block([[A, B[:, None]], [C[None, :], jnp.zeros((1, 1), A.dtype)]])
     rhs = jnp.concatenate([-E, jnp.zeros((1,), A.dtype)])
@@ -137,10 +157,18 @@ def wrap_angle(a):
     return wrap_pi(a)
 
 
+WRAP_EXACT = 2.0**20  # |a| below: a - 2 pi round(a / 2 pi); above: fmod-based (exact remainder of the float)
+
+
 def wrap_pi(a):
     """Angle wrapped to [-pi, pi] by removing the nearest multiple of 2 pi: exact (a itself) for |a| <= pi,
-    no transcendental calls, lane-independent rounding (bit-identical for any batch size)."""
-    return a - (2.0 * jnp.pi) * jnp.round(a * (0.5 / jnp.pi))
+    no transcendental calls, lane-independent rounding (bit-identical for any batch size).
+
+    Domain: finite a (non-finite gives NaN). For |a| >= 2^20 rad (where a - 2 pi n loses the result to
+    rounding) the exact floating remainder fmod(a, 2 pi) is used, so huge angles (1e30) still land in [-pi, pi]."""
+    near = a - (2.0 * jnp.pi) * jnp.round(a * (0.5 / jnp.pi))
+    far = jnp.remainder(a + jnp.pi, 2.0 * jnp.pi) - jnp.pi
+    return jnp.where(jnp.abs(a) < WRAP_EXACT, near, far)
 
 
 def pack_table(table):
@@ -258,15 +286,18 @@ class Trajectory(NamedTuple):
 
 
 def lane_change_closed_loop(x0, table, gains, v_ref, vehicle, tyre, ctrl, *, dt, n_records, record_every,
-                            sub_steps, mode="full", beyond_peak="literal", window=16, record=True, unroll=1):
+                            sub_steps, mode="full", beyond_peak="literal", window=16, record=True, unroll=1,
+                            brakes="rear"):
     """Closed-loop tracking of a path table: ORT steering (32) + speed hold (22)-(26), RK4 at dt.
 
     The controller runs every sub_steps RK4 steps (zero-order hold); the run lasts
     n_records * record_every * sub_steps steps. Returns (Metrics, Trajectory or None).
     Controller work (projection, gains, eq. 30 bounds, cos/sin of the steer) is done once per controller
     step; the state is carried as 7 separate components (vectorises along the batch under vmap).
+    brakes="both": both-axle braking (kernels/vehicle.py), braking bound -mu* g instead of eq. (30)'s.
     """
     kw = dict(mode=mode, beyond_peak=beyond_peak)
+    vkw = dict(kw, brakes=brakes) if brakes != "rear" else kw
     mc = veh.model_constants(vehicle, tyre, **kw)
     s_star = mc.s_star if mc.s_star is not None else tire.peak_slip(tyre)
     ls = vehicle.preview
@@ -281,7 +312,8 @@ def lane_change_closed_loop(x0, table, gains, v_ref, vehicle, tyre, ctrl, *, dt,
         steer = G[0] * err[0] + G[1] * err[1] + G[2] * err[2] + G[3] * err[3] + H * rho  # (32)
         delta = jnp.clip(steer, -ctrl.steer_max, ctrl.steer_max)
         f_up, f_lo = tire.rear_force_bounds_tan(tan_beta, vehicle, tyre, s_star)  # (30)
-        lo = jnp.maximum(f_lo / vehicle.mass, ctrl.accel_min)
+        a_lo = -tire.peak_mu(tyre) * vehicle.gravity if brakes == "both" else f_lo / vehicle.mass
+        lo = jnp.maximum(a_lo, ctrl.accel_min)
         hi = jnp.minimum(f_up / vehicle.mass, ctrl.accel_max)
         a = jnp.clip(speed_accel(st[veh.VX], v_ref, ctrl), lo, hi)  # (22), (24)
         return jnp.stack([delta, a * torque_gain]), err, e, s, j
@@ -290,11 +322,11 @@ def lane_change_closed_loop(x0, table, gains, v_ref, vehicle, tyre, ctrl, *, dt,
         st, idx, acc = carry
         u, err, e, s, j = control(st, idx)
         ui = veh.input_terms(u, vehicle)
-        k1 = veh.derivatives(st, ui, mc, vehicle, tyre, **kw)  # also the lateral acceleration sample
+        k1 = veh.derivatives(st, ui, mc, vehicle, tyre, **vkw)  # also the lateral acceleration sample
         a_y = k1[veh.VY] + st[veh.VX] * st[veh.R]
-        st1 = veh.rk4_soa(st, ui, mc, dt, vehicle, tyre, k1=k1, **kw)
+        st1 = veh.rk4_soa(st, ui, mc, dt, vehicle, tyre, k1=k1, **vkw)
         if sub_steps > 1:
-            st1 = jax.lax.scan(lambda ss, _: (veh.rk4_soa(ss, ui, mc, dt, vehicle, tyre, **kw), None), st1, None,
+            st1 = jax.lax.scan(lambda ss, _: (veh.rk4_soa(ss, ui, mc, dt, vehicle, tyre, **vkw), None), st1, None,
                                length=sub_steps - 1, unroll=unroll)[0]
         mx_e, se2, mx_dy, mx_d, mx_ay = acc
         acc = (jnp.maximum(mx_e, jnp.abs(e)), se2 + e * e, jnp.maximum(mx_dy, jnp.abs(err[2])),

@@ -1,6 +1,10 @@
 """Tyre kernels: slips (6), Pacejka magic formula (7), combined-slip friction (8), load transfer (27)-(28),
 friction-limited rear force bounds (30). Pure JAX; any argument may be batched with vmap.
 
+Road friction: the peak factor is scaled by TyreParams.mu_scale (Pacejka's lambda_mu), so the peak friction
+coefficient is mu* = D mu_scale (peak_mu) in eq. (7), eq. (30) and the cornering stiffness; mu_scale = 1 is
+the paper's tyre. Domain: slips finite (any sign), loads f_z >= 0, tyre fields as TyreParams validates.
+
 Sign conventions (SPEC.md §3): s_x = (V_x - wR)/(wR) is negative when the wheel drives, and the friction
 force f_k = -(s_k/s) mu f_z points against the slip, so a driving wheel pushes the car forward.
 """
@@ -83,11 +87,19 @@ def is_static_zero(v):
     return isinstance(v, int | float | np.integer | np.floating) and not isinstance(v, bool) and v == 0
 
 
+def peak_mu(tyre):
+    """Peak friction coefficient mu* = D mu_scale (D itself when mu_scale is the static 1.0 default)."""
+    scale = getattr(tyre, "mu_scale", 1.0)
+    return tyre.D if isinstance(scale, int | float) and not isinstance(scale, bool) and scale == 1 \
+        else tyre.D * scale
+
+
 def _mf_core(x, tyre):
     bx = tyre.B * x
+    d = peak_mu(tyre)
     if is_static_zero(tyre.E):  # E = 0 (Table II): eq. (7) is D sin(C atan(B x)), one atan
-        return tyre.D * jnp.sin(tyre.C * atan(bx))
-    return tyre.D * jnp.sin(tyre.C * atan(bx - tyre.E * (bx - atan(bx))))
+        return d * jnp.sin(tyre.C * atan(bx))
+    return d * jnp.sin(tyre.C * atan(bx - tyre.E * (bx - atan(bx))))
 
 
 def _peak_u(tyre, iters):
@@ -139,7 +151,7 @@ def friction_forces(s_x, s_y, f_z, tyre, beyond_peak: str = "literal", s_star=No
 
 def cornering_stiffness(vehicle, tyre):
     """Axle cornering stiffnesses C_f, C_r = B C D f_z (slope of eq. 7 at 0, static loads) [N/rad]."""
-    bcd = tyre.B * tyre.C * tyre.D
+    bcd = tyre.B * tyre.C * peak_mu(tyre)
     return bcd * vehicle.fz_front, bcd * vehicle.fz_rear
 
 
@@ -166,7 +178,7 @@ def rear_force_bounds(beta, vehicle, tyre):
 def rear_force_bounds_tan(tan_beta, vehicle, tyre, s_star=None):
     """rear_force_bounds of eq. (30) taking tan(beta) = V_y/V_x directly (no atan/tan round trip), s* optional."""
     s_star = peak_slip(tyre) if s_star is None else s_star
-    mu_star = tyre.D
+    mu_star = peak_mu(tyre)
     t2 = jnp.minimum(tan_beta * tan_beta, s_star * s_star)
     sec2 = 1.0 + t2
     q = jnp.sqrt(jnp.maximum(sec2 * s_star * s_star - t2, 0.0))
