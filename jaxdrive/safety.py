@@ -613,7 +613,12 @@ class _Store:
 
     def __init__(self, out: Path, dist, runner, seed: int, chunk: int, resume: bool, bar=None):
         self.out, self.dist, self.runner, self.seed, self.chunk, self.resume = out, dist, runner, seed, chunk, resume
-        self.bar, self.sim_wall, self.sim_scenes = bar, 0.0, 0
+        self.bar, self.sim_wall, self.sim_scenes, self.runs, self.first = bar, 0.0, 0, 0, None
+
+    def throughput(self, seconds: int):
+        """Scene-seconds per wall-second of the chunks run (the first excluded as compile, unless it is the only)."""
+        wall, n = (self.sim_wall, self.sim_scenes) if self.sim_scenes else (self.first or (0.0, 0))
+        return n * seconds / wall if wall > 0 else None
 
     def get(self, phase: str, stream: int, proposal, c: int, size: int):
         from jaxdrive import io
@@ -624,8 +629,12 @@ class _Store:
         else:
             t0 = time.perf_counter()
             res = run_chunk(self.dist, proposal, self.runner, self.seed, stream, c * self.chunk, size)
-            self.sim_wall += time.perf_counter() - t0
-            self.sim_scenes += size
+            if self.runs or self.first is not None:  # the first chunk run includes the compile
+                self.sim_wall += time.perf_counter() - t0
+                self.sim_scenes += size
+            else:
+                self.first = (time.perf_counter() - t0, size)
+            self.runs += 1
             params, out, log_w, seeds = res
             cols = {"scene_seed": seeds, "stream": np.full(size, stream), "index": seeds & ((1 << 28) - 1),
                     "log_w": log_w, **{f"p_{k}": v for k, v in params.items()},
@@ -797,8 +806,7 @@ def _result(dist, acc, method, cfg, proposal, ce_log, ce_used, listed, store, wa
            "histograms": {k: {"edges": HIST[k].tolist(), "weights": acc.hist[k].tolist()} for k in HIST
                           if acc.hist[k].sum() > 0},
            "wall_seconds": wall, "runner": cfg["runner"],
-           "scene_seconds_per_wall_second": (store.sim_scenes * cfg["seconds"] / store.sim_wall)
-           if store.sim_wall > 0 else None}
+           "scene_seconds_per_wall_second": store.throughput(cfg["seconds"])}
     if method == "importance":
         s = acc.s
         var = p["per_scene_variance"]
@@ -993,3 +1001,38 @@ def replay_scene(out_dir, seed: int, record: bool = True):
     out = {k: v[0] for k, v in params.items()}
     out.update(stored_outcomes=stored, replayed_outcomes=replayed)
     return one, out, rec
+
+
+# ----------------------------------------------------------------------------------------------- demo
+
+def safety_demo(out_dir: Path, quick: bool) -> dict:
+    """The demo's short safety campaign: the trained pi*_1 (trained into out_dir/policy unless present) on the
+    random-traffic preset, naive sampling with exact intervals; REPORT.md in out_dir/campaign. Returns the
+    campaign result plus the keys of monte_carlo_demo that a campaign measures and a one-line summary."""
+    from jaxdrive import io, mdp
+    from jaxdrive import scenario_dist as sd
+
+    out = io.check_output_path("out", out_dir, kind="dir")
+    pol = out / "policy"
+    if not (pol / "q.npz").exists():
+        mdp.train("overtaking", out=pol, progress=True)
+    scenes, seconds = (64, 20) if quick else (1024, 60)
+    camp = out / "campaign"
+    res = run_campaign(sd.preset("random-traffic"), camp, policy=pol, scenes=scenes, seconds=seconds,
+                       chunk=64 if quick else 256, resume=(camp / "manifest.json").exists())
+    p = res["collision_probability"]
+    km = res["km_driven"]
+    res.update({"scenes_with_collision": res["collisions"], "seconds_per_scene": seconds, "hv_km_driven": km,
+                "collision_rate": p["estimate"], "collision_rate_ci95": [p["low"], p["high"]],
+                "tv_caused_collisions": int(res["rates"]["by_cause"]["TV"]["per_1e6_km"]["count"]),
+                "hv_caused_collisions": int(res["rates"]["by_cause"]["HV"]["per_1e6_km"]["count"]),
+                "min_gap_p05": (res["distributions"]["min_gap"] or {}).get("quantiles", {}).get("p05", {})
+                .get("estimate"),
+                "min_ttc_p05": (res["distributions"]["min_ttc"] or {}).get("quantiles", {}).get("p05", {})
+                .get("estimate"),
+                "report": str(camp / "REPORT.md")})
+    res["summary"] = (f"{res['scenes']} random-traffic scenes (4-15 TVs) x {seconds} s ({km:.0f} HV-km): "
+                      f"{res['collisions']} with an HV collision, probability {p['estimate']:.3g} "
+                      f"[{p['low']:.3g}, {p['high']:.3g}] (exact Clopper-Pearson 95%); "
+                      f"{res['unsafe_actions_vetoed']} unsafe actions vetoed by the cells.")
+    return res
