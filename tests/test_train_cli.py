@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from jaxdrive import cli, mdp
 
@@ -54,3 +55,58 @@ def test_bad_input_exit_2(tmp_path, capsys):
     assert cli.main(["train", "--resume", "--out", str(tmp_path / "none")]) == 2
     err = capsys.readouterr().err
     assert "steps" in err and "Traceback" not in err
+
+
+def test_damaged_run_folder_and_bad_numbers_exit_2(tmp_path, capsys):
+    out = tmp_path / "run"
+    base = ["train", "--steps", "10", "--envs", "8", "--chunk", "5", "--out", str(out)]
+    assert cli.main(base) == 0
+    capsys.readouterr()
+    cfg_text = (out / "config.json").read_text()
+    good = (out / "checkpoint.npz").read_bytes()
+    with np.load(out / "checkpoint.npz") as d:
+        arrays = {k: d[k] for k in d.files}
+    damaged = {"random": np.random.default_rng(0).bytes(500), "truncated": good[: len(good) // 2]}
+    for name, data in damaged.items():
+        (out / "checkpoint.npz").write_bytes(data)
+        assert cli.main(base + ["--resume", "--steps", "20"]) == 2, name
+        assert "checkpoint.npz" in capsys.readouterr().err
+    np.savez(out / "checkpoint.npz", **{k: v for k, v in arrays.items() if k != "seeds"})
+    assert cli.main(base + ["--resume"]) == 2
+    assert "seeds" in capsys.readouterr().err
+    assert (out / "config.json").read_text() == cfg_text  # a failed resume never rewrites config.json
+    (out / "checkpoint.npz").write_bytes(good)
+    (out / "config.json").write_text("{broken")
+    assert cli.main(base + ["--resume"]) == 2
+    assert "config.json" in capsys.readouterr().err
+    (out / "config.json").unlink()
+    assert cli.main(base + ["--resume"]) == 2
+    assert "config.json" in capsys.readouterr().err
+    for flag, value in (("--seed", str(10**30)), ("--envs", str(10**30)), ("--steps", str(10**30)),
+                        ("--steps", "100000000"), ("--alpha", "0"), ("--gamma", "1"), ("--epsilon", "nan"),
+                        ("--episode-len", "0")):
+        args = ["train", "--out", str(tmp_path / "x"), flag, value]
+        assert cli.main(args) == 2, (flag, value)
+        err = capsys.readouterr().err
+        assert flag.lstrip("-").replace("-", "_") in err and "Traceback" not in err, (flag, err)
+    assert cli.main(["train", "--out", ""]) == 2
+    assert "--out" in capsys.readouterr().err
+    for w in (["0.1"] * 9, [1e308] * 9, [0.1] * 8):
+        (tmp_path / "w.json").write_text(json.dumps(w))
+        assert cli.main(["train", "--weights", str(tmp_path / "w.json"), "--out", str(tmp_path / "y")]) == 2
+        assert "weights" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+
+
+def test_load_policy_refuses_nan_and_strings(tmp_path):
+    from jaxdrive.errors import UsageError
+
+    q = np.zeros((3, 320, 5), np.float32)
+    q[1, 2, 3] = np.nan
+    np.save(tmp_path / "nan.npy", q)
+    np.save(tmp_path / "str.npy", np.full((3, 320, 5), "a"))
+    for f in ("nan.npy", "str.npy"):
+        with pytest.raises(UsageError, match=f):
+            mdp.load_policy(tmp_path / f)
+    with pytest.raises(UsageError):
+        mdp.load_policy("")
