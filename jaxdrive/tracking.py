@@ -16,10 +16,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from jaxdrive.errors import ParameterError, check_range
+from jaxdrive.errors import ParameterError, check_finite, check_range
 from jaxdrive.params import ControllerParams, TyreParams, VehicleParams
 
 SPEED_RANGE = (1.0, 40.0)  # speeds the CLI and the gain design accept [m/s]
+WIDTH_RANGE = (1.0, 10.0)  # lane width W of the lane change [m]
+KAPPA_RANGE = (1e-4, 1.0)  # path curvature bound kappa_max [1/m] (turn radius 1 m .. 10 km)
+PREVIEW_RANGE = (0.0, 10.0)  # preview distance l_s of eq. (31) [m]
+DT_MIN = 1e-4  # smallest RK4 step accepted [s]
+MAX_DURATION = 600.0  # longest closed-loop run accepted [s]
 MODES = ("full", "rolling")
 VARIANTS = ("corrected", "paper")
 BEYOND_PEAK = ("literal", "saturate")
@@ -30,6 +35,10 @@ SETTLE_TIME = 3.0  # driving time after the manoeuvre's end [s]
 
 def check_speed(v, name="speed"):
     return check_range(name, v, SPEED_RANGE[0], SPEED_RANGE[1])
+
+
+def check_preview(v, name="preview"):
+    return check_range(name, v, PREVIEW_RANGE[0], PREVIEW_RANGE[1])
 
 
 def _defaults(vehicle, tyre, ctrl):
@@ -52,8 +61,15 @@ def lqr_gain(A, B, Q, R):
     import scipy.linalg
 
     B2 = np.asarray(B, float).reshape(-1, 1)
-    P = scipy.linalg.solve_continuous_are(np.asarray(A, float), B2, np.asarray(Q, float), np.array([[float(R)]]))
-    return -(B2.T @ P).ravel() / float(R)
+    try:
+        P = scipy.linalg.solve_continuous_are(np.asarray(A, float), B2, np.asarray(Q, float), np.array([[float(R)]]))
+    except (ValueError, np.linalg.LinAlgError) as e:
+        raise ParameterError("lqr weights / vehicle", "a stabilisable, detectable LQR problem (eq. 32)",
+                             str(e)) from None
+    G = -(B2.T @ P).ravel() / float(R)
+    if not np.all(np.isfinite(G)):
+        raise ParameterError("lqr weights / vehicle", "a finite LQR gain (eq. 32)", G.tolist())
+    return G
 
 
 def check_gain(G, v, vehicle=None, tyre=None, cf=None, cr=None, margin=1e-6):
@@ -126,8 +142,9 @@ def stack_gains(gains_list):
 
 
 def check_path_args(width, kappa_max, variant="corrected"):
-    check_range("width", width, 0.0, None, lo_open=True)
-    check_range("kappa_max", kappa_max, 0.0, None, lo_open=True)
+    """Lane width W in WIDTH_RANGE [m], curvature bound kappa_max in KAPPA_RANGE [1/m], a known variant."""
+    check_range("width", width, *WIDTH_RANGE)
+    check_range("kappa_max", kappa_max, *KAPPA_RANGE)
     if variant not in VARIANTS:
         raise ParameterError("variant", f"one of {VARIANTS}", variant)
 
@@ -136,8 +153,9 @@ def lane_change_path(width, kappa_max, variant="corrected", side=1.0, n=2001, le
     """Algorithm-2 path table from kernels.bezier (start (0,0,0): drive along +X, side=+1 changes left)."""
     check_path_args(width, kappa_max, variant)
     tab = _table_fn(variant, n)(float(width), float(kappa_max), float(side), float(lead_in), float(lead_out))
-    if not np.all(np.isfinite(np.asarray(tab.x))):
-        raise ParameterError("kappa_max", "a feasible curvature bound for this width", kappa_max)
+    if not all(np.all(np.isfinite(np.asarray(a))) for a in (tab.x, tab.y, tab.heading, tab.curvature)):
+        raise ParameterError("width/kappa_max", f"a lane change Algorithm 2 can plan (W = {width:g} m, "
+                             f"kappa_max = {kappa_max:g} 1/m gave a non-finite path)", (width, kappa_max))
     return tab
 
 
@@ -185,17 +203,24 @@ def max_stable_dt(v, vehicle=None, tyre=None, mode="full"):
 
 def make_config(duration, v_min, mode="full", dt=None, ctrl=None, vehicle=None, tyre=None, record_every=1,
                 beyond_peak="literal", record=True):
-    """RunConfig: dt <= 1 ms (full) / 5 ms (rolling) and the stiffness bound; control period whole steps."""
+    """RunConfig: default dt = 1 ms (full) / 5 ms (rolling) capped by max_stable_dt(v_min); a given dt must lie in
+    [DT_MIN, min(control period, max_stable_dt(v_min))] (refused, not silently inaccurate); period whole steps."""
     _, _, ctrl = _defaults(vehicle, tyre, ctrl)
     if mode not in MODES:
         raise ParameterError("mode", f"one of {MODES}", mode)
     if beyond_peak not in BEYOND_PEAK:
         raise ParameterError("beyond_peak", f"one of {BEYOND_PEAK}", beyond_peak)
-    check_range("duration", duration, 0.0, None, lo_open=True)
+    check_range("duration", duration, 0.0, MAX_DURATION, lo_open=True)
     period = float(ctrl.control_period)
+    cap = max_stable_dt(v_min, vehicle, tyre, mode)
     if dt is None:
-        dt = min(1e-3 if mode == "full" else 5e-3, max_stable_dt(v_min, vehicle, tyre, mode))
-    dt = check_range("dt", dt, 0.0, period, lo_open=True)
+        dt = min(1e-3 if mode == "full" else 5e-3, cap)
+    else:
+        hi = min(period, cap)
+        check_finite("dt", dt)
+        if not DT_MIN <= dt <= hi:
+            why = f"RK4 stability of mode {mode!r} at V = {v_min:g} m/s" if cap < period else "the control period"
+            raise ParameterError("dt", f"in [{DT_MIN:g}, {hi:.3g}] s ({why})", dt)
     sub = max(1, int(math.ceil(period / dt - 1e-9)))
     dt = period / sub
     n_rec = max(1, int(math.ceil(duration / (period * record_every))))
@@ -301,12 +326,15 @@ def track_batch(speeds, kappas, *, width=4.0, variant="corrected", mode="full", 
     tables = [lane_change_path(width, k, variant, side, n) for k in kappas]
     if gains is None:
         gl = [design_gains([v], vehicle, tyre, ctrl) for v in speeds]
-    elif isinstance(gains, list | tuple):
+    elif isinstance(gains, list | tuple) and not hasattr(gains, "_fields"):  # a list of per-run Gains
         gl = list(gains)
     else:
         gl = [gains] * speeds.size
     if duration is None:
         duration = max(float(t.s_end) / v for t, v in zip(tables, speeds)) + SETTLE_TIME
+        if duration > MAX_DURATION:
+            raise ParameterError("kappa_max", f"a lane change drivable within {MAX_DURATION:g} s at the given speed "
+                                 f"(this path needs {duration:.0f} s: raise kappa_max or the speed)", kappas.tolist())
     cfg = make_config(duration, float(speeds.min()), mode, dt, ctrl, vehicle, tyre, record_every, beyond_peak,
                       record)
     fn = compiled_runner(cfg, vehicle, tyre, ctrl)

@@ -10,37 +10,58 @@ HELP = "track an Algorithm-2 lane change with ORT steering + speed hold (eqs. 22
 
 def add_arguments(p):
     p.add_argument("--speed", type=float, required=True, help="held speed V [m/s], in [1, 40]")
-    p.add_argument("--kappa-max", type=float, required=True, help="path curvature bound [1/m], > 0")
+    p.add_argument("--kappa-max", type=float, required=True,
+                   help="path curvature bound [1/m], in [1e-4, 1] (turn radius 1 m .. 10 km)")
     p.add_argument("--variant", choices=["corrected", "paper"], default="corrected", help="Algorithm 2 variant")
     p.add_argument("--beyond-peak", choices=["literal", "saturate"], default="literal",
                    help="magic formula past the peak slip")
-    p.add_argument("--width", type=float, default=4.0, help="lane width W [m]")
+    p.add_argument("--width", type=float, default=4.0, help="lane width W [m], in [1, 10]")
     p.add_argument("--side", type=int, choices=[1, -1], default=1, help="+1 change left, -1 right")
     p.add_argument("--mode", choices=["full", "rolling"], default="full", help="vehicle model mode")
-    p.add_argument("--dt", type=float, default=None, help="RK4 step [s] (default: 1 ms full / 5 ms rolling)")
-    p.add_argument("--preview", type=float, default=None, help="preview distance l_s [m] (default 1)")
+    p.add_argument("--dt", type=float, default=None,
+                   help="RK4 step [s] (default 1 ms full / 5 ms rolling); in [1e-4, bound]: full <= 1.4 I_w V / "
+                        "(R_w^2 B C D f_z) (1.1 ms at 10 m/s), rolling <= 10 ms")
+    p.add_argument("--preview", type=float, default=None, help="preview distance l_s of eq. (31) [m], in [0, 10] "
+                                                               "(default 1)")
+    p.add_argument("--controller", default=None, metavar="FILE.json",
+                   help="tuned gains G(V) (+ speed gain) written by `jaxdrive tune` (controller.json)")
     p.add_argument("--json", action="store_true", help="print one JSON document on stdout")
     p.add_argument("--plot", default=None, metavar="FILE.png", help="write path and trajectory plot")
 
 
 def run(args) -> int:
+    import numpy as np
+
     from jaxdrive import tracking
-    from jaxdrive.errors import check_range
+    from jaxdrive.io import check_output_path
     from jaxdrive.params import VehicleParams
 
     tracking.check_speed(args.speed)
     tracking.check_path_args(args.width, args.kappa_max, args.variant)
+    if args.plot is not None:
+        check_output_path("--plot", args.plot, kind="file", suffixes=(".png", ".pdf", ".svg"))
     vehicle = VehicleParams()
     if args.preview is not None:
-        check_range("preview", args.preview, 0.0, None)
-        vehicle = vehicle.replace(preview=args.preview)
+        vehicle = vehicle.replace(preview=tracking.check_preview(args.preview))
+    if args.dt is not None:  # refuse steps the mode cannot integrate before any work
+        tracking.make_config(1.0, args.speed, args.mode, args.dt)
+    gains, ctrl = None, None
+    if args.controller is not None:
+        from jaxdrive.tune import load_controller
+
+        cf = load_controller(args.controller)
+        gains, ctrl = cf.gains(vehicle), cf.controller_params()
+        G_v = [float(np.interp(args.speed, cf.speeds, cf.G[:, i])) for i in range(4)]
+        tracking.check_gain(G_v, args.speed, vehicle)
     res = tracking.track_batch([args.speed], [args.kappa_max], width=args.width, variant=args.variant,
                                mode=args.mode, beyond_peak=args.beyond_peak, dt=args.dt, vehicle=vehicle,
-                               side=float(args.side))
+                               side=float(args.side), gains=gains, ctrl=ctrl)
     out = {"speed": args.speed, "kappa_max": args.kappa_max, "kappa_friction_limit": tracking.kappa_limit(args.speed),
            "width": args.width, "variant": args.variant, "beyond_peak": args.beyond_peak,
            **tracking.summary(res, 0)}
-    if args.plot:
+    if args.controller is not None:
+        out["controller"] = args.controller
+    if args.plot is not None:
         from jaxdrive.io import save_figure
 
         save_figure(plot_run(res, 0, out), args.plot)
@@ -53,7 +74,10 @@ def run(args) -> int:
         print(f"max lateral error {out['max_lateral_error']:.4g} m, rms {out['rms_lateral_error']:.4g} m, "
               f"max steer {out['max_steer_deg']:.3g} deg, max a_y {out['max_lateral_accel']:.3g} m/s^2, "
               f"completed: {out['completed']}")
-        print(f"G = {out['G']}, H = {out['H']:.6g}", file=sys.stdout)
+        if isinstance(out["H"], float):
+            print(f"G = {out['G']}, H = {out['H']:.6g}", file=sys.stdout)
+        else:
+            print(f"gain schedule from {args.controller}: {len(out['H'])} speeds", file=sys.stdout)
     return 0
 
 
