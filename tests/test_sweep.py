@@ -168,3 +168,18 @@ def test_two_host_devices_give_the_same_rows(tmp_path):
                                   np.load(tmp_path / "two" / "policies.npy"))
     assert (pq.read_table(tmp_path / "one" / "results.parquet").to_pydict()
             == pq.read_table(tmp_path / "two" / "results.parquet").to_pydict())
+
+
+@pytest.mark.slow
+def test_closed_loop_column_follows_the_policy():
+    from jaxdrive.kernels import traffic as T
+
+    from jaxdrive import sweep_closed_loop as CL
+
+    pol = np.stack([np.full((3, 320), T.MAINTAIN), np.full((3, 320), T.LEFT), np.full((3, 320), -1)])
+    q = CL.policy_q(pol)
+    assert (np.argmax(q, -1) == np.maximum(pol, 0)).all()  # -1 (never visited) drives as maintain
+    cols = CL.closed_loop_columns(pol, {"n_lanes": np.full(3, 5)}, {"scenes": 2, "duration": 8.0, "seed": 0})
+    assert cols["cl_lane_changes"][0] == 0 and cols["cl_lane_changes"][2] == 0
+    assert cols["cl_lane_changes"][1] + cols["cl_unsafe_vetoed"][1] > 0  # always-left changes lane or is vetoed
+    assert cols["cl_mean_speed"][0] == cols["cl_mean_speed"][2] > 0
