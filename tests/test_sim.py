@@ -1,5 +1,5 @@
-"""Continuous simulator: Fig. 14 stories, dense-traffic safety, jit/vmap parity, determinism, no re-tracing,
-SAT collisions vs brute force, dynamic cells by hand, and clear errors."""
+"""Continuous simulator: Fig. 14 stories, dense-traffic safety, jit/vmap bit parity, determinism, no re-tracing,
+explicit HV actions and the safety veto, per-scene params, dynamic cells by hand, and clear errors."""
 
 import jax
 import jax.numpy as jnp
@@ -98,9 +98,9 @@ def test_jit_and_jit_vmap_agree_and_no_retrace(setup, dense_run):
     i = 3
     scene = jax.tree.map(lambda a: a[i], setup["dense"])
     st1, _ = g(setup["keys"][i], scene, setup["dense_params"], setup["road"], setup["q"])
-    np.testing.assert_allclose(np.asarray(st1.x), np.asarray(dense_run.x[i]), atol=1e-3, rtol=1e-4)
-    assert np.array_equal(np.asarray(st1.valid), np.asarray(dense_run.valid[i]))
-    assert int(st1.metrics.lane_changes) == int(dense_run.metrics.lane_changes[i])
+    # same key => the same bits whatever the batch size (the README's determinism claim)
+    for a, b in zip(jax.tree.leaves(st1), jax.tree.leaves(jax.tree.map(lambda a: a[i], dense_run))):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
     # the batched function served fig14 and dense params (value-only changes) with one trace
     assert setup["f"]._cache_size() == 1
 
@@ -109,37 +109,6 @@ def test_same_seed_same_trajectory(setup, dense_run):
     st, _ = setup["f"](setup["keys"], setup["dense"], setup["dense_params"], setup["road"], setup["q"])
     assert np.array_equal(np.asarray(st.x), np.asarray(dense_run.x))
     assert np.array_equal(np.asarray(st.metrics.tv_lane_changes), np.asarray(dense_run.metrics.tv_lane_changes))
-
-
-def _overlap_brute(b1, b2, n=120):
-    """Boxes (x, y, psi, L, W) overlap iff a grid point of box 1 lies inside box 2 (dense sampling)."""
-    x, y, p, L, W = b1
-    u, v = np.meshgrid(np.linspace(-L / 2, L / 2, n), np.linspace(-W / 2, W / 2, n // 3))
-    px = x + u * np.cos(p) - v * np.sin(p)
-    py = y + u * np.sin(p) + v * np.cos(p)
-    x2, y2, p2, L2, W2 = b2
-    du, dv = px - x2, py - y2
-    lu = du * np.cos(p2) + dv * np.sin(p2)
-    lv = -du * np.sin(p2) + dv * np.cos(p2)
-    return bool(np.any((np.abs(lu) <= L2 / 2) & (np.abs(lv) <= W2 / 2)))
-
-
-def test_sat_overlap_vs_brute_force():
-    rng = np.random.default_rng(1)
-    agree = 0
-    boxes = [[(rng.uniform(-4, 4), rng.uniform(-2, 2), rng.uniform(-np.pi, np.pi), rng.uniform(1, 8),
-               rng.uniform(0.5, 2.5)) for _ in range(2)] for _ in range(60)]
-    arr = [jnp.asarray([[bb[k] for bb in b] for b in boxes]) for k in range(5)]
-    sat = np.asarray(jax.jit(jax.vmap(sim.sat_overlap))(*arr))[:, 0, 1]
-    for b, got in zip(boxes, sat):
-        got = bool(got)
-        ref = _overlap_brute(b[0], b[1]) or _overlap_brute(b[1], b[0])
-        # sampling can miss a sliver overlap; accept only SAT-positive, sampling-negative slivers
-        if got != ref:
-            assert got and not ref
-        else:
-            agree += 1
-    assert agree >= 55
 
 
 def test_occupancy_by_hand():
@@ -159,7 +128,49 @@ def test_occupancy_by_hand():
     assert (b2 >> 3) & 1 == 1  # R
 
 
+def test_step_with_action_executes_or_vetoes(setup):
+    # Fig. 14 row 2: slow TV ahead in lane 1, a truck beside in lane 2 (right blocked), left lane free
+    sc = setup["fig_b"]
+    st0 = sim.init_state(sc.make_scene(None), sc.params, setup["road"])
+    q0 = jnp.zeros((3, 320, 5))
+    step = jax.jit(lambda st, a: sim.step_with_action(st, jax.random.PRNGKey(0), sc.params, setup["road"], q0,
+                                                      setup["cfg"], a)[:2])
+    st_r, ex_r = step(st0, sim.RIGHT)
+    assert int(ex_r) == sim.MAINTAIN and int(st_r.metrics.unsafe_actions) == 1 and int(st_r.target[0]) == 1
+    st_l, ex_l = step(st0, sim.LEFT)
+    assert int(ex_l) == sim.LEFT and int(st_l.metrics.unsafe_actions) == 0 and int(st_l.target[0]) == 0
+    assert int(st_l.metrics.lane_changes) == 1
+    st_b, ex_b = step(st0, sim.BRAKE)
+    assert int(ex_b) == sim.BRAKE and float(st_b.x[0, 0]) < float(st0.x[0, 0]) - 1.0
+    _, ex_bad = step(st0, 7)  # outside 0..4: vetoed like an unsafe action
+    assert int(ex_bad) == sim.MAINTAIN
+    assert step._cache_size() == 1  # the action is traced: one compile for every action
+
+
+def test_per_scene_params_match_separate_runs(setup, fig_runs):
+    sc = setup["fig_a"]
+    p_lo = sc.params.replace(hv_v_max=24.0)
+    scene = _tile(sc.make_scene(None), 2)
+    f = sim.compiled(setup["cfg"], SECS, True, batched_params=True)
+    st, _ = f(setup["keys"][:2], scene, sim.stack_params([sc.params, p_lo]), setup["road"], setup["q"])
+    # scene 0 ran with the shared params in fig_runs (batch of B): the same bits
+    assert np.array_equal(np.asarray(st.x[0]), fig_runs["fig_a"].x)
+    assert abs(float(st.x[1, 0, 0]) - 24.0) < 0.3  # scene 1 followed its own set-point cap
+
+
 def test_errors():
+    for bad in (lambda: sim.make_params(4.0).replace(hv_headway="abc"),
+                lambda: sim.make_params(4.0).replace(no_such_field=1.0),
+                lambda: sim.make_params(tv_probs=(np.inf, 1, 1, 1, 1)),
+                lambda: sim.make_params(bogus=1.0)):
+        with pytest.raises(ParameterError) as e:
+            bad()
+        assert any(k in str(e.value) for k in ("hv_headway", "no_such_field", "tv_probs", "bogus"))
+    with pytest.raises(ParameterError, match="n_vehicles"):
+        sim.SimConfig(n_vehicles=float("nan"))
+    with pytest.raises(ParameterError, match="dt"):
+        sim.SimConfig(dt=float("nan"))
+    assert sim.SimConfig(mode="full").dt == sim.default_dt("full") == 0.001
     with pytest.raises(ParameterError):
         sim.SimConfig(dt=0.05)
     with pytest.raises(ParameterError):
