@@ -506,7 +506,7 @@ class Accumulator:
                 stat = lambda i, axis=-1, xb=xb, wb=wb: np.stack(
                     [weighted_quantile(xb[i], wb[i], q, axis) for q in qs])
                 ci = bootstrap((np.arange(len(xb)),), stat, n_resamples=499, method="percentile", vectorized=True,
-                               rng=np.random.default_rng(seed)).confidence_interval
+                               batch=50, rng=np.random.default_rng(seed)).confidence_interval
                 lo, hi = np.asarray(ci.low), np.asarray(ci.high)
             else:
                 lo = hi = est
