@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxdrive.errors import ParameterError
+from jaxdrive.kernels import control, tire
 from jaxdrive.params import pytree_dataclass, static
 
 LEFT, STRAIGHT, RIGHT = 0, 1, 2  # curvature modes of the MDP (SPEC.md §1)
@@ -109,8 +110,15 @@ def frenet_to_global(road: Road, s, d):
     return x - d * jnp.sin(th), y + d * jnp.cos(th), th
 
 
-def _wrap(a):
-    return jnp.arctan2(jnp.sin(a), jnp.cos(a))
+def atan2(y, x):
+    """Quadrant-correct arctan(y / x) in [-pi, pi] built on kernels.tire.atan: lane-independent rounding
+    (jnp.arctan2's XLA:CPU rounding depends on the batch size), 0 at the origin."""
+    swap = jnp.abs(y) > jnp.abs(x)
+    num = jnp.where(swap, x, y)
+    den = jnp.where(swap, y, x)
+    r = tire.atan(num / jnp.where(den == 0, 1.0, den))  # in [-pi/4, pi/4]
+    sy = jnp.where(y >= 0, 1.0, -1.0)
+    return jnp.where(swap, sy * (0.5 * jnp.pi) - r, jnp.where(x < 0, r + sy * jnp.pi, r))
 
 
 def global_to_frenet(road: Road, X, Y):
@@ -131,9 +139,9 @@ def global_to_frenet(road: Road, X, Y):
     cx, cy = x0 - s0_ / k_safe, y0 + c0 / k_safe
     vx, vy = px - cx, py - cy
     sg = jnp.sign(k_safe)
-    theta = jnp.arctan2(sg * vx, -sg * vy)
+    theta = atan2(sg * vx, -sg * vy)
     th_mid = th0 + 0.5 * kap * L
-    u_arc = _wrap(theta - th_mid) / k_safe + 0.5 * L
+    u_arc = control.wrap_pi(theta - th_mid) / k_safe + 0.5 * L
     d_arc = 1.0 / k_safe - sg * jnp.sqrt(vx * vx + vy * vy)
     u = jnp.where(is_arc, u_arc, u_st)
     d = jnp.where(is_arc, d_arc, d_st)

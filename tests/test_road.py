@@ -88,3 +88,28 @@ def test_lanes_and_curvature_mode(road):
 def test_bad_roads(kw):
     with pytest.raises(ParameterError):
         rd.make_road(**kw)
+
+
+def test_atan2_all_quadrants_vs_numpy():
+    rng = np.random.default_rng(0)
+    y, x = rng.uniform(-5, 5, (2, 4000)).astype(np.float32)
+    edge = np.array([0.0, 0.0, 1.0, -1.0, 0.0, 2.0, -2.0, 3.0], np.float32)
+    edge_x = np.array([0.0, 1.0, 0.0, 0.0, -1.0, 2.0, -2.0, -3.0], np.float32)
+    y, x = np.concatenate([y, edge]), np.concatenate([x, edge_x])
+    got = np.asarray(rd.atan2(jnp.asarray(y), jnp.asarray(x)))
+    ref = np.arctan2(y.astype(float), x.astype(float))
+    ref[(y == 0) & (x < 0)] = np.pi  # +0 and the branch cut: +pi
+    assert np.abs(got - ref).max() < 5e-7
+
+
+def test_projection_bits_independent_of_batch_size():
+    road = rd.highway(4000.0, pattern="mixed", n_lanes=5)
+    rng = np.random.default_rng(0)
+    s = rng.uniform(0, 3900, 33).astype(np.float32)
+    d = rng.uniform(-9, 9, 33).astype(np.float32)
+    X, Y, _ = jax.jit(rd.frenet_to_global)(road, jnp.asarray(s), jnp.asarray(d))
+    f = jax.jit(lambda x, y: rd.global_to_frenet(road, x, y))
+    batch = [np.asarray(a) for a in f(X, Y)]
+    for i in range(len(s)):
+        for k, a in enumerate(f(X[i], Y[i])):
+            assert np.asarray(a).view(np.uint32) == batch[k][i].view(np.uint32)
