@@ -660,8 +660,22 @@ def nominal_params():
     return VehicleParams(), TyreParams(), ControllerParams()
 
 
-@functools.lru_cache(maxsize=8)
+def graph_key(spec: TuneSpec) -> TuneSpec:
+    """The spec with the fields that do not change the compiled graph reset (budget, optimiser, data, baseline)."""
+    base = TuneSpec()
+    return dataclasses.replace(spec, train=Distribution(speed=spec.train.speed),  # speeds set the check grid
+                               heldout=Distribution(speed=spec.heldout.speed), **{f: getattr(base, f) for f in (
+                                   "init_G", "optimiser", "steps", "checkpoint_every", "eval_every", "cma",
+                                   "cma_popsize", "cma_std", "baseline_seconds", "table_points")})
+
+
 def compiled(spec: TuneSpec, remat: bool = True, nominal=None):
+    """Cached ``_compiled`` for the spec's graph (specs differing only in budget or data share it)."""
+    return _compiled(graph_key(spec), remat, nominal)
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled(spec: TuneSpec, remat: bool = True, nominal=None):
     """Jitted (value_and_grad, value, abscissae) of the batch cost over (theta, batch); the nominal params are
     compile-time constants (hashable); ``value`` also records the lateral error at every controller instant.
     traces["grad"] / traces["value"] count (re)traces."""
@@ -908,10 +922,10 @@ def tune(spec: TuneSpec | None = None, out=None, *, resume=False, steps=None, pr
         raise UsageError(f"--out: {str(out)!r} already holds a tuning run; pass --resume to continue it")
 
     fn = compiled(spec)
-    train, _ = make_batch(spec.train, spec)
-    held, held_cases = make_batch(spec.heldout, spec)
     theta0 = initial_theta(spec)
     check_start(theta0, spec, fn)
+    train, _ = make_batch(spec.train, spec)
+    held, held_cases = make_batch(spec.heldout, spec)
     opt = make_optimiser(spec)
     opt_state = opt.init(theta0)
     theta, start, history, wall = theta0, 0, {"step": [], "train": [], "loss": [], "wall": [], "heldout_step": [],

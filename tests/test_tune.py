@@ -1,0 +1,189 @@
+"""Gain tuning (jaxdrive/tune.py, `jaxdrive tune`): Riccati vs SciPy, gradients vs central differences in float64,
+refusal of destabilising starts, exact resume, no retracing, controller files, spec validation."""
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxdrive import tracking, tune
+from jaxdrive.errors import ParameterError, UsageError
+
+TINY = {"train": {"n": 2}, "heldout": {"n": 2}, "duration": 1.0, "segment": 10, "table_points": 201,
+        "cma": False, "steps": 3, "checkpoint_every": 1, "eval_every": 2}
+
+
+def test_care_gain_matches_scipy():
+    rng = np.random.default_rng(0)
+    with jax.enable_x64(True):
+        for v in (3.0, 10.0, 22.0, 38.0):
+            A, B, _, _ = tracking.lateral_matrices(v)
+            for _ in range(3):
+                q = rng.uniform(0.0, 5.0, 4)
+                q[2] += 0.1
+                r = float(rng.uniform(0.05, 5.0))
+                G = np.asarray(tune.lqr_gain_jnp(jnp.asarray(A), jnp.asarray(B), jnp.diag(jnp.asarray(q)), r))
+                np.testing.assert_allclose(G, tracking.lqr_gain(A, B, np.diag(q), r), rtol=1e-7, atol=1e-9)
+
+
+def test_riccati_gradient_matches_central_differences_of_scipy():
+    A, B, _, _ = tracking.lateral_matrices(12.0)
+    q0, r0, w = np.array([0.3, 0.2, 1.0, 1.5]), 0.7, np.array([0.3, -1.0, 2.0, 0.5])
+    with jax.enable_x64(True):
+        f = lambda q, r: jnp.dot(jnp.asarray(w), tune.lqr_gain_jnp(jnp.asarray(A), jnp.asarray(B), jnp.diag(q), r))
+        gq, gr = jax.grad(f, argnums=(0, 1))(jnp.asarray(q0), jnp.asarray(r0))
+    fs = lambda q, r: float(w @ tracking.lqr_gain(A, B, np.diag(q), r))  # SciPy, independent of the JAX solve
+    h = 1e-6
+    fd_q = [(fs(q0 + h * e, r0) - fs(q0 - h * e, r0)) / (2 * h) for e in np.eye(4)]
+    np.testing.assert_allclose(gq, fd_q, rtol=1e-5, atol=1e-8)
+    np.testing.assert_allclose(gr, (fs(q0, r0 + h) - fs(q0, r0 - h)) / (2 * h), rtol=1e-5)
+    assert np.max(np.abs(fd_q)) > 1e-3
+
+
+def _fd_check(parametrisation):
+    spec = tune.spec_from_dict({**TINY, "parametrisation": parametrisation, "tune_speed_gain": True})
+    batch, _ = tune.make_batch(spec.train, spec)
+    with jax.enable_x64(True):
+        b64 = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64) if a.dtype == jnp.float32 else a, batch)
+        th = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), tune.initial_theta(spec))
+        cfg = tune.loop_config(spec, remat=True)
+        f = jax.jit(lambda t: tune.batch_cost(t, b64, tune.nominal_params(), spec, cfg)[0])
+        g = jax.jit(jax.grad(lambda t: tune.batch_cost(t, b64, tune.nominal_params(), spec, cfg)[0]))(th)
+        rng = np.random.default_rng(1)
+        d = jax.tree.map(lambda a: jnp.asarray(rng.normal(size=a.shape)), th)
+        h = 1e-6
+        shift = lambda s: jax.tree.map(lambda a, b: a + s * b, th, d)
+        fd = (float(f(shift(h))) - float(f(shift(-h)))) / (2 * h)
+        ad = sum(float(jnp.sum(a * b)) for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(d)))
+        assert float(f(th)) > 0 and abs(ad) > 1e-8
+        np.testing.assert_allclose(ad, fd, rtol=1e-5)
+        assert float(jnp.abs(g["k2"])) > 0  # the speed gain is tuned jointly
+
+
+def test_gradient_matches_central_differences_lqr():
+    _fd_check("lqr")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("parametrisation", ["gain", "schedule"])
+def test_gradient_matches_central_differences(parametrisation):
+    _fd_check(parametrisation)
+
+
+def test_barrier_is_infinite_past_the_margin_and_zero_far_from_it():
+    a = jnp.array([-5.0, -0.6])
+    assert float(tune.barrier(a, 0.5, 1.0)) == pytest.approx(np.log(0.1) ** 2)  # only -0.6 is within d0 = 1
+    assert float(tune.barrier(jnp.array([-3.0]), 0.5, 1.0)) == 0.0
+    assert not np.isfinite(float(tune.barrier(jnp.array([-0.4]), 0.5, 1.0)))
+
+
+def test_destabilising_start_is_refused(tmp_path, capsys):
+    spec = tune.spec_from_dict({**TINY, "parametrisation": "gain", "init_G": [0.0, 0.0, 0.0, 0.0]})
+    with pytest.raises(ParameterError, match="destabilising start"):
+        tune.tune(spec, tmp_path / "a", progress=False)
+    # Hurwitz but inside the margin: -sigma = -3 is more than the default LQR gives at 6 m/s
+    spec = tune.spec_from_dict({**TINY, "parametrisation": "schedule", "sigma": 5.0})
+    with pytest.raises(ParameterError, match="spectral abscissa"):
+        tune.tune(spec, tmp_path / "b", progress=False)
+    from jaxdrive.cli import main
+
+    p = tmp_path / "s.json"
+    p.write_text(json.dumps({"parametrisation": "gain", "init_G": [0, 0, -1, -2]}))
+    assert main(["tune", str(p), "--out", str(tmp_path / "c")]) == 2
+    assert "destabilising" in capsys.readouterr().err
+
+
+def test_tune_resume_exact_no_retrace_and_controller_file(tmp_path, capsys):
+    from jaxdrive.cli import main
+
+    spec = tune.spec_from_dict(TINY)
+    r_full = tune.tune(spec, tmp_path / "full", progress=False, figures=False)
+    tune.tune(spec, tmp_path / "part", steps=2, progress=False, figures=False)
+    with pytest.raises(UsageError, match="--resume"):
+        tune.tune(spec, tmp_path / "part", progress=False, figures=False)
+    r_res = tune.tune(spec, tmp_path / "part", resume=True, progress=False, figures=False)
+    a = json.loads((tmp_path / "full" / "controller.json").read_text())
+    b = json.loads((tmp_path / "part" / "controller.json").read_text())
+    assert a["G"] == b["G"] and a["speed_gain"] == b["speed_gain"]  # bit-exact resume
+    assert r_full["train_cost_after"] == r_res["train_cost_after"]
+    assert r_full["grad_traces"] == 1 and tune.compiled(spec).traces["grad"] == 1  # no retrace across runs/steps
+    assert r_full["train_cost_after"] < r_full["train_cost_before"]
+    assert r_full["min_stability_margin"] > 0
+    # the G written equals SciPy's LQR for the tuned weights at each grid speed
+    for v, G in zip(a["speeds"], a["G"]):
+        A, B, _, _ = tracking.lateral_matrices(v)
+        np.testing.assert_allclose(G, tracking.lqr_gain(A, B, np.diag(a["lqr_q"]), a["lqr_r"]), rtol=2e-3,
+                                   atol=2e-4)
+    # a damaged checkpoint is a clear error naming the file
+    (tmp_path / "part" / "checkpoint.npz").write_bytes(b"garbage")
+    with pytest.raises(UsageError, match="checkpoint.npz"):
+        tune.tune(spec, tmp_path / "part", resume=True, progress=False, figures=False)
+    # CLI: same graph (only the budget differs), JSON keys, and `track --controller` accepts the file
+    sp = tmp_path / "spec.json"
+    sp.write_text(json.dumps(TINY))
+    capsys.readouterr()
+    assert main(["tune", str(sp), "--out", str(tmp_path / "cli"), "--steps", "1", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for k in ("train_cost_before", "train_cost_after", "heldout_cost_before", "heldout_cost_after",
+              "min_stability_margin", "controller_file"):
+        assert k in out
+    cf = tune.load_controller(out["controller_file"])
+    assert cf.G.shape == (6, 4) and cf.speed_gain > 0
+    assert main(["track", "--speed", "10", "--kappa-max", "0.03", "--mode", "rolling", "--json", "--controller",
+                 out["controller_file"]]) == 0
+    tr = json.loads(capsys.readouterr().out)
+    assert tr["completed"] and tr["max_lateral_error"] < 0.05
+
+
+def test_load_controller_errors(tmp_path):
+    good = {"format": "jaxdrive-controller", "version": 1, "speeds": [8.0, 12.0], "G": [[-1, 0, 1, 2]] * 2,
+            "H": [0.1, 0.2], "speed_gain": 1.0}
+    p = tmp_path / "c.json"
+    p.write_text(json.dumps(good))
+    cf = tune.load_controller(p)
+    G, H = cf.schedule([6.0, 10.0, 14.0])
+    np.testing.assert_allclose(G[1], [-1, 0, 1, 2])
+    assert np.all(np.isfinite(H)) and H.shape == (3,)
+    for bad in ({**good, "format": "x"}, {**good, "G": [[1, 2, 3]] * 2}, {**good, "speeds": [12.0, 8.0]},
+                {**good, "H": ["a", 1]}, {**good, "speed_gain": -1.0}, [1, 2]):
+        p.write_text(json.dumps(bad))
+        with pytest.raises((UsageError, ParameterError)):
+            tune.load_controller(p)
+    p.write_text("{not json")
+    with pytest.raises(UsageError, match="c.json"):
+        tune.load_controller(p)
+    with pytest.raises(UsageError):
+        tune.load_controller("")
+
+
+def test_spec_validation_and_toml(tmp_path):
+    for bad, err in (({"nope": 1}, UsageError), ({"train": {"speed": [14, 8]}}, ParameterError),
+                     ({"train": {"n": 10**30}}, ParameterError), ({"optimiser": [{"name": "no_such_opt"}]}, UsageError),
+                     ({"optimiser": [{"name": "adam"}]}, UsageError), ({"dt": 0.02}, ParameterError),
+                     ({"mode": "full", "dt": 5e-3}, ParameterError), ({"parametrisation": "pid"}, ParameterError),
+                     ({"objective": {"lateral": float("nan")}}, ParameterError), ({"steps": -1}, ParameterError),
+                     ({"train": {"mu": [0.0, 0.5]}}, ParameterError), ({"grid": [10, 8]}, ParameterError)):
+        with pytest.raises(err):
+            tune.spec_from_dict(bad)
+    p = tmp_path / "s.toml"
+    p.write_text('parametrisation = "schedule"\nsteps = 7\n[train]\nspeed = [9, 12]\n'
+                 '[[optimiser]]\nname = "sgd"\nlearning_rate = 0.01\n')
+    s = tune.load_spec(p)
+    assert s.parametrisation == "schedule" and s.steps == 7 and s.train.speed == (9.0, 12.0)
+    assert s.optimiser == (("sgd", (("learning_rate", 0.01),)),)
+    (tmp_path / "bad.toml").write_text("steps = [")
+    with pytest.raises(UsageError, match="bad.toml"):
+        tune.load_spec(tmp_path / "bad.toml")
+
+
+def test_cases_do_not_depend_on_batch_size():
+    d = tune.TuneSpec().train
+    a = tune.sample_cases(dataclasses.replace(d, n=3))
+    b = tune.sample_cases(dataclasses.replace(d, n=9))
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k][:3])
+    assert np.all((b["speed"] >= 8) & (b["speed"] <= 14))
+    np.testing.assert_allclose(b["kappa"], b["kappa_frac"] * b["mu"] * 9.81 / b["speed"] ** 2)
