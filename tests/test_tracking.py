@@ -123,3 +123,47 @@ def test_cli_track_json(capsys):
     assert main(["track", "--speed", "0", "--kappa-max", "0.02"]) == 2
     assert main(["track", "--speed", "10", "--kappa-max", "0.02", "--preview", "-1"]) == 2
     assert "must be" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("extra, name", [
+    (["--preview", "1e30"], "preview"), (["--preview=-1e-30"], "preview"),
+    (["--width", "1e30"], "width"), (["--width", "1e-30"], "width"),
+    (["--kappa-max", "1e30"], "kappa_max"), (["--kappa-max", "1e-30"], "kappa_max"),
+    (["--mode", "full", "--dt", "0.01"], "dt"), (["--dt", "1e-30"], "dt"), (["--dt", "nan"], "dt"),
+    (["--plot", ""], "--plot"), (["--plot", "/"], "--plot"), (["--plot", "out.txt"], "--plot"),
+    (["--controller", ""], "--controller"), (["--controller", "/no/such/file.json"], "--controller"),
+])
+def test_cli_track_refuses_bad_values_before_any_work(extra, name, capsys, tmp_path, monkeypatch):
+    from jaxdrive.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    argv = ["track", "--speed", "10", "--kappa-max", "0.03", "--mode", "rolling"]
+    if "--kappa-max" in extra:
+        argv = ["track", "--speed", "10", "--mode", "rolling"]
+    monkeypatch.setattr(tracking, "track_batch", lambda *a, **k: pytest.fail("ran before validating"))
+    assert main(argv + extra) == 2
+    err = capsys.readouterr().err
+    assert name in err and "Traceback" not in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_plot_to_unwritable_place_is_refused(tmp_path):
+    from jaxdrive.errors import UsageError
+    from jaxdrive.io import check_output_path
+
+    f = tmp_path / "file.png"
+    f.write_text("x")
+    with pytest.raises(UsageError, match="--plot"):
+        check_output_path("--plot", f / "sub.png", kind="file", suffixes=(".png",))  # parent is a file
+
+
+def test_make_config_refuses_steps_the_mode_cannot_integrate():
+    cap = tracking.max_stable_dt(10.0, mode="full")
+    assert 1e-3 < cap < 1.2e-3  # |lambda| = R_w^2 B C D f_z / (I_w V) ~ 1.24e3 1/s at 10 m/s, |lambda dt| <= 1.4
+    with pytest.raises(ParameterError, match="dt"):
+        tracking.make_config(5.0, 10.0, "full", dt=0.01)
+    assert tracking.make_config(5.0, 10.0, "full", dt=1e-3).dt == pytest.approx(1e-3)
+    with pytest.raises(ParameterError, match="duration"):
+        tracking.make_config(1e9, 10.0, "rolling")
+    with pytest.raises(ParameterError, match="kappa_max"):  # a 10 km-radius lane change at 1 m/s: > 600 s
+        tracking.track_batch([1.0], [1e-4], width=10.0, mode="rolling")
