@@ -655,7 +655,7 @@ def run_campaign(dist, out_dir, runner=None, policy=None, scenes: int | None = N
                  rel_halfwidth: float | None = None, seconds: int = 60, method: str = "naive", seed: int = 0,
                  resume: bool = False, chunk: int = 512, max_scenes: int = 10**7, ce_rounds: int = 6,
                  ce_scenes: int | None = None, ce_rho: float = 0.1, min_collisions: int = 10, progress: bool = True,
-                 report: bool = True) -> dict:
+                 report: bool = True, gifs: int = 2) -> dict:
     """A safety campaign over scenario distribution ``dist``; see the section comment above.
 
     Exactly one of ``scenes`` (fixed size) or ``rel_halfwidth`` (stop once the collision-probability interval's
@@ -737,7 +737,8 @@ def run_campaign(dist, out_dir, runner=None, policy=None, scenes: int | None = N
     io.write_json(man_path, {**cfg, "version": 1, "status": "done", "proposal": proposal.to_json(),
                              "ce_rounds": ce_log})
     if report:
-        write_campaign_report(out, res, acc, dist, proposal)
+        gifs = crash_gifs(out, gifs) if gifs and res["collisions"] and isinstance(runner, SimRunner) else []
+        write_campaign_report(out, res, acc, dist, proposal, gifs)
     return res
 
 
@@ -840,7 +841,7 @@ def _ci(e):
     return "-" if e is None else f"{_fmt(e['estimate'])} [{_fmt(e['low'])}, {_fmt(e['high'])}]"
 
 
-def write_campaign_report(out: Path, res: dict, acc: Accumulator, dist, proposal) -> Path:
+def write_campaign_report(out: Path, res: dict, acc: Accumulator, dist, proposal, gifs=()) -> Path:
     """REPORT.md with strata rates, TTC/gap histograms, CE proposal vs nominal and convergence figures."""
     import matplotlib
 
@@ -950,6 +951,8 @@ def write_campaign_report(out: Path, res: dict, acc: Accumulator, dist, proposal
     lines += [f"- scene {c['scene_seed']}: {c['cause']}-caused, weight {_fmt(c['weight'])}, "
               + ", ".join(f"{k}={_fmt(v)}" for k, v in c["params"].items()) for c in res["collision_list"][:20]]
     lines.append("")
+    for g in gifs:
+        figs.append((f"Replay of scene {Path(g).stem.split('_')[-1]}", Path(g).name))
     for title, f in figs:
         lines += [f"### {title}", "", f"![{title}]({f})", ""]
     return io.write_text(out / "REPORT.md", "\n".join(lines))
@@ -980,9 +983,10 @@ def _find_scene(out_dir, seed: int):
     return m, dist, {k: v[j : j + 1] for k, v in params.items()}, {k: v[j] for k, v in o.items()}
 
 
-def replay_scene(out_dir, seed: int, record: bool = True):
+def replay_scene(out_dir, seed: int, record: bool = True, check: bool = True):
     """Re-run one listed scene of a campaign exactly: (scene, params, record); params are the stored per-scene
-    parameters (plus 'stored_outcomes' and 'replayed_outcomes' for the bit-identity check)."""
+    parameters plus 'stored_outcomes' and (``check``: re-run through the campaign's compiled chunk, the
+    bit-identity check) 'replayed_outcomes'."""
     import jax
 
     from jaxdrive import sim
@@ -993,7 +997,7 @@ def replay_scene(out_dir, seed: int, record: bool = True):
         raise UsageError("--replay: this campaign did not use the simulator runner (nothing to replay)")
     runner = SimRunner(m.get("policy"), dist, m["seconds"], m["chunk"])
     seeds = np.asarray([int(seed)], np.int64)
-    replayed = {k: v[0] for k, v in runner(params, seeds).items()}  # the campaign's own compiled path
+    replayed = {k: v[0] for k, v in runner(params, seeds).items()} if check else None  # the campaign's path
     keys, scene = runner.scenes(params, seeds)
     one = jax.tree.map(lambda a: a[0], scene)
     cfg = sim.SimConfig(n_vehicles=dist.n_vehicles, record=bool(record))
@@ -1036,3 +1040,20 @@ def safety_demo(out_dir: Path, quick: bool) -> dict:
                       f"[{p['low']:.3g}, {p['high']:.3g}] (exact Clopper-Pearson 95%); "
                       f"{res['unsafe_actions_vetoed']} unsafe actions vetoed by the cells.")
     return res
+
+
+def crash_gifs(out_dir, n: int = 2, seeds=None) -> list[Path]:
+    """Animated GIFs out_dir/crash_<seed>.gif of the first ``n`` listed collisions (simulator campaigns)."""
+    from jaxdrive import render, scenarios
+
+    out = Path(out_dir)
+    res = json.loads((out / "result.json").read_text())
+    paths = []
+    for s in (seeds if seeds is not None else res["collision_seeds"][:n]):
+        _, params, rec = replay_scene(out, int(s), record=True, check=False)
+        dist = _find_scene(out, int(s))[1]
+        sc = scenarios.get(dist.road, n_vehicles=dist.n_vehicles)
+        path = out / f"crash_{int(s)}.gif"
+        render.save_gif(path, rec, sc.road, sc.params, every=5)
+        paths.append(path)
+    return paths
