@@ -226,6 +226,7 @@ def derivatives(s, ui, mc, vehicle, tyre, *, mode="full", beyond_peak="literal",
     if mode == "kinematic":
         dvx = (f.f_rx + f.f_fx * c) * mc.inv_mass
         dvx = jnp.where(braking & (vx <= 0), jnp.maximum(dvx, 0.0), dvx)  # held at standstill
+        vx = jnp.where(braking, jnp.maximum(vx, 0.0), vx)  # an RK4 stage past standstill does not back up
         vy, r = kinematic_lateral(vx, ui, vehicle)  # the pose moves with the algebraic V_y, r
         tan_l = (sn / c) / vehicle.wheelbase
         return (dvx, vehicle.lr * tan_l * dvx, tan_l * dvx, dvx / vehicle.wheel_radius, vx * cp - vy * sp,

@@ -8,9 +8,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jaxdrive.kernels import control as ctl
+from jaxdrive.kernels import tire
 from jaxdrive.kernels import vehicle as V
 
-from jaxdrive.params import TyreParams, VehicleParams
+from jaxdrive.params import ControllerParams, TyreParams, VehicleParams
 
 VEH = VehicleParams()
 TYRE = TyreParams()
@@ -306,3 +308,145 @@ def _with(params, name, value):
     names = type(params)._data_fields
     leaves = [value if n == name else leaf for n, leaf in zip(names, leaves)]
     return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
+# ------------------------------------------------------- braking, road friction, kinematic level (issue 11)
+
+_roll = jax.jit(V.rollout, static_argnames=("mode", "beyond_peak", "load_transfer", "brakes"))
+
+
+def _brake_run(v0, mu, dt, mode, brakes, t_react=1.0, t_end=20.0, torque=-6000.0):
+    """Coast (T_R = 0) for the reaction time, then a brake torque beyond the friction limit; mu may be a
+    batch (one compiled rollout, vmapped over the road friction)."""
+    n, n_r = int(round(t_end / dt)), int(round(t_react / dt))
+    us = jnp.zeros((n, 2)).at[n_r:, 1].set(torque)
+    with jax.enable_x64(True):
+        mu = jnp.atleast_1d(jnp.asarray(mu, jnp.float64))
+        run = jax.vmap(lambda m: _roll(V.initial_state(v0, vehicle=VEH), us, dt, VEH, TYRE.replace(mu_scale=m / TYRE.D),
+                                       mode=mode, brakes=brakes))
+        return np.asarray(run(mu))
+
+
+@pytest.mark.parametrize(("mode", "dt"), [("rolling", 0.01), ("kinematic", 0.01),
+                                          pytest.param("full", 0.0005, marks=pytest.mark.slow)])
+def test_stopping_distance_both_axles_within_10pct_of_closed_form(mode, dt):
+    v0, t_r, mus = 30.0, 1.0, np.array([0.9, 0.4])
+    t_end = t_r + v0 / (0.4 * G) + 2.0
+    xs = _brake_run(v0, mus, dt, mode, "both", t_react=t_r, t_end=t_end)
+    want = v0 * t_r + v0**2 / (2 * mus * G)  # reaction distance + v^2 / (2 mu g)
+    np.testing.assert_array_equal(xs[:, -1, V.VX], 0.0)
+    np.testing.assert_allclose(xs[:, -1, V.X], want, rtol=0.10)
+    if mode == "rolling":  # the paper's rear-only model stops much later (decel capped near mu g l_f/(L + h mu))
+        rear = _brake_run(v0, mus, dt, mode, "rear", t_react=t_r, t_end=t_end)
+        assert np.all((rear[:, -1, V.X] > 1.2 * want) | (rear[:, -1, V.VX] > 0))
+
+
+@pytest.mark.parametrize(("mode", "dt"), [("rolling", 0.005), ("full", 0.0005), ("kinematic", 0.05)])
+@pytest.mark.parametrize("brakes", ["rear", "both"])
+def test_no_reversing_20s_braking_from_30(mode, dt, brakes):
+    xs = _brake_run(30.0, 0.7, dt, mode, brakes, t_react=0.0, t_end=20.0, torque=-8000.0)[0]
+    assert np.all(np.isfinite(xs))
+    assert np.all(xs[:, V.VX] >= 0.0) and xs[-1, V.VX] == 0.0
+    assert np.all(xs[:, V.OMEGA] >= 0.0)
+    assert np.all(np.diff(xs[:, V.X]) >= -1e-3)  # never moves backwards (by more than one step's rounding)
+    stopped = np.argmax(xs[:, V.VX] == 0.0)
+    assert stopped * dt < 15.0
+    np.testing.assert_array_equal(xs[stopped + 1:, V.X], xs[stopped + 1, V.X])  # stays where it stopped
+
+
+@pytest.mark.parametrize(("mode", "dt"), [("rolling", 0.005), ("kinematic", 0.05)])
+@pytest.mark.parametrize("brakes", ["rear", "both"])
+def test_no_speed_gain_without_torque_on_flat_road(mode, dt, brakes):
+    n = int(10.0 / dt)
+    t = jnp.arange(n) * dt
+    us = jnp.stack([0.1 * jnp.sin(1.7 * t) * jnp.cos(0.3 * t), jnp.zeros(n)], -1)
+    with jax.enable_x64(True):
+        # "saturate": eq. (7) "literal" turns negative past s = 0.1686, where friction would feed energy in
+        xs = np.asarray(_roll(V.initial_state(20.0, vehicle=VEH), us, dt, VEH, TYRE, mode=mode, brakes=brakes,
+                              beyond_peak="saturate"))
+    if mode == "kinematic":  # no tyre slip: V_x exactly constant
+        np.testing.assert_array_equal(xs[:, V.VX], 20.0)
+    else:  # kinetic energy (body + yaw) never increases: tyre forces oppose slip
+        e = 0.5 * VEH.mass * (xs[:, 0] ** 2 + xs[:, 1] ** 2) + 0.5 * VEH.yaw_inertia * xs[:, 2] ** 2
+        assert np.all(np.diff(e) <= 1e-9 * e[0]) and e[-1] < e[0]
+
+
+@pytest.mark.parametrize("delta", [0.02, 0.1, -0.25])
+def test_kinematic_level_equals_closed_form_circular_motion(delta):
+    v, dt, n = 15.0, 0.01, 1000
+    L, lr = VEH.wheelbase, VEH.lr
+    with jax.enable_x64(True):
+        x0 = V.initial_state(v, X0=3.0, Y0=-1.0, psi0=0.4, vehicle=VEH)
+        xs = np.asarray(_roll(x0, jnp.tile(jnp.array([delta, 0.0]), (n, 1)), dt, VEH, TYRE, mode="kinematic"))
+    t = dt * np.arange(n + 1)
+    # KS model at the CG: yaw rate v tan(delta) / L, side slip beta = atan(l_r tan(delta) / L), speed v / cos beta
+    r = v * np.tan(delta) / L
+    beta = np.arctan(lr * np.tan(delta) / L)
+    R = v / np.cos(beta) / r
+    psi = 0.4 + r * t
+    np.testing.assert_allclose(xs[:, V.PSI], psi, atol=1e-9)
+    np.testing.assert_allclose(xs[:, V.X], 3.0 + R * (np.sin(psi + beta) - np.sin(0.4 + beta)), atol=1e-6)
+    np.testing.assert_allclose(xs[:, V.Y], -1.0 - R * (np.cos(psi + beta) - np.cos(0.4 + beta)), atol=1e-6)
+    np.testing.assert_allclose(xs[1:, V.R], r, rtol=1e-12)
+    np.testing.assert_allclose(xs[1:, V.VY], lr * r, rtol=1e-12)
+
+
+def test_default_path_is_the_rear_only_option_and_mu_scale_one_is_the_paper_tyre():
+    """Default (brakes="rear") is the paper's model; HEAD's numbers were checked bit-identical when this landed."""
+    t = jnp.arange(400) * 0.005
+    us = jnp.stack([0.1 * jnp.sin(2 * t), 300.0 * jnp.cos(1.3 * t) - 100], -1)
+    x0 = V.initial_state(15.0, vehicle=VEH)
+    for mode, dt in (("rolling", 0.005), ("full", 0.001)):
+        a = np.asarray(V.rollout(x0, us, dt, VEH, TYRE, mode=mode))
+        np.testing.assert_array_equal(a, np.asarray(V.rollout(x0, us, dt, VEH, TYRE, mode=mode, brakes="rear")))
+    a = np.asarray(_roll(x0, us, 0.005, VEH, TYRE, mode="rolling"))
+    c = np.asarray(_roll(x0, us, 0.005, VEH, TYRE.replace(mu_scale=jnp.asarray(1.0)), mode="rolling"))
+    np.testing.assert_allclose(a, c, rtol=1e-6, atol=1e-6)
+    # "both" changes only braking: with a driving torque it is the rear-only model
+    up = us.at[:, 1].set(jnp.abs(us[:, 1]))
+    np.testing.assert_allclose(np.asarray(_roll(x0, up, 0.005, VEH, TYRE, mode="rolling", brakes="both")),
+                               np.asarray(_roll(x0, up, 0.005, VEH, TYRE, mode="rolling")), rtol=1e-6, atol=1e-6)
+
+
+def _np_brake_fixed_point(f_cmd, mu, veh, phi, iters=200):
+    """Brute force: iterate F <- max(phi f, -mu f_Fz(F)) + max((1 - phi) f, -mu f_Rz(F))."""
+    m_g, L, h = veh.mass * veh.gravity, veh.wheelbase, veh.cg_height
+    F = 0.0
+    for _ in range(iters):
+        f_fz, f_rz = (m_g * veh.lr - h * F) / L, (m_g * veh.lf + h * F) / L
+        F = max(phi * f_cmd, -mu * f_fz) + max((1 - phi) * f_cmd, -mu * f_rz)
+    return F
+
+
+@pytest.mark.parametrize("phi", [0.0, 0.3, 0.65, 1.0])
+@pytest.mark.parametrize("mu", [0.2, 0.9, 1.4])
+def test_brake_split_is_the_fixed_point_and_capped_at_mu_m_g(phi, mu):
+    with jax.enable_x64(True):
+        veh = VEH.replace(brake_front=phi)
+        for f_cmd in (-100.0, -2000.0, -5000.0, -9000.0, -1e6):
+            f_fx, f_rx, F = (float(x) for x in V.brake_split(jnp.asarray(f_cmd), veh, mu))
+            assert F == pytest.approx(_np_brake_fixed_point(f_cmd, mu, veh, phi), rel=1e-9, abs=1e-9)
+            assert f_fx + f_rx == pytest.approx(F, rel=1e-12)
+            assert -mu * veh.mass * G * (1 + 1e-12) <= F <= 0.0
+        F_max = float(V.brake_split(jnp.asarray(-1e6), veh, mu)[2])
+        if 0 < phi < 1:  # both axles braked: a strong enough command reaches mu m g (ideal ABS on both axles)
+            assert F_max == pytest.approx(-mu * veh.mass * G)
+        else:  # one axle only: its own share of the load
+            assert F_max > -0.9 * mu * veh.mass * G
+
+
+def test_road_friction_scales_tyre_and_controller_bounds():
+    s = jnp.linspace(0.0, 0.5, 11)
+    half = TYRE.replace(mu_scale=0.5)
+    np.testing.assert_allclose(np.asarray(tire.magic_formula(s, half)), 0.5 * np.asarray(tire.magic_formula(s, TYRE)),
+                               rtol=1e-6)
+    b = jnp.linspace(-0.1, 0.1, 5)  # eq. (30) with mu* = D mu_scale is eq. (30) of a tyre with D' = D mu_scale
+    for got, want in zip(tire.rear_force_bounds(b, VEH, half), tire.rear_force_bounds(b, VEH, TYRE.replace(D=0.35))):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6)
+    ctrl = ControllerParams()
+    lo, hi = ctl.accel_bounds(0.0, VEH, half, ctrl, brakes="both")
+    assert float(lo) == pytest.approx(-0.35 * G) and float(hi) == pytest.approx(float(ctl.accel_bounds(
+        0.0, VEH, half, ctrl)[1]))
+    assert float(ctl.accel_bounds(0.0, VEH, TYRE.replace(mu_scale=1.5), ctrl, brakes="both")[0]) == pytest.approx(
+        -1.05 * G)
+    assert float(ctl.accel_bounds(0.0, VEH, TYRE.replace(mu_scale=2.5), ctrl, brakes="both")[0]) == ctrl.accel_min
