@@ -14,7 +14,7 @@ start=(x, y, psi), n=2001, lead_in=0., lead_out=0., n_lead=8) -> PathTable``
     it cannot: inputs outside the domain are clipped into it (finite table), see ``in_domain``.
 ``plan_lane_change(width, kappa_max, *, algorithm, variant, side, start) -> Alg1Plan | Alg2Plan``
     Control points ``plan.pieces`` (P, order+1, 2) in the global frame plus the algorithm's parameters
-    (Alg1Plan: phi, psi, L, P1; Alg2Plan: K, L, d, ell, theta, base).
+    (Alg1Plan: phi, psi, L, P1; Alg2Plan: K, L, d, ell, theta, base; both: valid = inputs in the domain).
 ``path_table(pieces, n=2001, lead_in=0., lead_out=0., n_lead=8) -> PathTable``
     Sample any list of Bézier pieces; straight lead-in/lead-out segments along the end tangents let a
     vehicle start before and finish after the manoeuvre.
