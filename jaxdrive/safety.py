@@ -345,8 +345,8 @@ class Accumulator:
         self.dist = dist
         self.n = 0
         self.k = 0
-        self.s = dict.fromkeys(("w", "w2", "wI", "w2I", "wkm", "w2km2", "wh", "w2h2"), 0.0)
-        self.c = {f"{c}_{a}": 0.0 for c in self.COUNTS for a in ("w", "w2", "w2km", "w2h", "raw")}
+        self.s = dict.fromkeys(("w", "w2", "wI", "w2I", "wkm", "wh"), 0.0)
+        self.c = {f"{c}_{a}": 0.0 for c in self.COUNTS for a in ("w", "w2", "raw")}
         self.events = {}
         self.hist = {k: np.zeros(len(e) + 1) for k, e in HIST.items()}  # last bin: beyond / infinite
         self.res = {k: np.empty(0) for k in ("prio", "min_ttc", "min_gap", "peak_decel", "w")}
@@ -354,6 +354,14 @@ class Accumulator:
         self.bins = strata_bins
         self.trace = []
         self.collision_seeds = []
+        self.exposure = None  # IS: {"km": (mean, variance of the mean), "h": (...)} of nominal scenes
+
+    def set_exposure(self, out: dict):
+        """Nominal exposure per scene from scenes sampled from the nominal distribution (IS rates)."""
+        n = len(out["distance"])
+        km, h = np.asarray(out["distance"], float) / 1000.0, np.asarray(out["duration"], float) / 3600.0
+        self.exposure = {"km": (float(km.mean()), float(km.var(ddof=1) / n) if n > 1 else 0.0),
+                         "h": (float(h.mean()), float(h.var(ddof=1) / n) if n > 1 else 0.0)}
 
     def update(self, params, out, log_w, seeds):
         from jaxdrive import scenario_dist as sd
@@ -370,9 +378,7 @@ class Accumulator:
         s["wI"] += float((w * I).sum())
         s["w2I"] += float((w * w * I).sum())
         s["wkm"] += float((w * km).sum())
-        s["w2km2"] += float((w * w * km * km).sum())
         s["wh"] += float((w * h).sum())
-        s["w2h2"] += float((w * w * h * h).sum())
         ttc = np.asarray(out["min_ttc"], np.float64)
         gap = np.asarray(out["min_gap"], np.float64)
         nc = np.asarray(out["n_collisions"], np.float64)
@@ -381,11 +387,11 @@ class Accumulator:
         counts = {"collisions": nc, "hv_caused": nc * (cause == 1), "tv_caused": nc * (cause == 2),
                   "near_misses": near.astype(float), "vetoes": np.asarray(out["vetoes"], np.float64)}
         for name, x in counts.items():
-            self._count(name, x, w, km, h)
+            self._count(name, x, w)
         ev = np.asarray(params["event"], dtype=object) if "event" in params else np.full(len(w), "none", object)
         for e in np.unique(ev):
             m = ev == e
-            self._count(f"event:{e}", nc * m, w, km, h)
+            self._count(f"event:{e}", nc * m, w)
             self.events[str(e)] = True
         for k, edges in HIST.items():
             if k in out:
@@ -411,10 +417,9 @@ class Accumulator:
                 st["sums"][j] += [m.sum(), Im.sum(), wm.sum(), (wm * Im).sum(), (wm * wm * Im).sum(), (wm * wm).sum()]
         self.collision_seeds += [int(x) for x in np.asarray(seeds)[I > 0]]
 
-    def _count(self, name, x, w, km, h):
+    def _count(self, name, x, w):
         c = self.c
-        for a, v in (("w", w * x), ("w2", w * w * x * x), ("w2km", w * w * x * km), ("w2h", w * w * x * h),
-                     ("raw", x)):
+        for a, v in (("w", w * x), ("w2", w * w * x * x), ("raw", x)):
             c[f"{name}_{a}"] = c.get(f"{name}_{a}", 0.0) + float(v.sum())
 
     # ---------------------------------------------------------------------------------------- estimates
@@ -435,21 +440,25 @@ class Accumulator:
         return (p["high"] - p["low"]) / 2 / p["estimate"] if p["estimate"] > 0 else math.inf
 
     def rate(self, name: str, method: str, per: str) -> dict:
-        """Events per 10^6 km (per='km') or per hour (per='h'): exact Poisson (naive) / ratio estimator (IS)."""
+        """Events per 10^6 km (per='km') or per hour (per='h'): exact Poisson (naive) / likelihood ratio (IS)."""
         c = self.c
-        ex, ex2 = ("wkm", "w2km2") if per == "km" else ("wh", "w2h2")
         scale = 1e6 if per == "km" else 1.0
-        E = self.s[ex]
+        E = self.s["wkm" if per == "km" else "wh"]
         if method == "naive":
             lo, hi = poisson_rate_ci(c[f"{name}_raw"], E)
             return {"estimate": scale * c[f"{name}_raw"] / E, "low": scale * lo, "high": scale * hi,
                     "count": c[f"{name}_raw"], "method": "exact Poisson 95%"}
-        r = c[f"{name}_w"] / E
-        cross = c[f"{name}_w2km"] if per == "km" else c[f"{name}_w2h"]
-        ss = c[f"{name}_w2"] - 2 * r * cross + r * r * self.s[ex2]
-        se = math.sqrt(max(ss, 0.0)) / E
+        # IS: unbiased mean events per scene over the mean nominal exposure per scene (from nominal scenes:
+        # the first CE round), delta-method interval; a self-normalised ratio would be ruled by a few weights
+        n = self.n
+        m = c[f"{name}_w"] / n
+        v_m = max(c[f"{name}_w2"] / n - m * m, 0.0) / max(n - 1, 1)
+        e, v_e = self.exposure[per]
+        r = m / e
+        se = math.sqrt(v_m / e**2 + m * m * v_e / e**4)
         return {"estimate": scale * r, "low": scale * max(0.0, r - Z95 * se), "high": scale * (r + Z95 * se),
-                "count": c[f"{name}_raw"], "method": "weighted ratio estimator, delta-method normal 95%"}
+                "count": c[f"{name}_raw"],
+                "method": "likelihood-ratio mean events per scene / nominal mean exposure, delta-method normal 95%"}
 
     def per_stratum(self, method: str) -> dict:
         out = {}
@@ -467,9 +476,11 @@ class Accumulator:
                     r = kh / nh
                     lo, hi = clopper_pearson(int(kh), int(nh))
                     v = r * (1 - r) / nh
-                else:
-                    r = swI / sw
-                    v = max(sw2I * (1 - 2 * r) + r * r * sw2, 0.0) / (sw * sw)
+                else:  # unbiased: (1/n) sum w I 1_h / P_h (P_h known under the nominal)
+                    n = self.n
+                    m = swI / n
+                    v = max(sw2I / n - m * m, 0.0) / max(n - 1, 1) / (P * P) if P > 0 else 0.0
+                    r = m / P if P > 0 else 0.0
                     lo, hi = max(0.0, r - Z95 * math.sqrt(v)), r + Z95 * math.sqrt(v)
                 rows.append({"stratum": lab, "nominal_prob": P, "scenes": int(nh), "collisions": int(kh),
                              "estimate": r, "low": lo, "high": hi})
@@ -710,9 +721,10 @@ def run_campaign(dist, out_dir, runner=None, policy=None, scenes: int | None = N
     bar = tqdm(total=total, unit="scene", desc=f"safety {dist.name}", disable=not progress, leave=False)
     store = _Store(out, dist, runner, seed, chunk, resume, bar)
     proposal, ce_log, ce_used = dist, [], 0
-    if method == "importance":
-        proposal, ce_log, ce_used = _cross_entropy(dist, store, ce)
     acc = Accumulator(dist)
+    if method == "importance":
+        proposal, ce_log, ce_used, nominal_out = _cross_entropy(dist, store, ce)
+        acc.set_exposure(nominal_out)
     c, listed = 0, []
     while True:
         done = c * chunk
@@ -764,9 +776,11 @@ def _cross_entropy(dist, store, ce):
         proposal = fit_proposal(dist, proposal, params, v, ce["smoothing"])
         log.append({"round": r, "scenes": n, "level": gamma, "collisions": int(np.sum(out["collision"])),
                     "elite": int(elite.sum()), "proposal": proposal.to_json()["parameters"]})
+        if r == 1:
+            nominal_out = out
         if gamma >= 0:
             break
-    return proposal, log, used
+    return proposal, log, used, nominal_out
 
 
 def _clean(x):

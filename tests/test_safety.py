@@ -144,6 +144,10 @@ def test_rare_event_importance_needs_100x_fewer_scenes(tmp_path):
     print(f"rare event p={truth:.3g}: IS used {res['total_scenes']} scenes, naive needs {naive_needed:.0f}: "
           f"{factor:.0f}x")
     assert factor >= 100
+    rate = res["rates"]["collisions_per_1e6_km"]  # exposure 1.5 km per scene
+    assert rate["low"] <= truth / 1.5e-6 <= rate["high"]
+    cut = [s for s in res["strata"]["event"]["strata"] if s["stratum"] == "cut_in"][0]
+    assert cut["low"] <= truth / pc <= cut["high"]
     assert (tmp_path / "r" / "REPORT.md").is_file() and (tmp_path / "r" / "proposal.png").is_file()
 
 
