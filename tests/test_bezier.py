@@ -485,3 +485,17 @@ def test_theorem42_43_degenerate_edges():
     assert math.isfinite(float(k)) and float(k) == pytest.approx(ref, rel=1e-3)
     d = np.asarray(jax.jit(bz.theorem43_delta)(jnp.zeros(2), jnp.array([1.0, 7.0]), jnp.zeros(2)))
     assert np.all(d == 0.0)
+
+
+@pytest.mark.parametrize("alg,W,kb", [
+    ("quartic", 0.1, 1e-4), ("quartic", 100.0, 1e-4), ("quartic", 0.1, 10.0), ("quartic", 100.0, 10.0),
+    ("quadratic", 0.1, 1e-4), ("quadratic", 100.0, 1e-4), ("quadratic", 0.1, 10.0), ("quadratic", 100.0, 0.1),
+])
+def test_domain_corners_are_accepted_and_meet_the_targets(alg, W, kb):
+    """At the corners of WIDTH_RANGE × KAPPA_RANGE the validated planner gives the target curvature and offset
+    (dense float64 evaluation of its control points), not just finite numbers."""
+    plan = jp.plan_lane_change(W, kb, algorithm=alg, side=-1.0)
+    assert bool(plan.valid)
+    m = measure(plan, (0.0, 0.0, 0.0))
+    assert m["maxk"] == pytest.approx(kb, rel=2e-2)
+    assert m["lat"] == pytest.approx(-W, rel=1e-3, abs=1e-4)
