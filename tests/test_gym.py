@@ -184,3 +184,16 @@ def test_highway_env_check_env_and_time_limit():
     assert trunc is True and term is False and env.observation_space.contains(obs)
     frame = env.render()
     assert frame.dtype == np.uint8 and frame.ndim == 3
+
+
+@pytest.mark.slow
+def test_highway_vector_env_matches_sync():
+    kw = dict(scenario="sparse", n_vehicles=4, max_steps=2)
+    vec = gymnasium.make_vec("jaxdrive/Highway-v0", num_envs=2, **kw)
+    sync = gymnasium.make_vec("jaxdrive/Highway-v0", num_envs=2, vectorization_mode="sync", **kw)
+    np.testing.assert_array_equal(vec.reset(seed=4)[0], sync.reset(seed=4)[0])
+    for a in ([1, 3], [0, 2], [4, 1]):  # the third step autoresets both copies (time limit 2)
+        r1, r2 = vec.step(np.array(a)), sync.step(np.array(a))
+        for x, y in zip(r1[:4], r2[:4]):  # same key => bit-identical, batched or not
+            np.testing.assert_array_equal(x, y)
+    assert not np.any(r1[3]) and np.all(r1[1] == 0.0)

@@ -33,7 +33,7 @@ MAX_STEPS = 10**6
 def observation(b, lane, kappa, n_lanes: int):
     """The shared observation head (8 bits, lane / (n-1), κ one-hot) → (12,) float32."""
     bits = ((jnp.asarray(b, jnp.int32) >> jnp.arange(7, -1, -1)) & 1).astype(jnp.float32)
-    ln = (jnp.asarray(lane, jnp.float32) / max(n_lanes - 1, 1))[None]
+    ln = jnp.asarray([k / max(n_lanes - 1, 1) for k in range(n_lanes)], jnp.float32)[lane][None]  # exact table
     return jnp.concatenate([bits, ln, jax.nn.one_hot(kappa, 3, dtype=jnp.float32)])
 
 

@@ -98,7 +98,8 @@ class SimEnv(Environment):
         from jaxdrive import sim
 
         bits, kappa, lane, _ = sim.hv_view(st, params.sim, params.road)
-        v = jnp.clip(st.x[sim.HV, 0] / params.sim.hv_v_max, 0.0, 1.0)
+        inv = 1.0 / jnp.asarray(params.sim.hv_v_max, jnp.float32)  # a reciprocal, as XLA uses under vmap
+        v = jnp.clip(st.x[sim.HV, 0] * inv, 0.0, 1.0)
         return jnp.concatenate([observation(bits, lane, kappa, self.n_lanes), v[None].astype(jnp.float32)])
 
     def reset_env(self, key, params: SimEnvParams):
