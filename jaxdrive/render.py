@@ -64,8 +64,8 @@ def draw_frame(ax, rec, k, road, params, view=VIEW, cells=True, cell_dt_headway=
     import jax.numpy as jnp
     from matplotlib.patches import Polygon
 
-    length = np.asarray(params.types["length"])
-    width = np.asarray(params.types["width"])
+    length = np.asarray(params.types.length)
+    width = np.asarray(params.types.width)
     s_hv = float(rec.s[k, 0])
     for X, Y, edge in _road_lines(road, s_hv + view[0] - 20, s_hv + view[1] + 20):
         ax.plot(X, Y, color="k" if edge else "0.6", lw=1.6 if edge else 0.8, ls="-" if edge else (0, (6, 6)),

@@ -10,11 +10,9 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-import jax.numpy as jnp
-
 from jaxdrive import road as rd
 from jaxdrive import sim
-from jaxdrive.errors import ParameterError
+from jaxdrive.errors import ParameterError, check_int, check_range
 
 NAMES = ("fig14-overtake", "fig14-brake", "dense", "sparse", "dense-curvy")
 
@@ -32,18 +30,10 @@ class Scenario:
 
 
 def _fixed(n, entries):
-    """Scene from [(s, lane, v, type)] (HV first), padded to n slots."""
-    k = len(entries)
-    if k > n:
-        raise ParameterError("n_vehicles", f">= {k} for this scenario", n)
-    pad = [(0.0, 0, 0.0, 0)] * (n - k)
-    rows = list(entries) + pad
-    s = jnp.asarray([r[0] for r in rows], jnp.float32)
-    lane = jnp.asarray([r[1] for r in rows], jnp.int32)
-    v = jnp.asarray([r[2] for r in rows], jnp.float32)
-    t = jnp.asarray([r[3] for r in rows], jnp.int32)
-    valid = jnp.arange(n) < k
-    scene = sim.Scene(s, lane, v, t, valid)
+    """key -> Scene from [(s, lane, v, type)] (HV first), padded to n slots."""
+    if len(entries) > n:
+        raise ParameterError("n_vehicles", f">= {len(entries)} for this scenario", n)
+    scene = sim.fixed_scene(n, entries)
     return lambda key: scene
 
 
@@ -51,9 +41,9 @@ def get(name: str, n_vehicles: int = 16, seconds: float | None = None) -> Scenar
     """Scenario by name (see NAMES); clear error for unknown names."""
     if name not in NAMES:
         raise ParameterError("scenario", f"one of {', '.join(NAMES)}", name)
-    if int(n_vehicles) != n_vehicles or n_vehicles < 2:
-        raise ParameterError("scenes vehicles", "an integer >= 2", n_vehicles)
-    n = int(n_vehicles)
+    n = check_int("n_vehicles", n_vehicles, 2, 4096)
+    if seconds is not None:
+        check_range("seconds", seconds, 1.0, 3600.0)
     T, S = sim.TRUCK, sim.SEDAN
     if name == "fig14-overtake":
         road = rd.make_road(((2500.0, 0.0),), n_lanes=3, lane_width=4.0)

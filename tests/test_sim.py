@@ -207,6 +207,13 @@ def test_cli_errors(tmp_path, capsys):
     assert main(["simulate", "--policy", str(wrong)]) == 2
     assert main(["simulate", "--scenes", "0"]) == 2
     assert main(["simulate", "--seconds", "-3"]) == 2
+    for flags, word in ((["--gif", ""], "--gif"), (["--gif", str(tmp_path)], "directory"),
+                        (["--gif", str(tmp_path / "a.png")], ".gif"), (["--png", str(tmp_path / "a.gif")], ".png"),
+                        (["--png", "/proc/x.png"], "--png"), (["--seed", str(10**30)], "seed"),
+                        (["--scenes", str(10**30)], "scenes"), (["--dt", "nan"], "dt"),
+                        (["--mode", "full", "--dt", "0.005"], "dt"), (["--vehicles", "1"], "vehicles")):
+        assert main(["simulate", *flags]) == 2, flags
+        assert word in capsys.readouterr().err, flags
 
 
 @pytest.mark.slow

@@ -16,7 +16,8 @@ def add_arguments(p):
     p.add_argument("--scenes", type=int, default=1, help="number of scenes simulated in one batch")
     p.add_argument("--vehicles", type=int, default=16, help="vehicle slots per scene (HV + TVs)")
     p.add_argument("--mode", default="rolling", choices=["rolling", "full"], help="vehicle model mode")
-    p.add_argument("--dt", type=float, default=None, help="physics step [s] (default 0.01 rolling, 0.001 full)")
+    p.add_argument("--dt", type=float, default=None,
+                   help="physics step [s] (default 0.01 rolling, 0.001 full: sim.default_dt)")
     p.add_argument("--gif", default=None, help="write an animated GIF of scene 0 to this file")
     p.add_argument("--png", default=None, help="write the last frame of scene 0 to this PNG")
     p.add_argument("--json", action="store_true", help="print metrics (per scene and aggregate) as JSON")
@@ -30,21 +31,41 @@ def load_q(path):
     return check_q(mdp.load_policy(path))
 
 
+SEED_MAX = 2**31 - 1  # seeds become int32 PRNG keys; seed + scenes - 1 must fit
+
+
+def validate(args):
+    """Every flag and output path checked before any work starts (ParameterError / UsageError)."""
+    from jaxdrive import io
+    from jaxdrive.errors import ParameterError, check_int, check_range
+    from jaxdrive.scenarios import NAMES
+    from jaxdrive.sim.config import check_dt
+
+    if args.scenario not in NAMES:
+        raise ParameterError("scenario", f"one of {', '.join(NAMES)}", args.scenario)
+    args.scenes = check_int("scenes", args.scenes, 1, 100000)
+    args.vehicles = check_int("vehicles", args.vehicles, 2, 64)
+    args.seed = check_int("seed", args.seed, 0, SEED_MAX - args.scenes + 1)
+    if args.seconds is not None:
+        check_range("seconds", args.seconds, 1.0, 3600.0)
+    if args.dt is not None:
+        check_dt(args.dt, args.mode)
+    if args.policy is not None and not str(args.policy).strip():
+        raise ParameterError("policy", "a policy folder or .npy/.npz file", args.policy)
+    if args.gif is not None:
+        io.check_output_path("--gif", args.gif, "file", suffixes=(".gif",))
+    if args.png is not None:
+        io.check_output_path("--png", args.png, "file", suffixes=(".png",))
+
+
 def run(args) -> int:
     import json
     import sys
 
-    from jaxdrive.errors import ParameterError, check_range
-
-    if args.scenes < 1 or args.scenes > 100000:
-        raise ParameterError("scenes", "in [1, 100000]", args.scenes)
-    if args.seconds is not None:
-        check_range("seconds", args.seconds, 1.0, 3600.0)
-    if args.vehicles < 2 or args.vehicles > 64:
-        raise ParameterError("vehicles", "in [2, 64]", args.vehicles)
+    validate(args)
     from jaxdrive import scenarios
 
-    sc = scenarios.get(args.scenario, n_vehicles=args.vehicles)  # validates the name first
+    sc = scenarios.get(args.scenario, n_vehicles=args.vehicles)
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -52,8 +73,8 @@ def run(args) -> int:
     from jaxdrive import sim
 
     q = load_q(args.policy) if args.policy else sim.overtaking_q(sc.road.n_lanes)
-    dt = args.dt if args.dt is not None else (0.01 if args.mode == "rolling" else 0.001)
-    record = bool(args.gif or args.png)
+    dt = args.dt if args.dt is not None else sim.default_dt(args.mode)
+    record = args.gif is not None or args.png is not None
     cfg = sim.SimConfig(n_vehicles=args.vehicles, dt=dt, mode=args.mode, record=record)
     secs = int(round(args.seconds or sc.seconds))
     seeds = np.arange(args.scenes) + args.seed
@@ -66,15 +87,15 @@ def run(args) -> int:
     summ = sim.summarize(st.metrics, seeds)
     summ["scenario"] = args.scenario
     summ["seconds"] = secs
-    summ["vehicle_model"] = f"{args.mode} single-track, RK4, dt={dt:g} s"
+    summ["vehicle_model"] = f"{args.mode} single-track, {cfg.integrator.upper()}, dt={dt:g} s"
     if record:
         from jaxdrive import render
 
         r0 = jax.tree.map(lambda a: np.asarray(a[0]), rec)
-        if args.gif:
+        if args.gif is not None:
             n = render.save_gif(args.gif, r0, sc.road, sc.params, every=5)
             print(f"wrote {args.gif} ({n} frames)", file=sys.stderr)
-        if args.png:
+        if args.png is not None:
             render.save_png(args.png, r0, r0.t.shape[0] - 1, sc.road, sc.params)
             print(f"wrote {args.png}", file=sys.stderr)
     agg = summ["aggregate"]

@@ -50,9 +50,6 @@ class VehicleTypes:
     v_max: Any  # (3,) top speed of a TV of this type [m/s]
     v_min: Any  # (3,) lowest speed a TV brakes to [m/s]
 
-    def __getitem__(self, name):  # types["length"] as with the former dict of arrays
-        return getattr(self, name) if name in BODY_FIELDS else getattr(self.vehicle, name)
-
     def of(self, vtype) -> VehicleTypes:
         """The types of slots ``vtype`` (any int array shape): every leaf indexed by it (traced)."""
         return jax.tree.map(lambda a: jnp.asarray(a)[vtype], self)
