@@ -869,15 +869,20 @@ def run_cma(spec: TuneSpec, fn, batch, theta0, seconds, key=0, log=None):
     k = jax.random.PRNGKey(key)
     state = es.init(jax.random.fold_in(k, 0), flat0, params)
     fitness = lambda x: float(np.nan_to_num(np.asarray(fn.value(unravel(x), batch)[0]), nan=1e6, posinf=1e6))
-    fitness(flat0)  # compile outside the budget
+    ask, tell = jax.jit(es.ask), jax.jit(es.tell)
+    warm = state  # compile ask/tell (they retrace once after the first tell) outside the budget
+    for _ in range(2):
+        pop, warm = ask(jax.random.fold_in(k, 1), warm, params)
+        warm, _ = tell(jax.random.fold_in(k, 1), pop, jnp.zeros(pop.shape[0]), warm, params)
+    jax.block_until_ready(warm)
     best, best_x, walls, bests = fitness(flat0), flat0, [0.0], []
     bests.append(best)
     t0, gen = time.perf_counter(), 0
     while time.perf_counter() - t0 < seconds:
         gen += 1
-        pop, state = es.ask(jax.random.fold_in(k, 2 * gen), state, params)
+        pop, state = ask(jax.random.fold_in(k, 2 * gen), state, params)
         f = jnp.asarray([fitness(x) for x in pop])
-        state, _ = es.tell(jax.random.fold_in(k, 2 * gen + 1), pop, f, state, params)
+        state, _ = tell(jax.random.fold_in(k, 2 * gen + 1), pop, f, state, params)
         i = int(jnp.argmin(f))
         if float(f[i]) < best:
             best, best_x = float(f[i]), pop[i]
@@ -1028,6 +1033,7 @@ def _finish(spec, out, fn, theta0, theta, train, held, held_cases, history, wall
             say(f"CMA-ES baseline for {budget:.1f} s")
             r = run_cma(spec, fn, train, theta0, budget, key=spec.train.seed)
             cma = {"wall": r["wall"], "best": r["best"], "generations": r["generations"], "budget_s": budget,
+                   "lane_changes": r["generations"] * spec.cma_popsize * spec.train.n,
                    "popsize": spec.cma_popsize, "heldout_cost": mean(fn.value(r["theta"], held)[1])}
             io.write_json(cma_path, cma)
     # gradient wall time to reach the CMA-ES final cost (None: never within the run)

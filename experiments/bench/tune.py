@@ -1,0 +1,93 @@
+"""Benchmark: differentiable gain tuning (jaxdrive.tune): compile time of the first gradient, gradient step vs
+forward pass of the same batch (checkpointed scans), peak memory, and gradient tuning (optax) against CMA-ES
+(evosax) on the same objective, batch and wall-clock budget.
+
+Default size: 64 lane changes x 8.5 s at dt 5 ms (rolling mode, controller at 100 Hz).
+Usage: python experiments/bench/tune.py [--json] [--quick] [--n N] [--steps S] [--parametrisation P] [--out DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--quick", action="store_true", help="8 lane changes x 4 s, 6 steps")
+    ap.add_argument("--n", type=int, default=None)
+    ap.add_argument("--steps", type=int, default=None, help="gradient steps of the tuning race")
+    ap.add_argument("--parametrisation", choices=["lqr", "gain", "schedule"], default="lqr")
+    ap.add_argument("--no-race", action="store_true", help="skip the gradient vs CMA-ES tuning race")
+    ap.add_argument("--out", default=None, help="folder for the race's outputs (default: a temporary folder)")
+    a = ap.parse_args(argv)
+    log = sys.stderr if a.json else sys.stdout
+
+    import jax
+
+    from jaxdrive import tune
+    from jaxdrive.benchmark import emit, peak_rss_mb, result, time_call
+
+    n = a.n or (8 if a.quick else 64)
+    steps = a.steps or (6 if a.quick else 30)
+    spec = tune.spec_from_dict({"train": {"n": n}, "heldout": {"n": n}, "duration": 4.0 if a.quick else 8.5,
+                                "dt": 5e-3, "mode": "rolling", "parametrisation": a.parametrisation, "steps": steps,
+                                "checkpoint_every": 10, "eval_every": 5})
+    batch, _ = tune.make_batch(spec.train, spec)
+    theta = tune.initial_theta(spec)
+    fn = tune.compiled(spec)
+    rss0 = peak_rss_mb()
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn.value(theta, batch))
+    first_fwd = time.perf_counter() - t0
+    fwd_s = time_call(fn.value, theta, batch, repeats=2 if a.quick else 3, warmup=0)
+    rss_fwd = peak_rss_mb()
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn.value_and_grad(theta, batch))
+    first_grad = time.perf_counter() - t0
+    grad_s = time_call(fn.value_and_grad, theta, batch, repeats=2 if a.quick else 3, warmup=0)
+    rss_grad = peak_rss_mb()
+    compile_fwd, compile_grad = max(first_fwd - fwd_s, 0.0), max(first_grad - grad_s, 0.0)
+    cfg = tune.loop_config(spec)
+    print(f"{n} lane changes x {spec.duration:g} s at dt {cfg.dt * 1e3:g} ms ({cfg.n_ctrl} controller steps, "
+          f"{cfg.n_seg} checkpointed segments of {cfg.seg_len}): compile forward {compile_fwd:.1f} s, first gradient "
+          f"{compile_grad:.1f} s; forward {fwd_s:.3f} s, gradient {grad_s:.3f} s ({grad_s / fwd_s:.2f}x); "
+          f"peak RSS {rss0:.0f} -> {rss_fwd:.0f} (forward) -> {rss_grad:.0f} MB (gradient)", file=log)
+    results = [result("forward", n, n / fwd_s, compile_s=round(compile_fwd, 2)),
+               result("gradient", n, n / grad_s, compile_s=round(compile_grad, 2))]
+    keys = {"compile_first_gradient_s": round(compile_grad, 2), "compile_forward_s": round(compile_fwd, 2),
+            "forward_s": fwd_s, "gradient_s": grad_s, "gradient_over_forward": grad_s / fwd_s,
+            "peak_rss_forward_mb": round(rss_fwd, 1), "peak_rss_gradient_mb": round(rss_grad, 1),
+            "n": n, "duration_s": spec.duration, "dt": cfg.dt, "mode": spec.mode,
+            "parametrisation": spec.parametrisation}
+    if not a.no_race:
+        out = Path(a.out) if a.out else Path(tempfile.mkdtemp(prefix="jaxdrive-bench-tune-"))
+        r = tune.tune(spec, out, progress=False, figures=True, log=lambda m: print(m, file=log))
+        keys.update({k: r[k] for k in ("train_cost_before", "train_cost_after", "heldout_cost_before",
+                                       "heldout_cost_after", "min_stability_margin", "gradient_wall_s",
+                                       "cma_final_cost", "cma_wall_s", "gradient_time_to_cma_final_s",
+                                       "gradient_time_fraction_of_cma", "controller_file")})
+        keys["race_out"] = str(out)
+        frac = r["gradient_time_fraction_of_cma"]
+        print(f"tuning race ({steps} gradient steps, {r['gradient_wall_s']:.1f} s): train cost "
+              f"{r['train_cost_before']:.5g} -> {r['train_cost_after']:.5g}; CMA-ES (evosax, same budget) "
+              f"{r['cma_final_cost']:.5g} after {r['cma_wall_s']:.1f} s; gradient reached it after "
+              f"{r['gradient_time_to_cma_final_s']} s = {frac if frac is None else round(frac, 3)} of CMA-ES's time",
+              file=log)
+        import json
+
+        cma = json.loads((out / "cma.json").read_text())
+        results.append(result("tune-gradient", n, n * steps / max(r["gradient_wall_s"], 1e-9), steps=steps,
+                              final_cost=r["train_cost_after"]))  # lane changes simulated (with gradient) / s
+        results.append(result("tune-cma-es", n, cma["lane_changes"] / max(cma["wall"][-1], 1e-9),
+                              generations=cma["generations"], final_cost=r["cma_final_cost"]))
+    emit("lane_changes", results, a.json, issue=14, bench="tune", **keys)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
