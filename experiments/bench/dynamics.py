@@ -1,7 +1,9 @@
 """Benchmark: vehicle RK4 steps per second, JAX (jit+vmap, and sharded over 2 CPU devices) vs NumPy vectorised.
 
 One "vehicle RK4 step" = one classical RK4 step (4 evaluations of eqs. 5a-5c, 25, tyres 6-8, load transfer 27)
-of one vehicle. Modes: "full" (wheel-speed state, dt = 1 ms) and "rolling" (zero-slip wheel, dt = 5 ms).
+of one vehicle. Fidelity levels: "full" (wheel-speed state, dt = 1 ms), "rolling" (zero-slip wheel, dt = 5 ms)
+and "kinematic" (kinematic bicycle, dt = 50 ms); each result also reports vehicle-seconds per wall-second
+(steps/s x dt).
 N vehicles x 1000 steps, constant per-vehicle inputs. The NumPy model below is written independently of
 kernels/ (same equations) and is timed over fewer steps at large N (per-step throughput is reported).
 
@@ -29,7 +31,7 @@ from jaxdrive.kernels import vehicle as V  # noqa: E402
 from jaxdrive.benchmark import emit, result, time_call  # noqa: E402
 from jaxdrive.params import TyreParams, VehicleParams  # noqa: E402
 
-MODES = {"full": 0.001, "rolling": 0.005}
+MODES = {"full": 0.001, "rolling": 0.005, "kinematic": 0.05}
 METRIC = "vehicle RK4 steps"
 
 
@@ -47,6 +49,13 @@ def np_derivs(x, u, veh, ty, mode):
     delta, torque = u
     m, g, lf, lr, L, h, rw = veh.mass, veh.gravity, veh.lf, veh.lr, veh.wheelbase, veh.cg_height, veh.wheel_radius
     v_ry = vy - lr * r
+    if mode == "kinematic":  # CG bicycle: r = V_x tan(delta)/L, V_y = l_r r; eq. (30) at beta = 0 bounds the force
+        up, lo = m * g * lf * ty.D / (L - h * ty.D), -m * g * lf * ty.D / (L + h * ty.D)
+        dvx = np.clip(torque / (rw + veh.wheel_inertia / (m * rw)), lo, up) / m
+        k = np.tan(delta) / L
+        r, vy = vx * k, lr * vx * k
+        cp, sp = np.cos(psi), np.sin(psi)
+        return np.stack([dvx, lr * k * dvx, k * dvx, dvx / rw, vx * cp - vy * sp, vx * sp + vy * cp, r])
     if mode == "full":
         wr = om * rw
         den = np.maximum(wr, 0.1)
@@ -88,6 +97,9 @@ def np_rollout(x, u, dt, steps, veh, ty, mode):
         k3 = np_derivs(x + 0.5 * dt * k2, u, veh, ty, mode)
         k4 = np_derivs(x + dt * k3, u, veh, ty, mode)
         x = x + (dt / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        if mode == "kinematic":  # V_y, r, omega algebraic in V_x and delta
+            k = np.tan(u[0]) / veh.wheelbase
+            x[1], x[2], x[3] = veh.lr * x[0] * k, x[0] * k, x[0] / veh.wheel_radius
     return x
 
 
@@ -101,12 +113,14 @@ def make_jax(steps, dt, veh, ty, mode):
     return jax.jit(jax.vmap(one))
 
 
-def inputs(n, seed=0):
+def inputs(n, seed=0, mode="full"):
+    """Random speeds and constant inputs; kinematic runs (50 s) use driving torques only (no standstill)."""
     rng = np.random.default_rng(seed)
     v = rng.uniform(5.0, 25.0, n).astype(np.float32)
     x0 = np.zeros((n, 7), np.float32)
     x0[:, 0], x0[:, 3] = v, v / VehicleParams().wheel_radius
-    u = np.stack([rng.uniform(-0.05, 0.05, n), rng.uniform(-100.0, 200.0, n)], -1).astype(np.float32)
+    t_lo = 0.0 if mode == "kinematic" else -100.0
+    u = np.stack([rng.uniform(-0.05, 0.05, n), rng.uniform(t_lo, 200.0, n)], -1).astype(np.float32)
     return x0, u
 
 
@@ -118,13 +132,14 @@ def bench(sizes, steps, np_budget_steps, repeats):
     for mode, dt in MODES.items():
         fn = make_jax(steps, dt, veh, ty, mode)
         for n in sizes:
-            x0, u = inputs(n)
+            x0, u = inputs(n, mode=mode)
             xj, uj = jnp.asarray(x0), jnp.asarray(u)
             reps = repeats if n * steps < 10**7 else 1  # the largest size takes tens of seconds per call on CPU
             compiled = fn.lower(xj, uj).compile()  # compile excluded from timing without a warm-up run
             t = time_call(compiled, xj, uj, repeats=reps, warmup=0)
             out = np.asarray(compiled(xj, uj))
-            results.append(result("jax", n, n * steps / t, mode=mode, dt=dt, steps=steps))
+            results.append(result("jax", n, n * steps / t, mode=mode, dt=dt, steps=steps,
+                                  vehicle_s_per_s=n * steps * dt / t))
             # numpy: fewer steps at large N; check it against JAX over the same number of steps
             ns = int(min(steps, max(5, np_budget_steps // n)))
             t0 = time.perf_counter()
@@ -132,7 +147,8 @@ def bench(sizes, steps, np_budget_steps, repeats):
             tn = time.perf_counter() - t0
             ref = np.asarray(make_jax(ns, dt, veh, ty, mode)(xj, uj)) if ns != steps else out
             err = float(np.abs(xn.T[:, :4] - ref[:, :4]).max())
-            results.append(result("numpy", n, n * ns / tn, mode=mode, dt=dt, steps=ns, max_abs_diff_vs_jax=err))
+            results.append(result("numpy", n, n * ns / tn, mode=mode, dt=dt, steps=ns, max_abs_diff_vs_jax=err,
+                                  vehicle_s_per_s=n * ns * dt / tn))
             if mesh is not None and n % 2 == 0:
                 sh = NamedSharding(mesh, P("batch"))
                 xs, us = jax.device_put(xj, sh), jax.device_put(uj, sh)
@@ -145,6 +161,7 @@ def bench(sizes, steps, np_budget_steps, repeats):
                 # column scale of each state component
                 rel = float((diff / np.maximum(np.abs(out).max(0), 1e-6)).max())
                 results.append(result("jax-sharded", n, n * steps / ts, mode=mode, dt=dt, steps=steps, devices=2,
+                                      vehicle_s_per_s=n * steps * dt / ts,
                                       shards=len(outs.sharding.device_set), bit_equal_to_unsharded=bool(
                                           np.array_equal(np.asarray(outs), out)), max_abs_diff=float(diff.max()),
                                       max_rel_diff=rel))
@@ -175,10 +192,14 @@ def main(argv=None):
             print(f"{mode:>7} dt={MODES[mode] * 1e3:g} ms n={n:<6d} jax {row['jax']['per_s']:.3e}/s  numpy "
                   f"{row['numpy']['per_s']:.3e}/s ({row['numpy']['steps']} steps)  jax/numpy = {ratio:.1f}x{shs}",
                   file=out)
+    big = {m: max((r for r in res if r["impl"] == "jax" and r["mode"] == m), key=lambda r: r["n"]) for m in MODES}
     emit(METRIC, res, args.json, jax_steps_per_s=j["per_s"], numpy_steps_per_s=nmp["per_s"],
          ratio=j["per_s"] / nmp["per_s"], sharded_steps_per_s=sh["per_s"] if sh else None,
          headline=f"full mode, dt=1 ms, n={j['n']}, {j['steps']} steps (numpy over {nmp['steps']} steps)",
-         modes={"full": "dt=1 ms, wheel-speed state (eq. 25)", "rolling": "dt=5 ms, zero-slip rolling wheel"})
+         steps_per_s_by_level={m: big[m]["per_s"] for m in MODES},
+         vehicle_s_per_s_by_level={m: big[m]["vehicle_s_per_s"] for m in MODES},
+         modes={"full": "dt=1 ms, wheel-speed state (eq. 25)", "rolling": "dt=5 ms, zero-slip rolling wheel",
+                "kinematic": "dt=50 ms, kinematic bicycle (no tyre slip)"})
     return 0
 
 
