@@ -7,14 +7,6 @@ from pathlib import Path
 
 from jaxdrive import io
 
-TITLES = {
-    "paths": "Lane-change paths (Section IV, Figures 10-12)",
-    "policies": "Driving styles by Q-learning (Section II, Table III, VI-C)",
-    "tracking": "Closed-loop path tracking (Section V, Figure 13)",
-    "scenarios": "Traffic scenarios (Section VI, Figure 14)",
-    "safety": "Monte Carlo safety evaluation in dense traffic",
-}
-
 
 def _fmt(v, digits=4):
     if v is None:
@@ -44,7 +36,7 @@ def _figures(out_dir: Path, key: str):
     return lines
 
 
-def _paths(res):
+def paths_section(res):
     lines = [f"Lane width W = {_fmt(res.get('W'))} m. Curvature measured on the dense path; "
              "heading errors are relative to the lane direction.", ""]
     cols = [("κ̄_max", lambda r: r["kappa_max"]), ("max κ on path", lambda r: r["max_curvature"]),
@@ -59,7 +51,7 @@ def _paths(res):
     return lines
 
 
-def _policies(res):
+def policies_section(res):
     lines = []
     runs = res.get("runs", {})
     if runs:
@@ -74,7 +66,7 @@ def _policies(res):
     return lines
 
 
-def _tracking(res):
+def tracking_section(res):
     lines = [f"Mode `{res.get('mode')}`, step {_fmt(res.get('dt'))} s, controller period "
              f"{_fmt(res.get('control_period'))} s.", ""]
     cols = [("κ̄_max", lambda r: r["kappa_max"]), ("max abs Δy [m]", lambda r: r["max_lateral_error"]),
@@ -95,7 +87,7 @@ def _getter(key):
     return lambda r: r.get(key, "")
 
 
-def _scenarios(res):
+def scenarios_section(res):
     lines = [f"Vehicle model: {res.get('vehicle_model', '?')}; decision period "
              f"{_fmt(res.get('decision_period_s'))} s; policy: {res.get('policy', '?')}.", ""]
     rows = [dict(name=k, description=v.get("description", ""), final_speed=v.get("final_speed"),
@@ -110,7 +102,7 @@ def _scenarios(res):
     return lines
 
 
-def _safety(res):
+def safety_section(res):
     lines = [res.get("summary", ""), ""]
     keys = ["scenes", "seconds_per_scene", "hv_km_driven", "scenes_with_collision", "collision_rate_ci95",
             "tv_caused_collisions", "hv_caused_collisions", "lane_changes_per_km", "unsafe_actions_vetoed",
@@ -121,12 +113,13 @@ def _safety(res):
     return lines + _table([("metric", lambda r: r[0]), ("value", lambda r: fmt(r[1]))], rows)
 
 
-SECTIONS = {"paths": _paths, "policies": _policies, "tracking": _tracking, "scenarios": _scenarios,
-            "safety": _safety}
+def write_report(out_dir, results: dict, timings: dict, total_s: float, quick=False, steps=None) -> Path:
+    """out_dir/REPORT.md: timings, then per result a section (the step's title and renderer from ``steps``,
+    default the demo registry), its figures and a link to its result.json."""
+    from jaxdrive.workflows import demo
 
-
-def write_report(out_dir, results: dict, timings: dict, total_s: float, quick=False) -> Path:
     out_dir = Path(out_dir)
+    by_name = {s.name: s for s in (steps if steps is not None else demo.STEPS)}
     now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     lines = [
         "# jaxdrive demo report",
@@ -139,10 +132,12 @@ def write_report(out_dir, results: dict, timings: dict, total_s: float, quick=Fa
     if timings:
         lines += _table([("step", lambda r: r[0]), ("seconds", lambda r: r[1])], list(timings.items()))
     for key, res in results.items():
-        lines += [f"## {TITLES.get(key, key)}", ""]
-        if isinstance(res, dict) and key in SECTIONS:
+        step = by_name.get(key)
+        lines += [f"## {step.title if step else key}", ""]
+        render = demo.resolve(step.render) if step else None
+        if isinstance(res, dict) and render is not None:
             try:
-                lines += SECTIONS[key](res)
+                lines += render(res)
             except (KeyError, TypeError) as e:  # a result of another shape: still show the figures
                 lines += [f"(numbers not tabulated: {e!r}; see {key}/result.json)", ""]
         lines += _figures(out_dir, key)
