@@ -76,7 +76,7 @@ def saturate_accel(a_cmd, beta, vehicle, tyre, ctrl, brakes="rear"):
 
 
 def wheel_torque(a_sat, vehicle):
-    """Rear wheel torque of eq. (26): T_R = sat(dV_B) (R_w m + I_w / R_w)."""
+    """Rear wheel torque of eq. (26): T_R = sat(dV_B) (R_w m + I_w / R_w). Domain: finite a_sat."""
     return a_sat * (vehicle.wheel_radius * vehicle.mass + vehicle.wheel_inertia / vehicle.wheel_radius)
 
 
@@ -179,6 +179,8 @@ def pack_table(table):
 def project_near(table, point, index, window: int = 16):
     """Projection of point on the path searching +-window grid points around index (warm start).
 
+    Domain: finite point, 0 <= index < len(table), a table of >= 2 distinct points.
+
     Returns (s, e, heading, curvature, index): e is the signed offset of the point, positive to the left
     of the path; s, heading and curvature are interpolated on the nearest segment. Differentiable in
     point for a fixed nearest index.
@@ -236,7 +238,9 @@ def project_packed(tab, point, index, window: int = 16):
 
 
 def preview_errors(x, table, index, preview, window: int = 16):
-    """ORT error state of eq. (31) from the vehicle state: ([beta, r, dy, dpsi], rho_ref, e_cg, s, index)."""
+    """ORT error state of eq. (31) from the vehicle state: ([beta, r, dy, dpsi], rho_ref, e_cg, s, index).
+
+    Domain: the vehicle-state domain (V_x >= 0: beta uses max(V_x, 0.1)), finite pose."""
     s, e, h_t, rho, j = project_near(table, x[jnp.array([veh.X, veh.Y])], index, window)
     dpsi = wrap_angle(h_t - x[veh.PSI])
     dy = -(e - preview * jnp.sin(dpsi))

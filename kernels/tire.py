@@ -70,7 +70,9 @@ def _atan_jvp(primals, tangents):
 
 
 def slips(v_x, v_y, omega_r, speed_eps=SPEED_EPS):
-    """Longitudinal, lateral and combined slip of eq. (6), denominator max(wR, speed_eps)."""
+    """Longitudinal, lateral and combined slip of eq. (6), denominator max(wR, speed_eps).
+
+    Domain: finite speeds (standstill and a locked or reversed wheel included: the denominator is >= speed_eps)."""
     den = jnp.maximum(omega_r, speed_eps)
     s_x = (v_x - omega_r) / den
     s_y = v_y / den
@@ -129,7 +131,10 @@ def peak_slip(tyre, iters=12):
 
 
 def magic_formula(s, tyre, beyond_peak: str = "literal", s_star=None):
-    """Friction coefficient mu(s) of eq. (7) [fix: atan(B S_E)]; "saturate" holds mu at its peak past s*."""
+    """Friction coefficient mu(s) of eq. (7) [fix: atan(B S_E)]; "saturate" holds mu at its peak past s*.
+
+    Domain: any finite s (|mu| <= mu* + |S_v|); "literal" follows eq. (7) past the peak, where with Table II's
+    C = 5.4 it turns negative for s > 0.1686 (a locked wheel then pushes forward: use "saturate" there)."""
     if beyond_peak not in ("literal", "saturate"):
         raise ValueError(f"beyond_peak must be 'literal' or 'saturate', got {beyond_peak!r}")
     static_sh = is_static_zero(tyre.Sh)
@@ -142,7 +147,9 @@ def magic_formula(s, tyre, beyond_peak: str = "literal", s_star=None):
 
 
 def friction_forces(s_x, s_y, f_z, tyre, beyond_peak: str = "literal", s_star=None):
-    """Combined-slip friction forces (f_x, f_y) = -(s_k/s) mu(s) f_z of eq. (8)."""
+    """Combined-slip friction forces (f_x, f_y) = -(s_k/s) mu(s) f_z of eq. (8).
+
+    Domain: finite slips (0 included: forces exactly 0, finite gradients), f_z >= 0."""
     s = combined_slip(s_x, s_y)
     mu = magic_formula(s, tyre, beyond_peak, s_star)
     scale = -mu * f_z / s
@@ -156,7 +163,9 @@ def cornering_stiffness(vehicle, tyre):
 
 
 def rear_normal_load(mu_rx, vehicle):
-    """Rear load with longitudinal transfer, eq. (27) solved with f_Rx = mu_Rx f_Rz: m g l_f/(L - h mu_Rx)."""
+    """Rear load with longitudinal transfer, eq. (27) solved with f_Rx = mu_Rx f_Rz: m g l_f/(L - h mu_Rx).
+
+    Domain: |mu_Rx| <= mu* with h mu* < L (VehicleParams keeps h <= 0.4 L, so L - h mu* >= 0.2 L for mu* <= 2)."""
     m_g = vehicle.mass * vehicle.gravity
     return m_g * vehicle.lf / (vehicle.wheelbase - vehicle.cg_height * mu_rx)
 
@@ -176,7 +185,9 @@ def rear_force_bounds(beta, vehicle, tyre):
 
 
 def rear_force_bounds_tan(tan_beta, vehicle, tyre, s_star=None):
-    """rear_force_bounds of eq. (30) taking tan(beta) = V_y/V_x directly (no atan/tan round trip), s* optional."""
+    """rear_force_bounds of eq. (30) taking tan(beta) = V_y/V_x directly (no atan/tan round trip), s* optional.
+
+    Domain: any finite tan(beta) (clipped to s* beyond eq. (30)'s validity), validated vehicle and tyre."""
     s_star = peak_slip(tyre) if s_star is None else s_star
     mu_star = peak_mu(tyre)
     t2 = jnp.minimum(tan_beta * tan_beta, s_star * s_star)
