@@ -431,13 +431,16 @@ class Accumulator:
         p = s["wI"] / n
         var = max(s["w2I"] / n - p * p, 0.0) * n / max(n - 1, 1)  # per-scene variance of w * I
         se = math.sqrt(var / n)
-        return {"estimate": p, "low": max(0.0, p - Z95 * se), "high": p + Z95 * se,
-                "method": "importance sampling (cross-entropy proposal), likelihood-ratio estimate, normal 95%",
+        meth = "importance sampling (cross-entropy proposal), likelihood-ratio estimate, normal 95%"
+        if k == 0:  # the normal interval degenerates to [0, 0]: no honest upper bound from these scenes
+            return {"estimate": 0.0, "low": 0.0, "high": None, "per_scene_variance": 0.0,
+                    "method": meth + "; no collision observed, so no upper bound"}
+        return {"estimate": p, "low": max(0.0, p - Z95 * se), "high": p + Z95 * se, "method": meth,
                 "per_scene_variance": var}
 
     def rel_halfwidth(self, method: str) -> float:
         p = self.probability(method)
-        return (p["high"] - p["low"]) / 2 / p["estimate"] if p["estimate"] > 0 else math.inf
+        return (p["high"] - p["low"]) / 2 / p["estimate"] if p["estimate"] > 0 and p["high"] is not None else math.inf
 
     def rate(self, name: str, method: str, per: str) -> dict:
         """Events per 10^6 km (per='km') or per hour (per='h'): exact Poisson (naive) / likelihood ratio (IS)."""
@@ -651,7 +654,7 @@ class _Store:
                     "log_w": log_w, **{f"p_{k}": v for k, v in params.items()},
                     **{f"o_{k}": v for k, v in out.items()}}
             io.write_bytes(path, _table_bytes(cols))
-        if self.bar is not None:
+        if self.bar is not None and phase == "main":
             self.bar.update(size)
         return res
 
@@ -866,7 +869,7 @@ def write_campaign_report(out: Path, res: dict, acc: Accumulator, dist, proposal
 
     figs = []
     # convergence
-    tr = np.asarray(res["convergence"], float) if res["convergence"] else np.zeros((0, 4))
+    tr = np.asarray([[np.nan if v is None else v for v in t] for t in res["convergence"]], float).reshape(-1, 4)
     if len(tr):
         fig, ax = plt.subplots(figsize=(6, 3.2))
         ax.fill_between(tr[:, 0], tr[:, 2], tr[:, 3], color="#4477aa", alpha=0.3, label="95% interval")

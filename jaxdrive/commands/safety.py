@@ -46,8 +46,9 @@ def run(args) -> int:
                        chunk=args.chunk, max_scenes=args.max_scenes, ce_rounds=args.ce_rounds,
                        ce_scenes=args.ce_scenes, progress=True)
     p = res["collision_probability"]
+    f = lambda x: "-" if x is None else f"{x:.3g}"
     print(f"{res['scenes']} scenes ({res['method']}): {res['collisions']} with an HV collision; collision "
-          f"probability {p['estimate']:.3g} [{p['low']:.3g}, {p['high']:.3g}] ({p['method']}); report "
+          f"probability {f(p['estimate'])} [{f(p['low'])}, {f(p['high'])}] ({p['method']}); report "
           f"{args.out}/REPORT.md", file=sys.stderr)
     if args.json:
         print(json.dumps(res))
