@@ -120,9 +120,10 @@ def test_interval_coverage_simulation_study():
     hit_n = safety.SyntheticRunner(tau)(xn, None)["collision"].reshape(R, 1000)
     for r in range(R):
         acc = safety.Accumulator(dist)
-        acc.n, acc.s["wI"], acc.s["w2I"] = n, float((w[r] * hit[r]).sum()), float((w[r] ** 2 * hit[r]).sum())
+        acc.n, acc.k = n, int(hit[r].sum())
+        acc.s["wI"], acc.s["w2I"] = float((w[r] * hit[r]).sum()), float((w[r] ** 2 * hit[r]).sum())
         p = acc.probability("importance")
-        cover_is += p["low"] <= truth <= p["high"]
+        cover_is += p["high"] is not None and p["low"] <= truth <= p["high"]
         lo, hi = safety.clopper_pearson(int(hit_n[r].sum()), 1000)
         cover_cp += lo <= truth <= hi
     se = np.sqrt(0.95 * 0.05 / R)
