@@ -127,6 +127,7 @@ def test_interval_coverage_simulation_study():
         lo, hi = safety.clopper_pearson(int(hit_n[r].sum()), 1000)
         cover_cp += lo <= truth <= hi
     se = np.sqrt(0.95 * 0.05 / R)
+    print(f"coverage over {R} replications: IS normal {cover_is / R:.3f}, Clopper-Pearson {cover_cp / R:.3f}")
     assert abs(cover_is / R - 0.95) < 4 * se, cover_is / R
     assert cover_cp / R > 0.95 - 3 * se, cover_cp / R
 
