@@ -326,9 +326,9 @@ def groups(spec: Spec) -> list:
 
 
 def chunk_size(spec: Spec, envs: int, n_devices: int, n_group: int) -> int:
-    """Learners per compiled call: the spec's ``chunk`` or ~2^17 rollouts (at most the group), a multiple of
-    the device count."""
-    c = min(spec.chunk or max(1, min(256, (1 << 17) // envs)), n_group)
+    """Learners per compiled call, a multiple of the device count: the spec's ``chunk`` as given (the last chunk
+    is padded, so every sweep with that chunk shares one compile), else ~2^17 rollouts, at most the group."""
+    c = spec.chunk or min(max(1, min(256, (1 << 17) // envs)), n_group)
     return int(math.ceil(c / n_devices) * n_devices)
 
 
@@ -400,8 +400,10 @@ def run_chunk(spec: Spec, static: tuple, cfg: dict, mesh=None) -> dict:
 
         args = jax.device_put(args, NamedSharding(mesh, P("learners")))
     fn = _train_fn(n_lanes, envs, bootstrap, _segments(spec.steps, spec.curve_every), eval_steps(spec))
-    out = jax.device_get(fn(*args, jnp.asarray(reachable), eval_seeds))
-    return {k: np.asarray(v) for k, v in out.items()}
+    out = {k: np.asarray(v) for k, v in jax.device_get(fn(*args, jnp.asarray(reachable), eval_seeds)).items()}
+    out["policy"] = out["policy"].astype(np.int8)
+    out["returns"] = out["returns"].astype(np.float64).mean(-1)  # (L, points) over the fixed episodes, on host
+    return out
 
 
 # ------------------------------------------------------------------------------------------------- I/O
@@ -488,7 +490,7 @@ class SweepWriter:
         cols["style_failures"] = res["fails"][:, [i for i, p in enumerate(PREDICATES) if p.startswith(own)]].sum(1)
         for j, p in enumerate(PREDICATES):
             cols[f"fail_{p}"] = res["fails"][:, j].astype(np.int64)
-        mean_ret = res["returns"].astype(np.float64).mean(-1)  # (L, points), over the fixed episodes
+        mean_ret = res["returns"]  # (L, points), mean over the fixed evaluation episodes
         cols["mean_return"] = mean_ret[:, -1]
         cols["transitions"] = res["steps"].astype(np.int64) * cfg["envs"].astype(np.int64)
         cols["episodes"] = res["episodes"].astype(np.int64)
@@ -506,8 +508,6 @@ class SweepWriter:
             "agreement_with_exact": ag_v.reshape(-1), "agreement_all_states": ag_a.reshape(-1),
             "mean_return": mean_ret.reshape(-1)})
         self._write_table(curves, "curves", pq, pacsv)
-        buf = _npy_bytes(res["policy"].astype(np.int8))
-        io.write_bytes(self.out / "policies.npy", buf)
         return {"n_learners": n, "style": spec.style, "axes": {a.name: len(a.values) for a in spec.axes},
                 "agreement_with_exact": _stats(cols["agreement_with_exact"]),
                 "agreement_all_states": _stats(cols["agreement_all_states"]),
@@ -515,6 +515,22 @@ class SweepWriter:
                 "learners_with_zero_style_failures": int(np.sum(cols["style_failures"] == 0)),
                 "transitions": int(np.sum(cols["transitions"])),
                 "files": ["results.parquet", "results.csv", "curves.parquet", "curves.csv", "policies.npy"]}
+
+    def write_policies(self, n: int, chunk_files: list) -> Path:
+        """DIR/policies.npy (n, 3, 320) int8 filled chunk by chunk from the checkpoints (bounded memory),
+        written to a temporary file and renamed."""
+        import os
+
+        final = self.out / "policies.npy"
+        tmp = self.out / "policies.npy.tmp"
+        mm = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.int8, shape=(n, 3, 320))
+        for path in chunk_files:
+            with np.load(path, allow_pickle=False) as d:
+                mm[d["index"]] = d["policy"]
+        mm.flush()
+        del mm
+        os.replace(tmp, final)
+        return final
 
     def _write_table(self, table, name, pq, pacsv):
         import io as _io
@@ -531,14 +547,6 @@ def _agreements(counts):
     """(ok visited / visited, ok reachable / reachable) in float64 from ``policy_agreement`` counts (..., 4)."""
     c = counts.astype(np.int64)
     return np.where(c[..., 1] > 0, c[..., 0] / np.maximum(c[..., 1], 1), 0.0), c[..., 2] / c[..., 3]
-
-
-def _npy_bytes(a) -> bytes:
-    import io as _io
-
-    buf = _io.BytesIO()
-    np.save(buf, a, allow_pickle=False)
-    return buf.getvalue()
 
 
 def _stats(x) -> dict:
@@ -585,7 +593,7 @@ def run_sweep(spec, out_dir, resume: bool = False, progress: bool = True, max_ch
         from tqdm import tqdm
 
         bar = tqdm(total=spec.n_learners, unit="learner", desc="sweep", leave=False)
-    parts, computed = {}, 0
+    parts, computed, chunk_seconds = {}, 0, []
     for g, static, ci, idx, c in plan:
         path = writer.chunk_path(g, ci)
         res = writer.load_chunk(path, idx) if resume else None
@@ -593,11 +601,15 @@ def run_sweep(spec, out_dir, resume: bool = False, progress: bool = True, max_ch
             if max_chunks is not None and computed >= max_chunks:
                 break
             pad = np.concatenate([idx, np.repeat(idx[-1:], c - len(idx))])  # fixed shape: no recompile
+            tc = time.perf_counter()
             res = run_chunk(spec, static, learner_configs(spec, pad), mesh)
+            chunk_seconds.append(time.perf_counter() - tc)
             res = {k: v[:len(idx)] for k, v in res.items()}
             res["index"] = idx
             writer.save_chunk(path, res)
             computed += 1
+        res.pop("policy")  # streamed into policies.npy from the chunk files at the end
+        res.pop("q", None)
         parts[(g, ci)] = res
         if bar is not None:
             bar.update(len(idx))
@@ -607,18 +619,21 @@ def run_sweep(spec, out_dir, resume: bool = False, progress: bool = True, max_ch
     if len(parts) < len(plan):
         return {"complete": False, "chunks_done": len(parts), "chunks": len(plan)}
     order = np.concatenate([parts[(g, ci)]["index"] for g, _, ci, _, _ in plan])
-    res = {k: np.concatenate([parts[(g, ci)][k] for g, _, ci, _, _ in plan]) for k in RESULT_KEYS}
+    res = {k: np.concatenate([parts[(g, ci)][k] for g, _, ci, _, _ in plan]) for k in RESULT_KEYS
+           if k != "policy"}
     inv = np.empty_like(order)
     inv[order] = np.arange(len(order))
     res = {k: v[inv] for k, v in res.items()}
+    pol_file = writer.write_policies(spec.n_learners, [writer.chunk_path(g, ci) for g, _, ci, _, _ in plan])
     closed = None
     if spec.closed_loop is not None:
         from jaxdrive import sweep_closed_loop
 
-        closed = sweep_closed_loop.closed_loop_columns(res["policy"], learner_configs(spec, np.arange(
-            spec.n_learners)), spec.closed_loop)
+        closed = sweep_closed_loop.closed_loop_columns(np.load(pol_file, mmap_mode="r"), learner_configs(
+            spec, np.arange(spec.n_learners)), spec.closed_loop)
     summary = writer.write_tables(spec, res, closed)
     summary.update(complete=True, chunks=len(plan), groups=len({p[0] for p in plan}), devices=n_dev,
+                   chunk_seconds=[round(t, 3) for t in chunk_seconds],
                    wall_seconds=time.perf_counter() - t0, out=str(writer.out))
     io.write_json(writer.out / "summary.json", summary)
     return summary

@@ -1,11 +1,15 @@
 """Learners trained and certified per second: `jaxdrive sweep` (one vmapped compiled call per chunk) vs a
 Python loop over `mdp.train` on the same configurations, in the same run (issue 12).
 
-* ``jax`` n = 256: 256 learners × 1500 steps × 1024 rollouts (3.9·10^8 transitions), wall time including
-  compile, batched value iteration, certification, learning curves and the output tables (``wall_seconds``);
-  its aggregate transitions/s is compared with one large learner (N = 16384 rollouts, compile excluded).
-* ``jax`` n = 64 and ``train-loop`` n = 64: the same 64 configurations (8 style mixes × 8 α), each
-  1500 × 1024, the loop calling ``mdp.train`` (training + exact solve + evaluation) once per configuration.
+* ``jax`` n = 256: 256 learners (8 style mixes × 8 α × 4 seeds) × 1500 steps × 1024 rollouts
+  (3.9·10^8 transitions), wall time including compile, batched value iteration, certification, learning curves
+  and the output tables: ``wall_seconds``. Its aggregate transitions/s is compared with one large learner
+  (N = 16384 rollouts on one device, compile excluded).
+* ``jax`` n = 64 and ``train-loop`` n = 64: the same 64 configurations (8 mixes × 8 α, 1500 × 1024 each), the
+  loop calling ``mdp.train`` (training + exact solve + evaluation) once per configuration. Both compile-free
+  (the sweep reuses the n = 256 run's compiled chunk, the loop is warmed by one untimed call); the compile
+  times are reported separately (``compile_seconds``).
+* ``cpu_seconds``: process CPU time of each timed part (wall time is inflated when the CPU is shared).
 
     python experiments/bench/sweep.py [--quick] [--json] [--host-devices K]
 """
@@ -14,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -23,13 +28,20 @@ import numpy as np
 
 from jaxdrive.benchmark import emit, result, time_call
 
+CHUNK = {False: 64, True: 8}  # learners per compiled call in both sweeps (one compile), by --quick
 
-def _spec(n_mix, n_alpha, n_seed, steps, envs):
+
+def _cpu():
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def _spec(n_mix, n_alpha, n_seed, steps, envs, chunk):
     axes = {"mix": {"styles": ["overtaking", "tailgating"], "grid": [0, 1], "num": n_mix},
             "alpha": {"grid": [0.3, 0.9], "num": n_alpha}}
     if n_seed > 1:
         axes["seed"] = {"range": [0, n_seed]}
-    return {"style": "overtaking", "steps": steps, "envs": envs, "axes": axes}
+    return {"style": "overtaking", "steps": steps, "envs": envs, "chunk": chunk, "axes": axes}
 
 
 def _single_learner_rate(quick):
@@ -45,12 +57,10 @@ def _single_learner_rate(quick):
     return n_env * k / time_call(f, st, params, repeats=2)
 
 
-def _run_sweep(spec, tmp, name):
-    from jaxdrive import sweep
-
-    t0 = time.perf_counter()
-    s = sweep.run_sweep(spec, os.path.join(tmp, name), progress=False)
-    return time.perf_counter() - t0, s
+def _timed(fn):
+    t0, c0 = time.perf_counter(), _cpu()
+    out = fn()
+    return time.perf_counter() - t0, _cpu() - c0, out
 
 
 def main(argv=None):
@@ -75,32 +85,45 @@ def main(argv=None):
     n_cmp = (2, 4) if args.quick else (8, 8)  # 8 / 64 configurations
     out = []
     with tempfile.TemporaryDirectory() as tmp:
-        # the 256-learner run first, so that its compile is not warmed by the others
-        wall, s = _run_sweep(_spec(*n_big, steps, envs), tmp, "big")
+        # the 256-learner run first and cold: its wall time includes every compile
+        big = _spec(*n_big, steps, envs, CHUNK[args.quick])
+        wall, cpu, s = _timed(lambda: sweep.run_sweep(big, os.path.join(tmp, "big"), progress=False))
         n = s["n_learners"]
         agg = s["transitions"] / wall
-        out.append(result("jax", n, n / wall, wall_seconds=round(wall, 2), transitions=s["transitions"],
-                          transitions_per_s=agg, devices=s["devices"], chunks=s["chunks"]))
-        print(f"sweep of {n} learners: {wall:.1f} s incl. compile, {agg:.3g} transitions/s aggregate", file=say)
-        spec = sweep.load_spec(_spec(*n_cmp, 1, steps, envs))
-        wall_j, s2 = _run_sweep(spec, tmp, "cmp")
+        cs = s["chunk_seconds"]
+        compile_sweep = max(0.0, cs[0] - float(np.median(cs[1:]))) if len(cs) > 1 else None
+        out.append(result("jax", n, n / wall, wall_seconds=round(wall, 2), cpu_seconds=round(cpu, 2),
+                          transitions=s["transitions"], transitions_per_s=agg, devices=s["devices"],
+                          chunks=s["chunks"], includes_compile=True))
+        print(f"sweep of {n} learners: {wall:.1f} s incl. compile ({cpu:.1f} CPU s), {agg:.3g} transitions/s",
+              file=say)
+        spec = sweep.load_spec(_spec(*n_cmp, 1, steps, envs, CHUNK[args.quick]))
+        wall_j, cpu_j, s2 = _timed(lambda: sweep.run_sweep(spec, os.path.join(tmp, "cmp"), progress=False))
         m = s2["n_learners"]
-        out.append(result("jax", m, m / wall_j, wall_seconds=round(wall_j, 2), devices=s2["devices"]))
-        cfg = sweep.learner_configs(spec, np.arange(m))
-        t0 = time.perf_counter()
-        for i in range(m):
-            mdp.train("overtaking", steps=steps, envs=envs, seed=int(cfg["seed"][i]),
-                      weights=cfg["weights"][i].tolist(), alpha=float(cfg["alpha"][i]), progress=False)
-        wall_l = time.perf_counter() - t0
-        out.append(result("train-loop", m, m / wall_l, wall_seconds=round(wall_l, 2)))
+        out.append(result("jax", m, m / wall_j, wall_seconds=round(wall_j, 2), cpu_seconds=round(cpu_j, 2),
+                          devices=s2["devices"], includes_compile=False))
+    cfg = sweep.learner_configs(spec, np.arange(m))
+
+    def one(i):
+        return mdp.train("overtaking", steps=steps, envs=envs, seed=int(cfg["seed"][i]),
+                         weights=cfg["weights"][i].tolist(), alpha=float(cfg["alpha"][i]), progress=False)
+
+    cold, _, _ = _timed(lambda: one(0))
+    warm1, _, _ = _timed(lambda: one(0))
+    wall_l, cpu_l, _ = _timed(lambda: [one(i) for i in range(m)])
+    out.append(result("train-loop", m, m / wall_l, wall_seconds=round(wall_l, 2), cpu_seconds=round(cpu_l, 2),
+                      includes_compile=False))
     single = _single_learner_rate(args.quick)
     ratio = wall_l / wall_j
-    print(f"{m} configurations: sweep {wall_j:.1f} s vs loop over mdp.train {wall_l:.1f} s = {ratio:.1f}×; "
-          f"aggregate {agg:.3g} vs single large learner {single:.3g} transitions/s ({agg / single:.2f})", file=say)
+    print(f"{m} configurations (compile-free): sweep {wall_j:.1f} s vs loop over mdp.train {wall_l:.1f} s = "
+          f"{ratio:.1f}× (CPU {cpu_l / max(cpu_j, 1e-9):.1f}×); aggregate {agg:.3g} vs single large learner "
+          f"{single:.3g} transitions/s ({agg / single:.2f})", file=say)
     return emit("learners", out, args.json, issue=12, bench="sweep", wall_seconds=out[0]["wall_seconds"],
-                n_learners=n, speedup_vs_train_loop=ratio, aggregate_transitions_per_s=agg,
-                single_learner_transitions_per_s=single, aggregate_over_single=agg / single,
-                devices=len(jax.devices()))
+                n_learners=n, speedup_vs_train_loop=ratio, speedup_cpu=cpu_l / max(cpu_j, 1e-9),
+                aggregate_transitions_per_s=agg, single_learner_transitions_per_s=single,
+                aggregate_over_single=agg / single,
+                compile_seconds={"sweep_chunk": compile_sweep, "train_loop_first_call": round(cold - warm1, 2)},
+                devices=len(jax.devices()), load_average=os.getloadavg()[0])
 
 
 if __name__ == "__main__":
