@@ -529,26 +529,31 @@ def loop_config(spec: TuneSpec, ctrl=None, remat=True, record=False) -> LoopConf
     return LoopConfig(period / sub, sub, int(math.ceil(n_ctrl / seg)), seg, spec.mode, remat=remat, record=record)
 
 
-def rk4_stages(s, ui, mc, dt, vehicle, tyre, mode):
-    """Classical RK4 step of the single-track model (5a)-(5c) with its 4 stages as a lax.scan: one copy of the
-    model in the compiled graph (its gradient compiles ~6x faster than four inlined stages)."""
+def rk4_steps(s, ui, mc, dt, n, vehicle, tyre, mode):
+    """n classical RK4 steps of the single-track model (5a)-(5c) at a held input, all 4 n stages in one lax.scan:
+    one copy of the model in the compiled graph (its gradient compiles several times faster than inlined stages)."""
     import jax
     import jax.numpy as jnp
 
     from jaxdrive.kernels import vehicle as veh
 
-    hs = jnp.asarray([0.0, 0.5, 0.5, 1.0], s[0].dtype) * dt
-    ws = jnp.asarray([1.0, 2.0, 2.0, 1.0], s[0].dtype) * (dt / 6.0)
+    dtype = s[0].dtype
+    hs = jnp.tile(jnp.asarray([0.0, 0.5, 0.5, 1.0], dtype) * dt, n)
+    ws = jnp.tile(jnp.asarray([1.0, 2.0, 2.0, 1.0], dtype) * (dt / 6.0), n)
+    last = jnp.tile(jnp.asarray([False, False, False, True]), n)
 
-    def stage(c, hw):
-        kp, acc = c
-        st = tuple(a + hw[0] * k for a, k in zip(s, kp))
-        k = veh.derivatives(st, ui, mc, vehicle, tyre, mode=mode, beyond_peak="literal")
-        return (k, tuple(a + hw[1] * b for a, b in zip(acc, k))), None
+    def stage(c, hwl):
+        base, kp, acc = c
+        h, w, end = hwl
+        k = veh.derivatives(tuple(a + h * b for a, b in zip(base, kp)), ui, mc, vehicle, tyre, mode=mode,
+                            beyond_peak="literal")
+        acc = tuple(a + w * b for a, b in zip(acc, k))
+        base = tuple(jnp.where(end, a + b, a) for a, b in zip(base, acc))
+        acc = tuple(jnp.where(end, 0.0, a) for a in acc)
+        return (base, k, acc), None
 
     z = tuple(jnp.zeros_like(a) for a in s)
-    (_, acc), _ = jax.lax.scan(stage, (z, z), (hs, ws))
-    return tuple(a + b for a, b in zip(s, acc))
+    return jax.lax.scan(stage, (s, z, z), (hs, ws, last))[0][0]
 
 
 def rollout_cost(x0, packed, end, v_ref, gains, vehicle, tyre, ctrl, w: Objective, cfg: LoopConfig):
@@ -584,8 +589,7 @@ def rollout_cost(x0, packed, end, v_ref, gains, vehicle, tyre, ctrl, w: Objectiv
         hi = jnp.minimum(f_up / vehicle.mass, ctrl.accel_max)
         a = jnp.clip(control.speed_accel(st[veh.VX], v_ref, ctrl), lo, hi)  # (22), (24)
         ui = veh.input_terms(jnp.stack([delta, a * torque_gain]), vehicle)
-        st1 = jax.lax.scan(lambda ss, _: (rk4_stages(ss, ui, mc, cfg.dt, vehicle, tyre, cfg.mode), None), st, None,
-                           length=cfg.sub_steps)[0]
+        st1 = rk4_steps(st, ui, mc, cfg.dt, cfg.sub_steps, vehicle, tyre, cfg.mode)
         a_y = (st1[veh.VY] - st[veh.VY]) * rate + st[veh.VX] * st[veh.R]  # mean dV_y/dt over the period + V r
         terms = jnp.stack([e * e, dpsi * dpsi, delta * delta, ((delta - d_prev) * rate) ** 2,
                            ((a_y - ay_prev) * rate) ** 2])

@@ -19,13 +19,14 @@ TINY = {"train": {"n": 2}, "heldout": {"n": 2}, "duration": 1.0, "segment": 10, 
 def test_care_gain_matches_scipy():
     rng = np.random.default_rng(0)
     with jax.enable_x64(True):
+        gain = jax.jit(tune.lqr_gain_jnp)
         for v in (3.0, 10.0, 22.0, 38.0):
             A, B, _, _ = tracking.lateral_matrices(v)
             for _ in range(3):
                 q = rng.uniform(0.0, 5.0, 4)
                 q[2] += 0.1
                 r = float(rng.uniform(0.05, 5.0))
-                G = np.asarray(tune.lqr_gain_jnp(jnp.asarray(A), jnp.asarray(B), jnp.diag(jnp.asarray(q)), r))
+                G = np.asarray(gain(jnp.asarray(A), jnp.asarray(B), jnp.diag(jnp.asarray(q)), r))
                 np.testing.assert_allclose(G, tracking.lqr_gain(A, B, np.diag(q), r), rtol=1e-7, atol=1e-9)
 
 
@@ -34,7 +35,7 @@ def test_riccati_gradient_matches_central_differences_of_scipy():
     q0, r0, w = np.array([0.3, 0.2, 1.0, 1.5]), 0.7, np.array([0.3, -1.0, 2.0, 0.5])
     with jax.enable_x64(True):
         f = lambda q, r: jnp.dot(jnp.asarray(w), tune.lqr_gain_jnp(jnp.asarray(A), jnp.asarray(B), jnp.diag(q), r))
-        gq, gr = jax.grad(f, argnums=(0, 1))(jnp.asarray(q0), jnp.asarray(r0))
+        gq, gr = jax.jit(jax.grad(f, argnums=(0, 1)))(jnp.asarray(q0), jnp.asarray(r0))
     fs = lambda q, r: float(w @ tracking.lqr_gain(A, B, np.diag(q), r))  # SciPy, independent of the JAX solve
     h = 1e-6
     fd_q = [(fs(q0 + h * e, r0) - fs(q0 - h * e, r0)) / (2 * h) for e in np.eye(4)]
