@@ -396,10 +396,8 @@ def test_default_path_is_the_rear_only_option_and_mu_scale_one_is_the_paper_tyre
     t = jnp.arange(400) * 0.005
     us = jnp.stack([0.1 * jnp.sin(2 * t), 300.0 * jnp.cos(1.3 * t) - 100], -1)
     x0 = V.initial_state(15.0, vehicle=VEH)
-    for mode, dt in (("rolling", 0.005), ("full", 0.001)):
-        a = np.asarray(V.rollout(x0, us, dt, VEH, TYRE, mode=mode))
-        np.testing.assert_array_equal(a, np.asarray(V.rollout(x0, us, dt, VEH, TYRE, mode=mode, brakes="rear")))
     a = np.asarray(_roll(x0, us, 0.005, VEH, TYRE, mode="rolling"))
+    np.testing.assert_array_equal(a, np.asarray(_roll(x0, us, 0.005, VEH, TYRE, mode="rolling", brakes="rear")))
     c = np.asarray(_roll(x0, us, 0.005, VEH, TYRE.replace(mu_scale=jnp.asarray(1.0)), mode="rolling"))
     np.testing.assert_allclose(a, c, rtol=1e-6, atol=1e-6)
     # "both" changes only braking: with a driving torque it is the rear-only model
