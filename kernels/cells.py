@@ -22,7 +22,6 @@ Public signatures::
         -> (occ (3, 3) bool, state_index int32)
     tv_footprint(tvs, hv_v, lane_width, n_lanes, params, lanes=None) -> (s_lo, s_hi, lane_lo, lane_hi)  # per TV
     neighbour_bits(occ) -> int32 (FL..BR)
-    tv_safe_moves(i, hv, tvs, mask, lane_width, n_lanes, params) -> (5,) bool   # maintain, acc, brake, L, R
 """
 
 from __future__ import annotations
@@ -52,7 +51,6 @@ class CellParams(NamedTuple):
     dT_tv: jax.Array = 0.7
     dt: jax.Array = 1.0
     a_brake: jax.Array = 4.0  # [choice] braking deceleration behind a lit brake light (m/s²)
-    a_accel: jax.Array = 2.0  # [choice] acceleration used for a TV's "accelerate" footprint (m/s²)
 
 
 def hv_cell_length(v_hv, length_hv, params):
@@ -137,39 +135,3 @@ def neighbour_bits(occ):
 def state_index_from_occupancy(occ, lane, n_lanes: int):
     """3×3 occupancy (HV cell ignored) + HV lane → state index 0..319."""
     return T.encode(neighbour_bits(occ), T.family(lane, n_lanes))
-
-
-def tv_move_footprint(i, action, tvs: Vehicles, hv_v, lane_width, n_lanes: int, params):
-    """Footprint TV i claims for ``action`` over one decision interval [choice].
-
-    maintain: its dynamic cell; accelerate: extended forward by ½·a_accel·Δt²; brake: extended backward by
-    ½·a_brake·Δt² (brake light lit); left/right: also the target lane (signalling). Off-road lane change → None
-    is signalled by returning lane bounds outside the road.
-    """
-    one = jax.tree.map(lambda x: x[i], tvs)
-    one = one._replace(brake=jnp.where(action == T.BRAKE, 1, one.brake),
-                       signal=jnp.where(action == T.LEFT, -1, jnp.where(action == T.RIGHT, 1, one.signal)))
-    s_lo, s_hi, lo, hi = tv_footprint(one, hv_v, lane_width, n_lanes, params)
-    s_hi = s_hi + jnp.where(action == T.ACCELERATE, 0.5 * params.a_accel * params.dt ** 2, 0.0)
-    lane = lane_of(one.d, lane_width, n_lanes)
-    off_road = ((action == T.LEFT) & (lane == 0)) | ((action == T.RIGHT) & (lane == n_lanes - 1))
-    return s_lo, s_hi, lo, hi, off_road
-
-
-def tv_safe_moves(i, hv: Vehicles, tvs: Vehicles, mask, lane_width, n_lanes: int, params):
-    """Which of TV i's 5 moves keep its claimed footprint clear of every other vehicle's cell (assumption 6).
-
-    Other TVs' cells are their dynamic cells (eq. 4); the HV's cell is [s_HV ± L_HV/2] in its lane (eq. 3).
-    """
-    s_lo, s_hi, lo, hi = tv_footprint(tvs, hv.v, lane_width, n_lanes, params)
-    others = (mask > 0) & (jnp.arange(tvs.s.shape[0]) != i)
-    L_hv = hv_cell_length(hv.v, hv.length, params)
-    hv_lane = lane_of(hv.d, lane_width, n_lanes)
-
-    def safe(a):
-        a_lo, a_hi, a_l, a_h, off = tv_move_footprint(i, a, tvs, hv.v, lane_width, n_lanes, params)
-        clash = others & (a_lo < s_hi) & (a_hi > s_lo) & (a_l <= hi) & (a_h >= lo)
-        hv_clash = (a_lo < hv.s + 0.5 * L_hv) & (a_hi > hv.s - 0.5 * L_hv) & (a_l <= hv_lane) & (a_h >= hv_lane)
-        return ~off & ~jnp.any(clash) & ~hv_clash
-
-    return jax.vmap(safe)(jnp.arange(T.N_ACTIONS))

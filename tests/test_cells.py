@@ -117,19 +117,3 @@ def test_occupancy_matches_bruteforce_batched_with_mask():
         else:
             idx = 32 + sum(int(x) << (7 - k) for k, x in enumerate(b))
         assert int(s[i]) == idx
-
-
-def test_tv_safe_moves():
-    hv = veh(0.0, lane_c(2), 20.0)
-    # TV 0 in lane 0 far ahead, TV 1 right beside it in lane 1
-    t = tvs_of([(100.0, lane_c(0), 20.0, 4.5, 1.8, 0, 0), (100.0, lane_c(1), 20.0, 4.5, 1.8, 0, 0),
-                (0.0, 0.0, 0.0, 4.5, 1.8, 0, 0)])
-    mask = jnp.asarray([1, 1, 0])
-    ok0 = np.asarray(C.tv_safe_moves(0, hv, t, mask, W, N, P))
-    np.testing.assert_array_equal(ok0, [True, True, True, False, False])  # left off road, right into TV 1
-    ok1 = np.asarray(C.tv_safe_moves(1, hv, t, mask, W, N, P))
-    np.testing.assert_array_equal(ok1, [True, True, True, False, True])
-    # a TV just ahead of the HV in its lane may not brake into the HV's cell
-    t2 = tvs_of([(0.5 * (1.2 * 20 + 4.5) + 1.0 + 9.25, lane_c(2), 20.0, 4.5, 1.8, 0, 0)])
-    ok2 = np.asarray(C.tv_safe_moves(0, hv, t2, jnp.ones(1), W, N, P))
-    assert ok2[0] and not ok2[2]

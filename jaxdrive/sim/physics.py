@@ -35,7 +35,9 @@ def headways(params: SimParams, n: int):
 def scheduled_gains(G_tab, H_tab, vx):
     """ORT gains at speed vx per vehicle: linear interpolation on the uniform grid GAIN_SPEEDS (clamped).
 
-    G_tab (N, n_v, 4), H_tab (N, n_v), vx (N,) -> G (N, 4), H (N,)."""
+    G_tab (N, n_v, 4), H_tab (N, n_v), vx (N,) -> G (N, 4), H (N,). The uniform-grid form of
+    kernels.control.gains_at (an O(1) index instead of jnp.interp's search); the two agree to float32
+    rounding but not bit for bit, and the simulator's published numbers are kept bit-identical."""
     gi = jnp.asarray(GAIN_SPEEDS, jnp.float32)
     rows = jnp.arange(vx.shape[0])
     gv = jnp.clip((vx - gi[0]) / (gi[1] - gi[0]), 0.0, gi.shape[0] - 1.001)
