@@ -22,7 +22,7 @@ import numpy as np
 SHARD_DEVICES = 2
 
 
-def bench_jax(batch, seconds, mode="rolling", dt=0.01, integrator="rk4", n_vehicles=16, sharded=False):
+def bench_jax(batch, seconds, mode="rolling", dt=None, integrator="rk4", n_vehicles=16, sharded=False):
     import jax
     import jax.numpy as jnp
 
@@ -41,7 +41,7 @@ def bench_jax(batch, seconds, mode="rolling", dt=0.01, integrator="rk4", n_vehic
     st, _ = c(keys, scenes, sc.params, sc.road, q)
     n_valid = float(np.asarray(st.valid).sum())
     return n_valid * seconds / best, {"compile_s": round(compile_s, 1), "wall_s": round(best, 3), "mode": mode,
-                                      "dt": dt, "integrator": integrator, "seconds": seconds,
+                                      "dt": cfg.dt, "integrator": integrator, "seconds": seconds,
                                       "vehicles_per_scene": round(n_valid / batch, 2),
                                       "devices": len(jax.devices()) if sharded else 1}
 
@@ -115,7 +115,7 @@ def main(argv=None):
               "vehicle-s/s", file=out)
     results += sh
     fb = 16 if a.quick else 256
-    per_s, extra = bench_jax(fb, 1, mode="full", dt=0.001)
+    per_s, extra = bench_jax(fb, 1, mode="full")
     results.append(benchmark.result("jax", fb, per_s, **extra))
     print(f"jax full rk4 dt=1ms  scenes={fb:5d}: {per_s:10.4g} vehicle-s/s", file=out)
     for freq in (None, 100):
