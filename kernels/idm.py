@@ -57,6 +57,23 @@ def driver_params(preset: str = "normal", n: int | None = None, **overrides) -> 
     return p if n is None else jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), p)
 
 
+def sample_drivers(key, n: int, probs=(1.0, 0.0, 0.0), spread=0.0) -> DriverParams:
+    """n drivers drawn from the presets ("normal", "aggressive", "timid" in that order) with probabilities
+    probs (traced, normalised), each continuous field then scaled by an independent uniform factor in
+    [1 - spread, 1 + spread] (delta and politeness not scaled; politeness kept in [0, 1]). Same key => same
+    drivers. Domain: probs >= 0 with a positive sum, 0 <= spread < 1; n static."""
+    names = ("normal", "aggressive", "timid")
+    k_kind, k_scale = jax.random.split(key)
+    p = jnp.asarray(probs, jnp.result_type(float))
+    kind = jax.random.categorical(k_kind, jnp.log(p / jnp.sum(p)), shape=(n,))
+    u = jax.random.uniform(k_scale, (n, len(DriverParams._fields)), minval=-1.0, maxval=1.0)
+    out = {}
+    for i, f in enumerate(DriverParams._fields):
+        base = jnp.asarray([PRESETS[q][f] for q in names], p.dtype)[kind]
+        out[f] = base if f in ("delta", "politeness") else base * (1.0 + spread * u[:, i])
+    return DriverParams(**out)
+
+
 def desired_gap(v, dv, p: DriverParams):
     """IDM desired gap s*(v, dv) = s0 + max(0, v T + v dv / (2 sqrt(a b))), dv = v - v_lead (approach rate).
 
