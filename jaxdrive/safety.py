@@ -742,7 +742,7 @@ def run_campaign(dist, out_dir, runner=None, policy=None, scenes: int | None = N
         for j in np.flatnonzero(np.asarray(o["collision"], bool))[: max(0, 100 - len(listed))]:
             listed.append({"scene_seed": int(seeds[j]), "weight": float(np.exp(log_w[j])),
                            "cause": {1: "HV", 2: "TV"}.get(int(o["cause"][j]), "none"),
-                           "params": {k: (v[j] if isinstance(v[j], str) else float(v[j])) for k, v in params.items()}})
+                           "params": {k: _scalar(v[j]) for k, v in params.items()}})
         p = acc.probability(method)
         acc.trace.append((acc.n, p["estimate"], p["low"], p["high"]))
         c += 1
@@ -784,6 +784,11 @@ def _cross_entropy(dist, store, ce):
         if gamma >= 0:
             break
     return proposal, log, used, nominal_out
+
+
+def _scalar(v):
+    """A numpy scalar (or str) as a plain Python value."""
+    return v.item() if hasattr(v, "item") else v
 
 
 def _clean(x):
@@ -1059,18 +1064,26 @@ def safety_demo(out_dir: Path, quick: bool) -> dict:
     return res
 
 
+def replay_gif(out_dir, seed: int, path, check: bool = True) -> dict:
+    """Re-run listed scene ``seed`` of a campaign and write its animated GIF to ``path``; returns the stored
+    parameters and outcomes and (``check``) whether the re-run reproduced them bit for bit."""
+    from jaxdrive import io, render, scenarios
+
+    path = io.check_output_path("--gif", path, kind="file", suffixes=(".gif",))
+    _, params, rec = replay_scene(out_dir, int(seed), record=True, check=check)
+    dist = _find_scene(out_dir, int(seed))[1]
+    sc = scenarios.get(dist.road, n_vehicles=dist.n_vehicles)
+    frames = render.save_gif(path, rec, sc.road, sc.params, every=5)
+    stored, replayed = params.pop("stored_outcomes"), params.pop("replayed_outcomes")
+    same = None if replayed is None else all(np.array_equal(stored[k], replayed[k]) for k in stored)
+    return _clean({"scene_seed": int(seed), "gif": str(path), "frames": frames, "bit_identical": same,
+                   "params": {k: _scalar(v) for k, v in params.items()},
+                   "outcomes": {k: _scalar(v) for k, v in stored.items()}})
+
+
 def crash_gifs(out_dir, n: int = 2, seeds=None) -> list[Path]:
     """Animated GIFs out_dir/crash_<seed>.gif of the first ``n`` listed collisions (simulator campaigns)."""
-    from jaxdrive import render, scenarios
-
     out = Path(out_dir)
     res = json.loads((out / "result.json").read_text())
-    paths = []
-    for s in (seeds if seeds is not None else res["collision_seeds"][:n]):
-        _, params, rec = replay_scene(out, int(s), record=True, check=False)
-        dist = _find_scene(out, int(s))[1]
-        sc = scenarios.get(dist.road, n_vehicles=dist.n_vehicles)
-        path = out / f"crash_{int(s)}.gif"
-        render.save_gif(path, rec, sc.road, sc.params, every=5)
-        paths.append(path)
-    return paths
+    return [Path(replay_gif(out, int(s), out / f"crash_{int(s)}.gif", check=False)["gif"])
+            for s in (seeds if seeds is not None else res["collision_seeds"][:n])]
