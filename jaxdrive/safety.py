@@ -1,9 +1,15 @@
-"""Monte Carlo safety evaluation of a policy in random traffic (the installed home of the safety demo).
+"""Monte Carlo safety evaluation: streaming campaigns over scenario distributions with honest statistics.
 
-``monte_carlo`` runs many random dense-traffic scenes (HV + 15 TVs, 5 lanes, rolling-wheel single-track,
-RK4, dt = 10 ms, decisions every 1 s) in compiled batches, writing each finished batch atomically so an
-interrupted run keeps what it has (``resume`` skips finished batches). ``monte_carlo_demo`` is the demo's
-safety step.
+- ``run_campaign`` (``jaxdrive safety``): scenes sampled from a jaxdrive.scenario_dist distribution, run in
+  compiled chunks through a scene runner (``SimRunner`` on jaxdrive.sim, or any callable with the same
+  contract, e.g. ``SyntheticRunner`` with a known answer), per-scene rows streamed to Parquet parts (temp +
+  rename, resumable after kill -9), constant-memory estimates: collision probability per scene (exact
+  Clopper-Pearson, or cross-entropy importance sampling with its interval, ESS and variance reduction),
+  collisions per 10^6 km / per hour by cause and event type, near misses, vetoed actions, TTC / gap / peak
+  deceleration quantiles with bootstrap intervals, strata and a post-stratified estimate; REPORT.md + figures.
+- ``replay_scene`` / ``replay_gif``: re-run a listed scene bit for bit.
+- ``monte_carlo`` / ``monte_carlo_demo``: the original dense-traffic Monte Carlo demo step; ``safety_demo``:
+  a short campaign for the demo.
 """
 
 from __future__ import annotations
