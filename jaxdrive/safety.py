@@ -884,7 +884,8 @@ def write_campaign_report(out: Path, res: dict, acc: Accumulator, dist, proposal
     if len(tr):
         fig, ax = plt.subplots(figsize=(6, 3.2))
         ax.fill_between(tr[:, 0], tr[:, 2], tr[:, 3], color="#4477aa", alpha=0.3, label="95% interval")
-        ax.plot(tr[:, 0], tr[:, 1], color="#4477aa", label="estimate")
+        ax.errorbar(tr[:, 0], tr[:, 1], yerr=[tr[:, 1] - tr[:, 2], tr[:, 3] - tr[:, 1]], color="#4477aa", marker="o",
+                    ms=3, label="estimate (per chunk)")
         ax.set(xscale="log", xlabel="scenes", ylabel="collision probability per scene", title=res["method"])
         ax.legend(fontsize=8)
         io.save_figure(fig, out / "convergence.png")
@@ -928,7 +929,7 @@ def write_campaign_report(out: Path, res: dict, acc: Accumulator, dist, proposal
                 xs = nom.from_unit(np.linspace(1e-4, 1 - 1e-4, 400))
                 a.plot(xs, np.exp(nom.log_prob(xs)), label="nominal")
                 a.plot(xs, np.exp(prop.log_prob(xs)), label="CE proposal")
-                a.set(yscale="log")
+                a.set(ylabel="density", xscale="log" if nom.dist == "loguniform" else "linear")
             a.set(title=name)
             a.legend(fontsize=7)
         fig.tight_layout()
