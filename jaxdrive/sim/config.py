@@ -61,11 +61,9 @@ class SimConfig:
     beyond_peak: str = "literal"  # magic formula beyond the peak slip (kernels.tire)
     record: bool = False  # keep per-block snapshots for rendering
     integrator: str = "rk4"  # "rk4" (kernels.vehicle.rk4_step) | "heun" (2-stage, half the cost)
-    spawn_tries: int = 8  # candidate draws per TV slot when placing a random scene
 
     def __post_init__(self):
         object.__setattr__(self, "n_vehicles", check_int("n_vehicles", self.n_vehicles, 2, 4096))
-        object.__setattr__(self, "spawn_tries", check_int("spawn_tries", self.spawn_tries, 1, 64))
         if self.mode not in veh.MODES:
             raise ParameterError("mode", f"one of {veh.MODES}", self.mode)
         if self.integrator not in INTEGRATORS:

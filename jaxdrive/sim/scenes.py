@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxdrive import road as rd
+from jaxdrive.errors import check_int
 from jaxdrive.sim.config import SimParams
 from jaxdrive.sim.physics import headways
 from jaxdrive.sim.state import Scene
@@ -37,10 +38,15 @@ def draw_lane(u, n_lanes: int):
 
 def random_scene(key, n_vehicles: int, params: SimParams, road: rd.Road, n_tvs=None, s_hv=50.0,
                  span=(-120.0, 160.0), hv_speed=(20.0, 26.0), tries: int = 8) -> Scene:
-    """Random dense scene: HV in a random lane at s_hv, up to n_tvs TVs placed one after the other in
-    [s_hv + span[0], s_hv + span[1]], each at the first of ``tries`` draws that is spawn_clear."""
-    N = n_vehicles
-    n_tvs = N - 1 if n_tvs is None else n_tvs
+    """Random dense scene: HV in a random lane at s_hv, up to n_tvs TVs (int, or traced int32) placed one
+    after the other in [s_hv + span[0], s_hv + span[1]], each at the first of ``tries`` draws that is
+    spawn_clear (a slot whose draws all fail stays empty)."""
+    N = check_int("n_vehicles", n_vehicles, 2, 4096)
+    tries = check_int("tries", tries, 1, 64)
+    if n_tvs is None:
+        n_tvs = N - 1
+    elif isinstance(n_tvs, int | float):  # may also be traced (one TV count per scene under vmap)
+        n_tvs = check_int("n_tvs", n_tvs, 0, N - 1)
     n_lanes = road.n_lanes
     kh, kt = jax.random.split(key)
     u = jax.random.uniform(kh, (2,))
