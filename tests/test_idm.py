@@ -224,13 +224,14 @@ def test_driver_params_presets_and_batching():
 
 def test_sample_drivers_mix_spread_and_determinism():
     key = jax.random.key(5)
-    p = idm.sample_drivers(key, 4000, probs=(0.5, 0.3, 0.2), spread=0.1)
+    sample = jax.jit(idm.sample_drivers, static_argnums=1)
+    p = sample(key, 4000, jnp.array([0.5, 0.3, 0.2]), 0.1)
     assert p.v0.shape == (4000,)
     kinds = np.stack([np.isclose(np.asarray(p.politeness), idm.PRESETS[q]["politeness"])
                       for q in ("normal", "aggressive", "timid")])
     np.testing.assert_allclose(kinds.mean(1), [0.5, 0.3, 0.2], atol=0.03)
     T = np.asarray(p.T)[kinds[1]]  # aggressive headways within +-10 % of the preset
     assert np.all(np.abs(T / idm.PRESETS["aggressive"]["T"] - 1.0) <= 0.1 + 1e-6) and T.std() > 0.01
-    np.testing.assert_array_equal(np.asarray(idm.sample_drivers(key, 4000, (0.5, 0.3, 0.2), 0.1).v0),
+    np.testing.assert_array_equal(np.asarray(sample(key, 4000, jnp.array([0.5, 0.3, 0.2]), 0.1).v0),
                                   np.asarray(p.v0))
-    assert np.all(np.asarray(idm.sample_drivers(key, 10).v0) == idm.PRESETS["normal"]["v0"])
+    assert np.all(np.asarray(sample(key, 4000, jnp.array([1.0, 0.0, 0.0]), 0.0).v0) == idm.PRESETS["normal"]["v0"])

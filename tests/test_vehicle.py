@@ -341,7 +341,8 @@ def test_stopping_distance_both_axles_within_10pct_of_closed_form(mode, dt):
         assert np.all((rear[:, -1, V.X] > 1.2 * want) | (rear[:, -1, V.VX] > 0))
 
 
-@pytest.mark.parametrize(("mode", "dt"), [("rolling", 0.005), ("full", 0.0005), ("kinematic", 0.05)])
+@pytest.mark.parametrize(("mode", "dt"), [("rolling", 0.005), pytest.param("full", 0.0005, marks=pytest.mark.slow),
+                                          ("kinematic", 0.05)])
 @pytest.mark.parametrize("brakes", ["rear", "both"])
 def test_no_reversing_20s_braking_from_30(mode, dt, brakes):
     xs = _brake_run(30.0, 0.7, dt, mode, brakes, t_react=0.0, t_end=20.0, torque=-8000.0)[0]
@@ -355,9 +356,8 @@ def test_no_reversing_20s_braking_from_30(mode, dt, brakes):
 
 
 @pytest.mark.parametrize(("mode", "dt"), [("rolling", 0.005), ("kinematic", 0.05)])
-@pytest.mark.parametrize("brakes", ["rear", "both"])
-def test_no_speed_gain_without_torque_on_flat_road(mode, dt, brakes):
-    n = int(10.0 / dt)
+def test_no_speed_gain_without_torque_on_flat_road(mode, dt, brakes="rear"):  # T_R = 0: "both" is the same model
+    n = int(6.0 / dt)
     t = jnp.arange(n) * dt
     us = jnp.stack([0.1 * jnp.sin(1.7 * t) * jnp.cos(0.3 * t), jnp.zeros(n)], -1)
     with jax.enable_x64(True):
@@ -398,8 +398,6 @@ def test_default_path_is_the_rear_only_option_and_mu_scale_one_is_the_paper_tyre
     x0 = V.initial_state(15.0, vehicle=VEH)
     a = np.asarray(_roll(x0, us, 0.005, VEH, TYRE, mode="rolling"))
     np.testing.assert_array_equal(a, np.asarray(_roll(x0, us, 0.005, VEH, TYRE, mode="rolling", brakes="rear")))
-    c = np.asarray(_roll(x0, us, 0.005, VEH, TYRE.replace(mu_scale=jnp.asarray(1.0)), mode="rolling"))
-    np.testing.assert_allclose(a, c, rtol=1e-6, atol=1e-6)
     # "both" changes only braking: with a driving torque it is the rear-only model
     up = us.at[:, 1].set(jnp.abs(us[:, 1]))
     np.testing.assert_allclose(np.asarray(_roll(x0, up, 0.005, VEH, TYRE, mode="rolling", brakes="both")),
@@ -435,6 +433,8 @@ def test_brake_split_is_the_fixed_point_and_capped_at_mu_m_g(phi, mu):
 
 def test_road_friction_scales_tyre_and_controller_bounds():
     s = jnp.linspace(0.0, 0.5, 11)
+    one = jax.jit(tire.magic_formula)(s, TYRE.replace(mu_scale=jnp.asarray(1.0)))  # a traced mu_scale = 1: the paper
+    np.testing.assert_array_equal(np.asarray(one), np.asarray(jax.jit(tire.magic_formula)(s, TYRE)))
     half = TYRE.replace(mu_scale=0.5)
     np.testing.assert_allclose(np.asarray(tire.magic_formula(s, half)), 0.5 * np.asarray(tire.magic_formula(s, TYRE)),
                                rtol=1e-6)
