@@ -133,18 +133,12 @@ COMMANDS = {
 }
 
 # (command, flag, family) kept out of the default suite until fixed; JAXDRIVE_FUZZ_ALL=1 runs them too.
-# Found by the survey of 2026-12-15 10:50: see the issue-10 report for the traceback / symptom of each.
-_PATHS = ("path_bad_ext", "path_dir", "path_empty", "path_parent_file", "path_too_long", "path_unwritable")
+# Found by the surveys (JAXDRIVE_FUZZ_ALL=1) of 2026-12-15 10:50 and 11:15; see the issue-10 report.
 KNOWN_FAILING: set = {
-    *{("demo", "--out", f) for f in ("path_empty", "path_file", "path_parent_file", "path_too_long",
-                                     "path_unwritable", "run_dir_damaged")},
-    ("safety", "--scenario-dist", "file_damaged"),  # message names the bad key, not the file
-    ("sweep", "spec", "file_damaged"),  # UnicodeDecodeError on a binary spec
-    # simulate validates only after building its params (~30 s of work on a loaded 2-core box)
-    ("simulate", "--dt", "huge"), ("simulate", "--dt", "nonfinite"), ("simulate", "--dt", "below"),
-    ("simulate", "--seed", "huge"),
-    *{("simulate", g, f) for g in ("--gif", "--png") for f in _PATHS},
-    *{("simulate", "--policy", f) for f in ("file_damaged", "file_is_dir", "file_missing", "path_empty")},
+    ("demo", "--out", "run_dir_damaged"),  # --resume with a damaged paths/result.json starts the step again
+    ("sweep", "spec", "file_damaged"),  # UnicodeDecodeError on a binary spec (jaxdrive/sweep.py:85)
+    # simulate reads --policy only after building its params (> 8 s of work before the error)
+    *{("simulate", "--policy", f) for f in ("file_damaged", "file_is_dir", "file_missing")},
 }
 
 
