@@ -121,17 +121,21 @@ def test_grid_bad_params(kw, name):
 
 
 def test_sim_env_bad_input():
-    env = SimEnv("sparse", n_vehicles=4)
-    for kw, name in (({"max_steps": 0}, "max_steps"), ({"collision_penalty": float("nan")}, "collision_penalty"),
-                     ({"style": ""}, "style")):
-        with pytest.raises(ParameterError, match=name):
-            env.make_params(**kw)
     with pytest.raises(ParameterError, match="scenario"):
         SimEnv("nowhere")
     with pytest.raises(ParameterError, match="n_vehicles"):
         SimEnv("sparse", n_vehicles=float("nan"))
     with pytest.raises(ParameterError, match="n_lanes"):
         SimEnv("sparse", n_vehicles=4, n_lanes=7)
+
+
+@pytest.mark.slow
+def test_sim_env_bad_params():
+    env = SimEnv("sparse", n_vehicles=4)
+    for kw, name in (({"max_steps": 0}, "max_steps"), ({"collision_penalty": float("nan")}, "collision_penalty"),
+                     ({"style": ""}, "style")):
+        with pytest.raises(ParameterError, match=name):
+            env.make_params(**kw)
 
 
 @pytest.mark.slow

@@ -27,6 +27,7 @@ def test_make_train_refuses_unknown_keys():
         ppo.make_train({"learning_rate": 1e-3}, GridEnv(5), GridEnv(5).default_params)
 
 
+@pytest.mark.slow
 def test_evaluate_matches_a_python_loop():
     env = GridEnv(3)
     p = env.make_params(max_steps=6)

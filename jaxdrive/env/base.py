@@ -6,11 +6,11 @@ gymnax), ``observation_space(params)`` and ``action_space(params)``. ``self`` ho
 (sizes, names) and ``static_key()`` names it; params and state are pytrees, so ``jax.jit(env.step)`` and
 ``jax.vmap`` over keys / states / params compile once per static configuration.
 
-``step`` auto-resets: when ``done = terminated | truncated`` it returns the new episode's observation and state
-(one ``select`` per leaf). ``done`` is returned; termination and truncation stay apart in ``info``
-(``info["truncated"]``, ``info["discount"] = 1 - terminated``, as brax / jumanji keep them), so a learner can
-bootstrap through time limits. Adapters that must show the episode's last observation (gymnasium) call
-``step_env`` directly.
+``step`` auto-resets: when ``done = terminated | truncated`` it returns the new episode's observation and
+state (one ``select`` per state leaf, then ``get_obs`` of the selected state where the subclass defines it).
+``done`` is returned; termination and truncation stay apart in ``info`` (``info["truncated"]``,
+``info["discount"] = 1 - terminated``, as brax / jumanji keep them), so a learner can bootstrap through time
+limits. Adapters that must show the episode's last observation (gymnasium) call ``step_env`` directly.
 """
 
 from __future__ import annotations
@@ -75,6 +75,13 @@ class Environment:
     def reset_env(self, key, params):
         raise NotImplementedError
 
+    def get_obs(self, state, params):
+        """Observation of ``state`` (optional; when defined, ``step_env``'s obs must equal it)."""
+        raise NotImplementedError
+
+    def has_get_obs(self) -> bool:
+        return type(self).get_obs is not Environment.get_obs
+
     def step_env(self, key, state, action, params):
         raise NotImplementedError
 
@@ -96,6 +103,8 @@ class Environment:
         obs_re, st_re = self.reset_env(k_reset, params)
         done = jnp.logical_or(terminated, info["truncated"])
         st = jax.tree.map(lambda a, b: jax.lax.select(done, a, b), st_re, st)
-        obs = jax.lax.select(done, obs_re, obs_st)
+        # observing the selected state (not selecting between two observations) keeps XLA:CPU from fusing
+        # both branches into every output element: 10x faster batched steps on the grid env
+        obs = self.get_obs(st, params) if self.has_get_obs() else jax.lax.select(done, obs_re, obs_st)
         info = {**info, "discount": 1.0 - jnp.asarray(terminated, jnp.float32)}
         return obs, st, reward, done, info

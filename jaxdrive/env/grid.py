@@ -79,7 +79,7 @@ class GridEnv(Environment):
     def action_space(self, params=None) -> Discrete:
         return Discrete(T.N_ACTIONS)
 
-    def _obs(self, st: EnvState, params):
+    def get_obs(self, st: EnvState, params):
         b = T.neighbour_bits(st.occ, st.lane, self.n_lanes)
         return observation(b, st.lane, T.kappa_mode(st.t, st.phase, params.kappa_period), self.n_lanes)
 
@@ -87,7 +87,7 @@ class GridEnv(Environment):
         words = T.rand_words(key_seed(key), 0, T.n_words(self.n_lanes))
         occ, lane, phase = T.reset(words, params.init_density, self.n_lanes, params.kappa_period)
         st = EnvState(occ, lane, jnp.int32(0), phase)
-        return self._obs(st, params), st
+        return self.get_obs(st, params), st
 
     def state_index(self, st: EnvState, params):
         """Full 960-state index κ·320 + s of the exact solution's tables."""
@@ -106,7 +106,7 @@ class GridEnv(Environment):
         truncated = ~bad & (nxt.t >= params.episode_len)
         info = {"truncated": truncated, "accident": bad, "executed_action": a,
                 "state_index": kappa * T.N_STATES + T.encode(b, fam)}
-        return self._obs(nxt, params), nxt, r.astype(jnp.float32), bad, info
+        return self.get_obs(nxt, params), nxt, r.astype(jnp.float32), bad, info
 
     # ---------------------------------------------------------------------------------------- rendering
 

@@ -65,8 +65,9 @@ def compiled(env) -> SimpleNamespace:
             _, obs0, s0 = reset(k, params)  # same split as a single env's reset() without a seed
             sel = lambda x0, x1: jnp.where(ar, x0, x1)
             z = jnp.zeros((), bool)
-            return (k2, sel(obs0, obs), jax.tree.map(sel, s0, s2), jnp.where(ar, 0.0, r), sel(z, term),
-                    sel(z, trunc), info)
+            s2 = jax.tree.map(sel, s0, s2)
+            obs = env.get_obs(s2, params) if env.has_get_obs() else sel(obs0, obs)  # see Environment.step
+            return k2, obs, s2, jnp.where(ar, 0.0, r), sel(z, term), sel(z, trunc), info
 
         return jax.vmap(one)(keys, st, actions, autoreset)
 
