@@ -20,12 +20,17 @@ Fidelity ladder (static ``mode``), SPEC.md §3:
 Braking (static ``brakes``): "rear" (default, the paper's model: the rear wheel alone, eq. (30) bounds) or
 "both": a braking command T_R < 0 is a total brake force f = T_R/(R_w + I_w/(m R_w)) split front/rear by
 VehicleParams.brake_front, each axle held at its friction limit mu* f_z (ideal ABS) with longitudinal load
-transfer, so decelerations up to mu* g are reachable (mu* = D mu_scale, tire.peak_mu). Driving (T_R >= 0) is
-rear-wheel drive in both. In "full" mode the front axle force is the ABS-ideal one (no front wheel state).
+transfer, so decelerations up to mu* g are reachable (mu* = D mu_scale, tire.peak_mu); a straight-line limit
+(lateral slip does not reduce it, unlike eq. (30)). Driving (T_R >= 0) is rear-wheel drive in both. In "full"
+mode the front axle force is the ABS-ideal one (no front wheel state) and the rear brake torque is held below
+ABS_MARGIN of the peak force.
 
-No reversing: under a braking command a vehicle at V_x <= 0 (rear wheel omega <= 0 in "full") is held
-(its derivative is not allowed to decrease it) and rk4_soa clamps V_x, omega >= 0 after the step, so a
-braking vehicle stops and stays stopped. Both are no-ops while V_x, omega > 0 (bit-identical there).
+No reversing (rk4_soa): a vehicle at rest (V_x <= 0) under a braking command is held by its brakes (the
+command acting over the step is zero), and after a step under braking V_x, omega are clamped >= 0, so a
+braking vehicle stops and stays stopped. Both are no-ops while V_x > 0 (the default path is bit-identical to
+the paper model there). With brakes="both" and in "kinematic" mode the derivatives also hold V_x (omega)
+at standstill. single_track alone (derivatives for another integrator) has no step clamp: integrate with
+rk4_step / rk4_soa / rollout for standstill.
 """
 
 from __future__ import annotations
@@ -217,6 +222,7 @@ def derivatives(s, ui, mc, vehicle, tyre, *, mode="full", beyond_peak="literal",
     """single_track on the split state: tuple of the 7 derivatives of eqs. (5a)-(5c), (25) and the pose.
 
     trig: (cos psi, sin psi) if already known (rk4_soa rotates them between stages)."""
+    _check(mode, brakes)
     f = forces_soa(s, ui, mc, vehicle, tyre, mode=mode, beyond_peak=beyond_peak, load_transfer=load_transfer,
                    brakes=brakes)
     vx, vy, r, psi = s[VX], s[VY], s[R], s[PSI]
