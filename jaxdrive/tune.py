@@ -90,7 +90,8 @@ class TuneSpec:
     barrier_weight: float = 1e-3
     tune_speed_gain: bool = False  # tune k2 of eq. (22) jointly
     init_G: tuple | None = None  # starting G for "gain"/"schedule" ([4] or [K, 4]); default: the LQR design
-    optimiser: tuple = (("clip_by_global_norm", (("max_norm", 1.0),)), ("adam", (("learning_rate", 0.1),)))
+    optimiser: tuple = (("clip_by_global_norm", (("max_norm", 1.0),)), ("adam", (("learning_rate", (
+        "schedule", "cosine_decay_schedule", (("alpha", 0.05), ("decay_steps", 40), ("init_value", 0.1)))),)))
     steps: int = 40
     checkpoint_every: int = 10
     eval_every: int = 5
@@ -106,8 +107,14 @@ class TuneSpec:
 
     def to_dict(self):
         d = dataclasses.asdict(self)
-        d["optimiser"] = [{"name": n, **dict(kw)} for n, kw in self.optimiser]
+        d["optimiser"] = [{"name": n, **{k: _arg_dict(a) for k, a in kw}} for n, kw in self.optimiser]
         return d
+
+
+def _arg_dict(v):
+    if isinstance(v, tuple) and len(v) == 3 and v[0] == "schedule":
+        return {"schedule": v[1], **{a: _arg_dict(b) for a, b in v[2]}}
+    return v
 
 
 def _pair(name, v, lo, hi):
@@ -148,6 +155,37 @@ def _distribution(name, d, base):
     return out
 
 
+def _optimiser_arg(i, k, val):
+    """A setting of an optax function: a number, bool, string, or {"schedule": <optax schedule>, ...settings}."""
+    import optax
+
+    if isinstance(val, dict):
+        name = val.get("schedule")
+        fn = getattr(optax, name, None) if isinstance(name, str) and not name.startswith("_") else None
+        if not callable(fn):
+            raise UsageError(f"spec: optimiser[{i}].{k}.schedule must name an optax schedule (got {name!r})")
+        kw = tuple(sorted((a, _optimiser_arg(i, f"{k}.{a}", b)) for a, b in val.items() if a != "schedule"))
+        try:
+            fn(**dict(kw))(0)
+        except (TypeError, ValueError) as e:
+            raise UsageError(f"spec: optimiser[{i}].{k} ({name}): {e}") from None
+        return ("schedule", name, kw)
+    if isinstance(val, float | int) and not isinstance(val, bool):
+        return check_range(f"optimiser[{i}].{k}", val, -1e6, 1e6) if isinstance(val, float) else \
+            check_int(f"optimiser[{i}].{k}", val, -10**6, 10**6)
+    if isinstance(val, bool | str) or val is None:
+        return val
+    raise UsageError(f"spec: optimiser[{i}].{k} must be a number, string, bool or a schedule object")
+
+
+def _build_arg(v):
+    import optax
+
+    if isinstance(v, tuple) and len(v) == 3 and v[0] == "schedule":
+        return getattr(optax, v[1])(**{a: _build_arg(b) for a, b in v[2]})
+    return v
+
+
 def _optimiser_spec(v):
     import optax
 
@@ -161,13 +199,10 @@ def _optimiser_spec(v):
         fn = getattr(optax, name, None)
         if not callable(fn) or name.startswith("_"):
             raise UsageError(f"spec: optimiser[{i}].name {name!r} is not an optax function")
-        kw = tuple(sorted((k, val) for k, val in item.items() if k != "name"))
-        for k, val in kw:
-            if isinstance(val, float | int) and not isinstance(val, bool):
-                check_range(f"optimiser[{i}].{k}", val, -1e6, 1e6)
+        kw = tuple(sorted((k, _optimiser_arg(i, k, val)) for k, val in item.items() if k != "name"))
         try:
-            t = fn(**dict(kw))
-        except TypeError as e:
+            t = fn(**{k: _build_arg(a) for k, a in kw})
+        except (TypeError, ValueError) as e:
             raise UsageError(f"spec: optimiser[{i}] ({name}): {e}") from None
         if not isinstance(t, optax.GradientTransformation):
             raise UsageError(f"spec: optimiser[{i}].name {name!r} does not build an optax GradientTransformation")
@@ -287,7 +322,7 @@ def spec_dict_roundtrip(spec: TuneSpec) -> dict:
 def make_optimiser(spec: TuneSpec):
     import optax
 
-    return optax.chain(*(getattr(optax, n)(**dict(kw)) for n, kw in spec.optimiser))
+    return optax.chain(*(getattr(optax, n)(**{k: _build_arg(a) for k, a in kw}) for n, kw in spec.optimiser))
 
 
 # ------------------------------------------------------------------------------------------ the batch
@@ -859,6 +894,25 @@ def _progress(total, initial, enabled):
     return tqdm(total=total, initial=initial, disable=not enabled, file=sys.stderr, desc="tune", unit="step")
 
 
+@functools.lru_cache(maxsize=8)
+def _step_fns(key: TuneSpec, optimiser):
+    """Jitted (optimiser step + margins of the candidate, scaled step) shared by runs of the same graph/optimiser."""
+    import jax
+    import optax
+
+    fn = compiled(key)
+    opt = make_optimiser(dataclasses.replace(key, optimiser=optimiser))
+
+    @jax.jit
+    def update(theta, opt_state, g):
+        updates, new_opt = opt.update(g, opt_state, theta)
+        cand = optax.apply_updates(theta, updates)
+        return updates, new_opt, cand, fn.alpha(cand)
+
+    scaled = jax.jit(lambda th, u, c: optax.apply_updates(th, jax.tree.map(lambda a: a * c, u)))
+    return update, scaled
+
+
 def run_cma(spec: TuneSpec, fn, batch, theta0, seconds, key=0, log=None):
     """CMA-ES (evosax) on the same cost and batch for ``seconds`` of wall time (compile excluded);
     returns {"wall": [...], "best": [...], "theta": best parameters, "generations": n}."""
@@ -906,7 +960,6 @@ def tune(spec: TuneSpec | None = None, out=None, *, resume=False, steps=None, pr
     dict (train/held-out costs before and after, stability margins, CMA-ES baseline, timings).
     """
     import jax
-    import optax
 
     from jaxdrive import io
 
@@ -948,6 +1001,8 @@ def tune(spec: TuneSpec | None = None, out=None, *, resume=False, steps=None, pr
         c, info = fn.value(th, b)
         return float(np.mean(np.asarray(info["costs"]))), info
 
+    need = spec.sigma if spec.parametrisation != "lqr" else 0.0
+    update, scaled = _step_fns(graph_key(spec), spec.optimiser)
     t_first = None
     bar = _progress(spec.steps, start, progress)
     for step in range(start, spec.steps):
@@ -960,20 +1015,16 @@ def tune(spec: TuneSpec | None = None, out=None, *, resume=False, steps=None, pr
         if not (math.isfinite(loss) and _finite_tree(g)):
             raise UsageError(f"tune: non-finite loss or gradient at step {step} (loss {loss}); lower the learning "
                              "rate or the barrier weight")
-        updates, new_opt = opt.update(g, opt_state, theta)
+        updates, new_opt, cand, alpha = update(theta, opt_state, g)
         backtracks = 0
-        while True:  # keep the margin: halve an update that would cross the barrier (at most 10 times)
-            scale = 0.5**backtracks
-            cand = optax.apply_updates(theta, jax.tree.map(lambda u, c=scale: u * c, updates))
-            _, marg = stability_margins(cand, spec, fn)
-            need = spec.sigma if spec.parametrisation != "lqr" else 0.0
-            if np.all(marg > need) and _finite_tree(cand):
-                break
+        while not (np.all(-np.asarray(alpha) > need) and _finite_tree(cand)):  # keep the margin: halve the step
             backtracks += 1
             if backtracks > 10:
                 cand = theta
                 say(f"step {step}: update rejected (it would put the spectral abscissa above -sigma)")
                 break
+            cand = scaled(theta, updates, 0.5**backtracks)
+            alpha = fn.alpha(cand)
         jax.block_until_ready(cand)
         dt_step = time.perf_counter() - t0
         if t_first is None:
