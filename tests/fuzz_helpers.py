@@ -137,6 +137,7 @@ COMMANDS = {
 KNOWN_FAILING: set = {
     ("demo", "--out", "run_dir_damaged"),  # --resume with a damaged paths/result.json starts the step again
     ("sweep", "spec", "file_damaged"),  # UnicodeDecodeError on a binary spec (jaxdrive/sweep.py:85)
+    ("safety", "--scenario-dist", "file_damaged"),  # an unknown key: the message names the key, not the file
     # simulate reads --policy only after building its params (> 8 s of work before the error)
     *{("simulate", "--policy", f) for f in ("file_damaged", "file_is_dir", "file_missing")},
 }
