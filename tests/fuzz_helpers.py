@@ -38,6 +38,7 @@ from hypothesis import strategies as st
 
 TIMEOUT_S = float(os.environ.get("JAXDRIVE_FUZZ_TIMEOUT", "20"))
 RUN_ALL = os.environ.get("JAXDRIVE_FUZZ_ALL", "") not in ("", "0")
+SEED_RUNS = os.environ.get("JAXDRIVE_FUZZ_SEED_RUNS", "1" if RUN_ALL else "") not in ("", "0")  # real run folders
 # Fork mode: each example in a forked child killed at the cap (a compile cannot be interrupted in-process);
 # default with JAXDRIVE_FUZZ_ALL, where known-failing cases may start real work.
 FORK = os.environ.get("JAXDRIVE_FUZZ_FORK", "1" if RUN_ALL else "") not in ("", "0")
@@ -89,6 +90,9 @@ class Command:
     run_dir: flag → (extra argv, {file name: damage family list}) for damaged run folders. skip: flags not fuzzed.
     base_files: {relative path: bytes} written into every example folder (e.g. a valid spec for the base argv).
     aliases: flag → more names a message may use for it (e.g. the library's keyword).
+    seed_runs: flag → (argv making a real run folder ``{dir}``, extra argv to resume it, files to damage): the
+    "run_dir_real" family copies that folder (made once, only with SEED_RUNS: it costs a real run), damages one
+    file and also requires that the failed resume leaves every file of the folder byte-identical.
     """
 
     name: str
@@ -101,6 +105,7 @@ class Command:
     skip: tuple = ()
     base_files: dict = field(default_factory=dict)
     aliases: dict = field(default_factory=dict)
+    seed_runs: dict = field(default_factory=dict)
 
 
 COMMANDS = {
@@ -111,7 +116,9 @@ COMMANDS = {
     "train": Command("train", ("--out", "{tmp}/run", "--steps", "1", "--envs", "1", "--chunk", "1", "--json"),
                      kinds={"--out": "out_dir", "--weights": "in_file"}, files={"--weights": ".json"},
                      ranges={"--lanes": (2, 6)}, aliases={"--lanes": ("n_lanes",)},
-                     run_dirs={"--out": (("--resume",), {"config.json": "json", "checkpoint.npz": "npz"})}),
+                     run_dirs={"--out": (("--resume",), {"config.json": "json", "checkpoint.npz": "npz"})},
+                     seed_runs={"--out": (("train", "--out", "{dir}", "--steps", "1", "--envs", "1", "--chunk", "1"),
+                                          ("--resume",), ("config.json", "checkpoint.npz"))}),
     "solve": Command("solve", ("--lanes", "2", "--json"), kinds={"--out": "out_dir", "--weights": "in_file"},
                      files={"--weights": ".json"}, ranges={"--lanes": (2, 6), "--gamma": (0.0, 0.999)},
                      aliases={"--lanes": ("n_lanes",)}),
@@ -138,6 +145,7 @@ KNOWN_FAILING: set = {
     ("demo", "--out", "run_dir_damaged"),  # --resume with a damaged paths/result.json starts the step again
     ("sweep", "spec", "file_damaged"),  # UnicodeDecodeError on a binary spec (jaxdrive/sweep.py:85)
     ("safety", "--scenario-dist", "file_damaged"),  # an unknown key: the message names the key, not the file
+    ("train", "--out", "run_dir_real"),  # config.json missing a key: "different configuration", file not named
     # simulate reads --policy only after building its params (> 8 s of work before the error)
     *{("simulate", "--policy", f) for f in ("file_damaged", "file_is_dir", "file_missing")},
 }
@@ -205,6 +213,10 @@ def families(cmd: Command, flag: str, kind: str):
         fam["file_is_dir"] = st.just("{tmp}")
         fam["path_empty"] = st.sampled_from(["", " "])
         fam["file_damaged"] = damaged_file(ext).map(lambda c: ("{tmp}/input" + ext, {"input" + ext: c}))
+    elif kind == "run_dir_real":
+        _, extra, names = cmd.seed_runs[flag]
+        fam["run_dir_real"] = st.tuples(st.sampled_from(names), st.sampled_from(REAL_DAMAGE), st.integers(0, 99)).map(
+            lambda t: ("{tmp}/rundir", t, extra))
     elif kind == "run_dir":
         extra, files = cmd.run_dirs[flag]
         fam["run_dir_damaged"] = damaged_folder(files).map(lambda fs: ("{tmp}/rundir", fs, extra))
@@ -298,6 +310,8 @@ def command_flags(cmd: Command):
         out.append(Flag(flag, kind, a.dest, nargs, not a.option_strings, mv))
         if flag in cmd.run_dirs:
             out.append(Flag(flag, "run_dir", a.dest, 1, not a.option_strings, mv))
+        if flag in cmd.seed_runs and SEED_RUNS:
+            out.append(Flag(flag, "run_dir_real", a.dest, 1, not a.option_strings, mv))
     return out
 
 
@@ -318,6 +332,7 @@ class Case:
     files: dict  # relative path → content to create in the example folder
     extra: tuple = ()  # more argv (e.g. --resume)
     file_names: tuple = ()  # names a damaged-file message may cite instead of the flag
+    real: tuple = ()  # run_dir_real: (flag, file to damage, damage kind, index)
 
 
 def case_options(cmd: Command, flags):
@@ -334,7 +349,12 @@ def case_strategy(cmd: Command, options):
     def build(opt, raw, pos):
         f, fam, _ = opt
         files, extra, names = {"file.txt": b"not a folder", **cmd.base_files}, (), ()
-        if fam == "file_damaged":
+        real = ()
+        if fam == "run_dir_real":
+            raw, (target, kind, idx), extra = raw
+            real = (f.flag, target, kind, idx)
+            names = (os.path.basename(target),)
+        elif fam == "file_damaged":
             raw, files_ = raw
             files.update(files_)
             names = tuple(files_)
@@ -346,7 +366,7 @@ def case_strategy(cmd: Command, options):
         values = ["0"] * f.nargs
         values[pos % f.nargs] = raw
         names += tuple(cmd.aliases.get(f.flag, ()))
-        return Case(f, fam, values, files, extra, names)
+        return Case(f, fam, values, files, extra, names, real)
 
     return st.sampled_from(options).flatmap(
         lambda opt: st.builds(build, st.just(opt), opt[2], st.integers(0, 4)))
@@ -555,6 +575,7 @@ def run_case(name: str, case: Case, root: str, report: Report, counter=[0]):  # 
     try:
         for rel, content in case.files.items():
             _write(os.path.join(tmp, rel), content)
+        before = _damage_real(cmd, case, os.path.join(tmp, "rundir")) if case.real else None
         values = [_fill(v, tmp) for v in case.values]
         base = [_fill(a, tmp) for a in cmd.base]
         if case.flag.positional:  # replace the base's positional (its first item) by the fuzzed value
@@ -564,10 +585,105 @@ def run_case(name: str, case: Case, root: str, report: Report, counter=[0]):  # 
         t0 = time.perf_counter()
         res = run_cli(argv, tmp)
         outcome = classify(case, *res, time.perf_counter() - t0)
-        report.add(name, case, [a.replace(tmp, "{tmp}") for a in argv[:12]], outcome)
+        if before is not None and outcome.category == "clear" and _snapshot(os.path.join(tmp, "rundir")) != before:
+            outcome = Outcome("rewrote", outcome.rc, outcome.stderr, outcome.stdout,
+                              "the failed resume changed files of the run folder", outcome.seconds)
+        shown = [a.replace(tmp, "{tmp}") for a in argv[:12]]
+        report.add(name, case, shown + ([f"(damaged {case.real[1]}: {case.real[2]})"] if case.real else []), outcome)
         return outcome
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+REAL_DAMAGE = ("absent", "empty", "random", "truncated", "drop_key", "nan", "wrong_dtype", "wrong_shape", "json_text",
+               "json_empty_object", "json_wrong_type")
+_SEEDS = {}
+
+
+def _seed_folder(cmd: Command, flag: str) -> str:
+    """A real run folder for cmd's seed_runs[flag], made once per process (a real, small run)."""
+    key = (cmd.name, flag)
+    if key not in _SEEDS:
+        d = tempfile.mkdtemp(prefix=f"fuzz-seed-{cmd.name}-")
+        argv = [a.replace("{dir}", os.path.join(d, "run")) for a in cmd.seed_runs[flag][0]]
+        import subprocess
+        import sys
+
+        # a separate process: no XLA backend in this one, so fork mode stays safe
+        p = subprocess.run([sys.executable, "-m", "jaxdrive.cli", *argv], cwd=d, capture_output=True, text=True,
+                           timeout=3600, env={**os.environ, "JAX_PLATFORMS": os.environ.get("JAX_PLATFORMS", "cpu")})
+        if p.returncode != 0:
+            raise RuntimeError(f"seed run {argv} failed: rc={p.returncode} {p.stderr[-300:]}")
+        _SEEDS[key] = os.path.join(d, "run")
+    return _SEEDS[key]
+
+
+def _snapshot(folder):
+    out = {}
+    for dp, _, fs in os.walk(folder):
+        for f in fs:
+            with open(os.path.join(dp, f), "rb") as h:
+                out[os.path.relpath(os.path.join(dp, f), folder)] = h.read()
+    return out
+
+
+def _damage_real(cmd: Command, case: Case, dst: str):
+    """Copy the seed run folder to dst, damage one file as case.real says; returns the folder's snapshot."""
+    import numpy as np
+
+    flag, target, kind, idx = case.real
+    shutil.rmtree(dst, ignore_errors=True)
+    shutil.copytree(_seed_folder(cmd, flag), dst)
+    path = os.path.join(dst, target)
+    data = open(path, "rb").read()
+    rng = np.random.default_rng(idx)
+    if kind == "absent":
+        os.unlink(path)
+    elif kind == "empty":
+        data = b""
+    elif kind == "random":
+        data = rng.bytes(max(1, len(data)))
+    elif kind == "truncated":
+        data = data[: int(len(data) * (idx % 90 + 5) / 100)]
+    elif target.endswith(".npz") and kind in ("drop_key", "nan", "wrong_dtype", "wrong_shape"):
+        with np.load(path, allow_pickle=False) as z:
+            arrs = {k: z[k] for k in z.files}
+        k = sorted(arrs)[idx % len(arrs)]
+        if kind == "drop_key":
+            del arrs[k]
+        elif kind == "nan":
+            fl = [n for n in sorted(arrs) if arrs[n].dtype.kind == "f"] or [k]
+            k = fl[idx % len(fl)]
+            arrs[k] = np.full(arrs[k].shape, np.nan)
+        elif kind == "wrong_dtype":
+            arrs[k] = arrs[k].astype(str) if arrs[k].dtype.kind != "U" else arrs[k].astype(float)
+        else:
+            arrs[k] = np.zeros(arrs[k].shape + (2,), arrs[k].dtype)
+        buf = _stdio.BytesIO()
+        np.savez(buf, **arrs)
+        data = buf.getvalue()
+    elif target.endswith(".json"):
+        try:
+            obj = json.loads(data)
+        except ValueError:
+            obj = None
+        if kind == "json_empty_object" or not isinstance(obj, dict) or not obj:
+            data = b"{}"
+        elif kind in ("drop_key", "json_wrong_type"):
+            k = sorted(obj)[idx % len(obj)]
+            if kind == "drop_key":
+                del obj[k]
+            else:
+                obj[k] = "abc" if not isinstance(obj[k], str) else [1, 2]
+            data = json.dumps(obj).encode()
+        else:  # nan / wrong_dtype / wrong_shape / json_text on a JSON file
+            data = b'"text"' if kind == "json_text" else json.dumps({k: float("nan") for k in obj}).encode()
+    else:  # JSON damage kinds on an .npz: plain text
+        data = b'{"not": "an npz"}'
+    if kind != "absent":
+        with open(path, "wb") as h:
+            h.write(data)
+    return _snapshot(dst)
 
 
 def _flags_of(name):
