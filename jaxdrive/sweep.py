@@ -344,25 +344,31 @@ TRACES = {"train": 0}  # trace counter: a retrace means a recompile (tests asser
 _FNS = {}
 
 
-def _train_fn(n_lanes, envs, bootstrap, segments, n_eval_steps):
+def _train_fn(n_lanes, envs, bootstrap, segments, n_eval_steps, mesh):
     import jax
 
     from jaxdrive.kernels import qlearning as QL
     from jaxdrive.kernels import traffic as T
 
-    key = (n_lanes, envs, bootstrap, segments, n_eval_steps)
+    key = (n_lanes, envs, bootstrap, segments, n_eval_steps, mesh)
     if key not in _FNS:
-        def one(key, params, optimal, reachable, eval_seeds):
+        def block(keys, params, optimal, reachable, eval_seeds):
             TRACES["train"] += 1
-            st, counts, rets = QL.train_learner(key, params, optimal, reachable, eval_seeds, envs, segments,
-                                                n_lanes, bootstrap, n_eval_steps)
+            st, counts, rets = QL.train_learners(keys, params, optimal, reachable, eval_seeds, envs, segments,
+                                                 n_lanes, bootstrap, n_eval_steps)
             policy = QL.greedy_policy(st.q, st.visits)
-            fails = T.behaviour_failures(policy)
-            nfail = jax.numpy.stack([jax.numpy.sum(fails[k].astype(jax.numpy.int32)) for k in PREDICATES])
+            fails = jax.vmap(T.behaviour_failures)(policy)
+            nfail = jax.numpy.stack([jax.numpy.sum(fails[k].astype(jax.numpy.int32), axis=(1, 2))
+                                     for k in PREDICATES], 1)
             return {"q": st.q, "policy": policy, "fails": nfail, "episodes": st.episodes, "steps": st.step,
                     "counts": counts, "returns": rets}
 
-        _FNS[key] = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None, None)))
+        if mesh is not None:  # learners split over the devices; no communication (each block independent)
+            from jax.sharding import PartitionSpec as P
+
+            block = jax.shard_map(block, mesh=mesh, in_specs=(P("learners"), P("learners"), P("learners"), P(), P()),
+                                  out_specs=P("learners"), check_vma=False)
+        _FNS[key] = jax.jit(block)
     return _FNS[key]
 
 
@@ -393,14 +399,9 @@ def run_chunk(spec: Spec, static: tuple, cfg: dict, mesh=None) -> dict:
     keys = jax.vmap(jax.random.key)(jnp.asarray(cfg["seed"], jnp.uint32).astype(jnp.int32))
     eval_seeds = T.hash32(jnp.uint32(spec.eval_seed) ^ T.hash32(jnp.arange(1, spec.eval_episodes + 1,
                                                                             dtype=jnp.uint32)))
-    args = (keys, params, jnp.asarray(optimal))
-    if mesh is not None:
-        from jax.sharding import NamedSharding
-        from jax.sharding import PartitionSpec as P
-
-        args = jax.device_put(args, NamedSharding(mesh, P("learners")))
-    fn = _train_fn(n_lanes, envs, bootstrap, _segments(spec.steps, spec.curve_every), eval_steps(spec))
-    out = {k: np.asarray(v) for k, v in jax.device_get(fn(*args, jnp.asarray(reachable), eval_seeds)).items()}
+    fn = _train_fn(n_lanes, envs, bootstrap, _segments(spec.steps, spec.curve_every), eval_steps(spec), mesh)
+    out = fn(keys, params, jnp.asarray(optimal), jnp.asarray(reachable), eval_seeds)
+    out = {k: np.asarray(v) for k, v in jax.device_get(out).items()}
     out["policy"] = out["policy"].astype(np.int8)
     out["returns"] = out["returns"].astype(np.float64).mean(-1)  # (L, points) over the fixed episodes, on host
     return out

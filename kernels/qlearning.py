@@ -71,10 +71,13 @@ def epsilon_greedy(gmask, u_explore, u_pick, epsilon):
     return a.astype(jnp.int32)
 
 
-def rollout_step(tables, env: EnvState, seed, step, params, n_lanes: int, bootstrap: str = "expected"):
+def rollout_step(tables, env: EnvState, seed, step, params, n_lanes: int, bootstrap: str = "expected",
+                 offset=0):
     """One transition of one rollout → (flat (κ,s,a) index, TD target, next EnvState, episode done).
 
     ``tables`` = (V, G): V (960,) = max_a Q, G (960,) greedy-action bitmask, both from the Q of this step.
+    ``offset``: where this learner's 960 entries start when the tables of several learners are concatenated
+    (``train_steps_batched``).
     """
     v_tab, g_tab = tables
     words = T.rand_words(seed, step, T.n_words(n_lanes))
@@ -82,7 +85,8 @@ def rollout_step(tables, env: EnvState, seed, step, params, n_lanes: int, bootst
     fam = T.family(env.lane, n_lanes)
     b = T.neighbour_bits(env.occ, env.lane, n_lanes)
     s = T.encode(b, fam)
-    a = epsilon_greedy(g_tab[kappa * T.N_STATES + s], T.u16(words, 0), T.u16(words, 1), params.epsilon)
+    a = epsilon_greedy(g_tab[offset + kappa * T.N_STATES + s], T.u16(words, 0), T.u16(words, 1),
+                       params.epsilon)
     r, bad = T.reward_scalar(b, fam, a, kappa, env.lane, params.weights)
     occ2, lane2 = T.env_step(env.occ, env.lane, a, words, params.tv_probs, n_lanes)
     t2 = env.t + 1
@@ -93,7 +97,7 @@ def rollout_step(tables, env: EnvState, seed, step, params, n_lanes: int, bootst
         sn, kn = T.state_index(occ2, lane2, n_lanes), T.kappa_mode(t2, env.phase, params.kappa_period)
     else:
         raise ValueError(f"bootstrap must be 'expected' or 'sampled', got {bootstrap!r}")
-    target = r + params.gamma * jnp.where(bad, 0.0, v_tab[kn * T.N_STATES + sn])
+    target = r + params.gamma * jnp.where(bad, 0.0, v_tab[offset + kn * T.N_STATES + sn])
     done = bad | (t2 >= params.episode_len)
     ro, rl, rp = T.reset(words, params.init_density, n_lanes, params.kappa_period)
     nxt = EnvState(jnp.where(done, ro, occ2), jnp.where(done, rl, lane2), jnp.where(done, 0, t2),
@@ -149,6 +153,36 @@ def train_steps(state: LearnerState, params, n_steps: int, n_lanes: int, bootstr
     """``n_steps`` learner steps as one lax.scan (jit with n_steps, n_lanes, bootstrap static)."""
     def body(st, _):
         return learner_step(st, params, n_lanes, bootstrap, axis_name), None
+
+    return jax.lax.scan(body, state, None, length=n_steps)[0]
+
+
+def learner_step_batched(state: LearnerState, params, n_lanes: int, bootstrap: str = "expected") -> LearnerState:
+    """``learner_step`` of L independent learners (leading axis L on every leaf of state and params).
+
+    Same result as ``vmap(learner_step)`` bit for bit, ~30% faster on XLA:CPU: the L tables are read from one
+    concatenated (L·960,) table and the TD targets of all learners go through one flat scatter-add (each
+    learner's visitors are added in the same order as in its own step).
+    """
+    L = state.q.shape[0]
+    qf = state.q.reshape(L, -1, T.N_ACTIONS)
+    tables = (jnp.max(qf, axis=-1).reshape(-1), greedy_mask(qf).reshape(-1))
+    offsets = jnp.arange(L, dtype=jnp.int32) * (3 * T.N_STATES)
+    one = jax.vmap(rollout_step, in_axes=(None, 0, 0, None, None, None, None, None))
+    sa, target, env, done = jax.vmap(one, in_axes=(None, 0, 0, 0, 0, None, None, 0))(
+        tables, state.env, state.seeds, state.step, params, n_lanes, bootstrap, offsets)
+    flat = (jnp.arange(L, dtype=jnp.int32)[:, None] * N_SA + sa).reshape(-1)
+    pairs = jnp.stack([target.reshape(-1), jnp.ones(flat.shape, jnp.float32)], -1)
+    sums = jnp.zeros((L * N_SA, 2), jnp.float32).at[flat].add(pairs).reshape(L, N_SA, 2)
+    q, cnt = jax.vmap(_apply_sums)(state.q, sums, params.alpha)
+    n_done = jnp.sum(done.astype(jnp.int32), axis=-1)
+    return LearnerState(q, state.visits + cnt, env, state.seeds, state.step + 1, state.episodes + n_done)
+
+
+def train_steps_batched(state: LearnerState, params, n_steps: int, n_lanes: int, bootstrap: str = "expected"):
+    """``n_steps`` of ``learner_step_batched`` as one lax.scan (L learners, leading axis)."""
+    def body(st, _):
+        return learner_step_batched(st, params, n_lanes, bootstrap), None
 
     return jax.lax.scan(body, state, None, length=n_steps)[0]
 
@@ -315,30 +349,35 @@ def greedy_return(q, params, seeds, n_steps: int, n_lanes: int):
     return jax.vmap(episode)(seeds)
 
 
-def train_learner(key, params, optimal, reachable, eval_seeds, n_envs: int, segments: tuple, n_lanes: int,
-                  bootstrap: str = "expected", eval_steps: int = 200):
-    """One learner from ``key``: ``init_learner`` then training in segments, a learning-curve point after each.
+def train_learners(keys, params, optimal, reachable, eval_seeds, n_envs: int, segments: tuple, n_lanes: int,
+                   bootstrap: str = "expected", eval_steps: int = 200):
+    """L learners (leading axis on ``keys``, ``params``, ``optimal``): ``init_learner`` each from its key, then
+    training in segments with a learning-curve point after each.
 
     ``segments`` (static) = (k, n_full, rem): n_full segments of k steps then one of rem (0: none); a curve
-    point follows every segment: the ``policy_agreement`` counts (n_points, 4) int32 and the greedy returns on
-    the ``eval_seeds`` episodes (n_points, M) float32 (ratios and means are left to the host, so no float
-    reduction depends on the batch). Identical to ``init_learner`` + ``train_steps`` of the same total, bit
-    for bit. vmap over (key, params, optimal) for a sweep. Returns (LearnerState, counts, returns).
+    point follows every segment: the ``policy_agreement`` counts (L, n_points, 4) int32 and the greedy returns
+    on the ``eval_seeds`` episodes (L, n_points, M) float32 (ratios and means are left to the host, so no float
+    reduction depends on the batch). Each learner equals ``init_learner`` + ``train_steps`` of the same total
+    bit for bit, whatever its batch mates. Returns (LearnerState, counts, returns).
     """
     k, n_full, rem = segments
-    st = init_learner(key, n_envs, params, n_lanes)
+    st = jax.vmap(lambda kk, p: init_learner(kk, n_envs, p, n_lanes))(keys, params)
+
+    def one_point(q, visits, p, opt):
+        counts = jnp.stack(policy_agreement(q, visits, opt, reachable))
+        return counts, greedy_return(q, p, eval_seeds, eval_steps, n_lanes)
 
     def point(st):
-        counts = jnp.stack(policy_agreement(st.q, st.visits, optimal, reachable))
-        return counts, greedy_return(st.q, params, eval_seeds, eval_steps, n_lanes)
+        return jax.vmap(one_point)(st.q, st.visits, params, optimal)
 
     def seg(st, _):
-        st = train_steps(st, params, k, n_lanes, bootstrap)
+        st = train_steps_batched(st, params, k, n_lanes, bootstrap)
         return st, point(st)
 
-    st, (counts, rets) = jax.lax.scan(seg, st, None, length=n_full)
+    st, (counts, rets) = jax.lax.scan(seg, st, None, length=n_full)  # (n_full, L, ...)
+    counts, rets = jnp.swapaxes(counts, 0, 1), jnp.swapaxes(rets, 0, 1)
     if rem:
-        st = train_steps(st, params, rem, n_lanes, bootstrap)
+        st = train_steps_batched(st, params, rem, n_lanes, bootstrap)
         c, r = point(st)
-        counts, rets = jnp.concatenate([counts, c[None]], 0), jnp.concatenate([rets, r[None]], 0)
+        counts, rets = jnp.concatenate([counts, c[:, None]], 1), jnp.concatenate([rets, r[:, None]], 1)
     return st, counts, rets
