@@ -9,7 +9,15 @@ HELP = "policy sweep: train and certify many Q-learners over the axes of a JSON/
 
 
 def add_arguments(p):
-    p.add_argument("spec", metavar="SPEC", help="sweep spec (.json or .toml): axes and how to cover them")
+    p.add_argument("spec", metavar="SPEC", help=(
+        "sweep spec (.json or .toml). Top level: style, steps, envs, n_lanes, bootstrap, weights, tv_probs, "
+        "alpha, gamma, epsilon, episode_len, init_density, kappa_period, seed (base values), chunk (learners per "
+        "compiled call), curve_every (steps), eval_episodes, eval_seed, max_learners, closed_loop {scenes, "
+        "duration, seed}, axes {name: values}. Axes: weights, mix, weights.<feature>, tv_probs, "
+        "tv_probs.<action>, alpha, gamma, epsilon, episode_len, init_density, kappa_period, bootstrap, seed, "
+        "n_lanes, envs. Values: a list, {grid|log_grid|uniform|log_uniform: [lo, hi], num, seed} or "
+        "{range: [start, stop]}; mix: {styles: [a, b], values: [λ...]}. Rows: the product of the axes in the "
+        "order given, last fastest."))
     p.add_argument("--out", required=True, help="output folder (results.parquet/.csv, curves.*, policies.npy, "
                                                 "figures/, chunks/ checkpoints)")
     p.add_argument("--resume", action="store_true", help="continue a killed sweep from its chunk checkpoints")
