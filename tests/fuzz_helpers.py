@@ -42,6 +42,8 @@ SEED_RUNS = os.environ.get("JAXDRIVE_FUZZ_SEED_RUNS", "1" if RUN_ALL else "") no
 # Fork mode: each example in a forked child killed at the cap (a compile cannot be interrupted in-process);
 # default with JAXDRIVE_FUZZ_ALL, where known-failing cases may start real work.
 FORK = os.environ.get("JAXDRIVE_FUZZ_FORK", "1" if RUN_ALL else "") not in ("", "0")
+# the default budget (make test) draws the same examples every run; a set JAXDRIVE_FUZZ_EXAMPLES draws fresh ones
+DERANDOMIZE = "JAXDRIVE_FUZZ_EXAMPLES" not in os.environ
 DEFAULT_TOTAL = 420  # examples over all fuzz tests in `make test` (~20 each); JAXDRIVE_FUZZ_EXAMPLES overrides
 
 
@@ -698,7 +700,7 @@ def _drive(name, options, n_examples, root, report):
     if strat is None:
         return
 
-    @settings(max_examples=n_examples, deadline=None, database=None, phases=[Phase.generate],
+    @settings(max_examples=n_examples, deadline=None, database=None, phases=[Phase.generate], derandomize=DERANDOMIZE,
               suppress_health_check=list(HealthCheck))
     @given(case=strat)
     def one(case):
@@ -913,7 +915,7 @@ def _drive_params(label, options, n_examples, report):
     t = PARAM_TARGETS[label]
     key = f"params:{label}"
 
-    @settings(max_examples=n_examples, deadline=None, database=None, phases=[Phase.generate],
+    @settings(max_examples=n_examples, deadline=None, database=None, phases=[Phase.generate], derandomize=DERANDOMIZE,
               suppress_health_check=list(HealthCheck))
     @given(case=st.sampled_from(options).flatmap(lambda o: st.tuples(st.just(o[0]), st.just(o[1]), o[2])))
     def one(case):
