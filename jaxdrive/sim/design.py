@@ -69,7 +69,8 @@ def vehicle_types(table=None) -> VehicleTypes:
     fields.update({k: f32(table[k]) for k in ("mass", "yaw_inertia", "wheel_inertia", "lf", "lr", "cg_height")})
     fields["wheelbase"] = fields["lf"] + fields["lr"]  # float32 sum (as the traced code computes it)
     VehicleParams(**{k: np.asarray(v, np.float64) for k, v in fields.items()})  # validation only
-    vp = jax.tree.unflatten(jax.tree.structure(base), [fields[n] for n in VehicleParams._data_fields])
+    paths, treedef = jax.tree_util.tree_flatten_with_path(base)
+    vp = jax.tree.unflatten(treedef, [fields[path[0].name] for path, _ in paths])
     return VehicleTypes(vp, *(f32(table[k]) for k in BODY_FIELDS))
 
 
