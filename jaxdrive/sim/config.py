@@ -24,8 +24,9 @@ INTEGRATORS = ("rk4", "heun")
 BEYOND_PEAK = ("literal", "saturate")
 # Physics step per vehicle mode [s]: the default and the RK4 stability bound (rolling rear wheel is stable
 # at 5-10 ms; the wheel-speed state of eq. (25) is stiff).
-DT_DEFAULT = {"rolling": 0.01, "full": 0.001}
-DT_MAX = {"rolling": 0.02, "full": 0.002}
+# Kinematic bicycle: no tyre slip state, any dt the zero-order hold allows (block_period at most).
+DT_DEFAULT = {"rolling": 0.01, "full": 0.001, "kinematic": 0.05}
+DT_MAX = {"rolling": 0.02, "full": 0.002, "kinematic": 0.1}
 
 
 def default_dt(mode: str) -> float:
@@ -57,7 +58,8 @@ class SimConfig:
     dt: float | None = None  # physics step [s]
     decision_period: float = 1.0  # [s]
     block_period: float = 0.1  # leader / collision / metric period [s]
-    mode: str = "rolling"  # vehicle model, "rolling" | "full"
+    mode: str = "rolling"  # vehicle model (fidelity), "kinematic" | "rolling" | "full"
+    brakes: str = "rear"  # "rear" (the paper's rear-wheel-only braking) | "both" (both axles, up to mu g)
     beyond_peak: str = "literal"  # magic formula beyond the peak slip (kernels.tire)
     record: bool = False  # keep per-block snapshots for rendering
     integrator: str = "rk4"  # "rk4" (kernels.vehicle.rk4_step) | "heun" (2-stage, half the cost)
@@ -66,6 +68,8 @@ class SimConfig:
         object.__setattr__(self, "n_vehicles", check_int("n_vehicles", self.n_vehicles, 2, 4096))
         if self.mode not in veh.MODES:
             raise ParameterError("mode", f"one of {veh.MODES}", self.mode)
+        if self.brakes not in veh.BRAKES:
+            raise ParameterError("brakes", f"one of {veh.BRAKES}", self.brakes)
         if self.integrator not in INTEGRATORS:
             raise ParameterError("integrator", "'rk4' or 'heun'", self.integrator)
         if self.beyond_peak not in BEYOND_PEAK:
@@ -90,7 +94,7 @@ class SimConfig:
         return int(round(self.decision_period / self.block_period))
 
 
-_NESTED = ("ctrl", "tyre", "types")  # validated by their own classes
+_NESTED = ("ctrl", "tyre", "types", "scenario")  # validated by their own classes
 
 
 @pytree_dataclass
@@ -134,6 +138,7 @@ class SimParams:
     lc_done_dist: float = 0.1  # lane change ends within this lateral error [m]
     lc_done_angle: float = 0.0524  # ... and heading error [rad] (3 deg)
     lc_timeout: float = 80.0  # a lane change not done this far past its path's end is force-closed [m]
+    scenario: Any = None  # scenario.ScenarioParams of the scene (TV models, drivers, event, mu); None = paper
 
     def __post_init__(self):
         vals = {}

@@ -15,7 +15,7 @@ from jaxdrive.kernels import cells, traffic
 from jaxdrive.kernels import control as ctl
 from jaxdrive.kernels import vehicle as veh
 from jaxdrive.kernels.traffic import ACCELERATE, BRAKE, LEFT, MAINTAIN, RIGHT
-from jaxdrive.params import GRAVITY
+from jaxdrive.sim import scenario as scen
 from jaxdrive.sim.config import HV, SimConfig, SimParams
 from jaxdrive.sim.physics import headways
 from jaxdrive.sim.scenes import draw_lane, draw_type, spawn_clear
@@ -87,7 +87,6 @@ def decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimCo
     kappa = rd.curvature_mode(road, s[HV], params.lookahead, params.kappa_threshold)
     keys = jax.random.split(key, N)
     headway = headways(params, N)
-    mu_g = params.tyre.D * GRAVITY
 
     carry0 = dict(x=state.x, s=s, v=v, valid=valid, vtype=state.vtype, length=types.length[state.vtype],
                   lanes=lanes0, lane=state.lane, target=state.target, maneuver=state.maneuver,
@@ -135,6 +134,9 @@ def decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimCo
         w = jnp.where(params.tv_random > 0.5, w, jnp.eye(traffic.N_ACTIONS)[MAINTAIN])
         a_tv = jax.random.categorical(k_act, jnp.log(jnp.maximum(w, 1e-30)))
         a_tv = jnp.where(safe[a_tv], a_tv, MAINTAIN)
+        if params.scenario is not None:  # IDM + MOBIL TVs (sim.scenario)
+            a_tv = scen.tv_action(i, a_tv, safe, c["s"], c["v"], c["length"], c["lanes"], c["valid"], lane_i,
+                                     n_lanes, params)
         a_raw = jnp.where(i == HV, a_hv, a_tv)
         ok = safe[a_raw] & (a_raw >= 0) & (a_raw < traffic.N_ACTIONS)  # an invalid action counts as unsafe
         a = jnp.where(ok, a_raw, MAINTAIN)
@@ -150,8 +152,7 @@ def decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimCo
         hold = jnp.where((i != HV) & (a == MAINTAIN), params.tv_maintain_hold, params.hv_hold)
         hold = jnp.where(a == BRAKE, params.brake_hold, hold)
         tgt = lane_i + jnp.where(a == LEFT, -1, jnp.where(a == RIGHT, 1, 0))
-        kbar = jnp.minimum(params.kappa_design, params.kappa_margin * mu_g / jnp.maximum(vi, 1.0) ** 2)
-        lc_k = jnp.clip(jnp.sum(params.lc_kappa <= kbar) - 1, 0, params.lc_kappa.shape[0] - 1).astype(jnp.int32)
+        lc_k = scen.path_index(vi, params)
         upd = lambda name, val: c[name].at[i].set(jnp.where(decide_i, val, c[name][i]))
         c["maneuver"] = upd("maneuver", a)
         c["v_set"] = upd("v_set", v_set)

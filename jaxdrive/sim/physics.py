@@ -12,6 +12,7 @@ from jaxdrive import road as rd
 from jaxdrive.kernels import control as ctl
 from jaxdrive.kernels import tire
 from jaxdrive.kernels import vehicle as veh
+from jaxdrive.sim import scenario as scen
 from jaxdrive.sim.config import HV, SimConfig, SimParams
 from jaxdrive.sim.design import GAIN_SPEEDS
 from jaxdrive.sim.state import SimState
@@ -20,8 +21,8 @@ from jaxdrive.sim.state import SimState
 def integrate(x, u, vp, tyre, cfg: SimConfig):
     """One step dt of the single-track model (5), (25): RK4 (kernels.vehicle.rk4_step) or Heun's method."""
     if cfg.integrator == "rk4":
-        return veh.rk4_step(x, u, cfg.dt, vp, tyre, mode=cfg.mode, beyond_peak=cfg.beyond_peak)
-    f = lambda x_: veh.single_track(x_, u, vp, tyre, mode=cfg.mode, beyond_peak=cfg.beyond_peak)
+        return veh.rk4_step(x, u, cfg.dt, vp, tyre, mode=cfg.mode, beyond_peak=cfg.beyond_peak, brakes=cfg.brakes)
+    f = lambda x_: veh.single_track(x_, u, vp, tyre, mode=cfg.mode, beyond_peak=cfg.beyond_peak, brakes=cfg.brakes)
     k1 = f(x)
     k2 = f(x + cfg.dt * k1)
     return x + 0.5 * cfg.dt * (k1 + k2)
@@ -98,7 +99,9 @@ def physics(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, l
         gap_des = params.standstill_gap + headway * vx
         a_gap = ctl.gap_accel(0.0, vx, gap, pick(vx), pick(acc), gap_des, ctrl)
         a_cmd = jnp.where(has_leader, jnp.minimum(a_spd, a_gap), a_spd)
-        a_sat = ctl.saturate_accel(a_cmd, beta, vp, params.tyre, ctrl)
+        if params.scenario is not None:  # IDM TVs and the event vehicle (sim.scenario)
+            a_cmd = scen.accel(a_cmd, vx, pick(vx), gap, has_leader, state.t, state, params)
+        a_sat = ctl.saturate_accel(a_cmd, beta, vp, params.tyre, ctrl, cfg.brakes)
         torque = ctl.wheel_torque(a_sat, vp)
         u_in = jnp.stack([delta, torque], -1)
         xn = jax.vmap(lambda xi, ui, vpi: integrate(xi, ui, vpi, params.tyre, cfg))(x, u_in, vp)

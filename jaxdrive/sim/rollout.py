@@ -13,6 +13,7 @@ import numpy as np
 from jaxdrive import road as rd
 from jaxdrive.kernels import geometry
 from jaxdrive.kernels import vehicle as veh
+from jaxdrive.sim import scenario as scen
 from jaxdrive.sim.config import SimConfig, SimParams
 from jaxdrive.sim.decide import close_lane_changes, decide, lane_sets
 from jaxdrive.sim.metrics import measure
@@ -27,7 +28,10 @@ def _frenet(x, road):
 
 
 def block(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig):
-    """One block: leaders, steps_per_block physics steps, then lane-change closing, collisions and metrics."""
+    """One block: (scenario event,) leaders, steps_per_block physics steps, then lane-change closing,
+    collisions and metrics."""
+    if state.event is not None:
+        state = scen.event_step(state, params, road)
     s, d, _ = _frenet(state.x, road)
     leader = geometry.leaders(s, lane_sets(state.lane, state.target, rd.lane_of(road, d)), state.valid)
     state = state._replace(leader=leader)

@@ -6,7 +6,7 @@ validity mask.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -70,6 +70,7 @@ class SimState(NamedTuple):
     hv_index: jax.Array  # HV full state index (kappa*320 + s) at the last decision
     hv_action: jax.Array  # HV executed action at the last decision
     metrics: Metrics
+    event: Any = None  # scenario.EventLog of the scene's adversarial event (None without a scenario)
 
 
 class Record(NamedTuple):
