@@ -2,8 +2,16 @@
 vehicle (HV first, a sequential scan so two vehicles never claim the same gap in the same instant) reads its
 dynamic cells (kernels.cells, eqs. 3-4), picks an MDP action (HV: greedy Q or an explicit action; TVs: the
 MDP's TV probabilities restricted to what their stricter cells allow), the cells' safety veto replaces an
-unsafe action by maintain, and the action starts a maneuver (SPEC.md §8): a speed set-point
-(kernels.control.speed_target) held for a while, or an Algorithm-2 lane change."""
+unsafe action by maintain, and the action starts a maneuver (SPEC.md §8):
+
+- maintain holds the current speed for ``hv_hold`` (HV) / ``tv_maintain_hold`` (TV) seconds; accelerate
+  raises the set-point by ControllerParams.accel_increment up to the type's (HV: ``hv_v_max``) top speed;
+  brake lowers it to brake_factor x speed (not below the type's v_min) for ``brake_hold``. Every maneuver
+  also keeps the gap of eq. (22) to its leader (physics): the set-point never overrides the gap.
+- a lane change follows the Algorithm-2 path with kappa_bar = min(kappa_design, kappa_margin mu g / V^2),
+  rounded down to the precomputed path table, and ends within lc_done_dist / lc_done_angle of the target
+  lane centre after the path's end (close_lane_changes).
+"""
 
 from __future__ import annotations
 
