@@ -236,8 +236,13 @@ class SimRunner:
         else:
             self.q = sim.check_q(mdp.load_policy(policy) if isinstance(policy, str | Path) else policy)
         self.dist, self.seconds, self.chunk = dist, int(seconds), int(chunk)
+        from jaxdrive.sim import scenario as scen
+
         self.sc = scenarios.get(dist.road, n_vehicles=dist.n_vehicles)
-        self.cfg = sim.SimConfig(n_vehicles=dist.n_vehicles, record=False)
+        # scenario parameters beyond the scene's TV count run on sim.scenario (both-axle braking, as the presets)
+        self.scenario = bool(set(dist.names) - set(scen.IGNORED))
+        self.cfg = sim.SimConfig(n_vehicles=dist.n_vehicles, record=False,
+                                 brakes="both" if self.scenario else "rear")
         self.duration = self.seconds * self.cfg.decision_period
         n, p, road = dist.n_vehicles, self.sc.params, self.sc.road
         self._make = jax.jit(jax.vmap(lambda k, m: sim.random_scene(k, n, p, road, n_tvs=m)))
@@ -245,7 +250,8 @@ class SimRunner:
 
     def describe(self) -> dict:
         return {"runner": "sim", "road": self.dist.road, "n_vehicles": self.dist.n_vehicles,
-                "fidelity": self.cfg.mode, "integrator": self.cfg.integrator, "dt": self.cfg.dt}
+                "fidelity": self.cfg.mode, "integrator": self.cfg.integrator, "dt": self.cfg.dt,
+                "brakes": self.cfg.brakes}
 
     def n_tvs(self, params_batch, n):
         from jaxdrive import scenario_dist as sd
@@ -271,11 +277,22 @@ class SimRunner:
         pad = (-n) % self.chunk
         seeds = np.concatenate([scene_seeds, np.repeat(scene_seeds[-1:], pad)])
         pb = {k: np.concatenate([v, np.repeat(v[-1:], pad)]) for k, v in params_batch.items()}
-        keys, scene = self.scenes(pb, seeds)
-        f = sim.compiled(self.cfg, self.seconds, True, min(self.chunk, sim.CHUNK))
-        st, _ = f(keys, scene, self.sc.params, self.sc.road, self.q)
+        st, _ = self.simulate(pb, seeds, self.cfg, min(self.chunk, sim.CHUNK))
         m = jax.tree.map(lambda a: np.asarray(a)[:n], jax.block_until_ready(st).metrics)
         return metrics_outcomes(m, self.duration)
+
+    def simulate(self, params_batch, scene_seeds, cfg, chunk):
+        """(final states, records) of the scenes: sim.compiled, or sim.scenario.compiled_scenarios with the
+        per-scene scenario parameters."""
+        from jaxdrive import sim
+        from jaxdrive.sim import scenario as scen
+
+        keys, scene = self.scenes(params_batch, scene_seeds)
+        if not self.scenario:
+            return sim.compiled(cfg, self.seconds, True, chunk)(keys, scene, self.sc.params, self.sc.road, self.q)
+        values = scen.scenario_values(params_batch, len(scene_seeds), self.sc.params.tyre)
+        f = scen.compiled_scenarios(cfg, self.seconds, chunk)
+        return f(keys, scene, values, self.sc.params, self.sc.road, self.q)
 
 
 def metrics_outcomes(m, duration: float) -> dict:
@@ -1016,6 +1033,8 @@ def replay_scene(out_dir, seed: int, record: bool = True, check: bool = True):
     """Re-run one listed scene of a campaign exactly: (scene, params, record); params are the stored per-scene
     parameters plus 'stored_outcomes' and (``check``: re-run through the campaign's compiled chunk, the
     bit-identity check) 'replayed_outcomes'."""
+    import dataclasses
+
     import jax
 
     from jaxdrive import sim
@@ -1027,10 +1046,10 @@ def replay_scene(out_dir, seed: int, record: bool = True, check: bool = True):
     runner = SimRunner(m.get("policy"), dist, m["seconds"], m["chunk"])
     seeds = np.asarray([int(seed)], np.int64)
     replayed = {k: v[0] for k, v in runner(params, seeds).items()} if check else None  # the campaign's path
-    keys, scene = runner.scenes(params, seeds)
-    one = jax.tree.map(lambda a: a[0], scene)
-    cfg = sim.SimConfig(n_vehicles=dist.n_vehicles, record=bool(record))
-    _, rec = sim.compiled(cfg, runner.seconds, False)(keys[0], one, runner.sc.params, runner.sc.road, runner.q)
+    one = jax.tree.map(lambda a: a[0], runner.scenes(params, seeds)[1])
+    cfg = dataclasses.replace(runner.cfg, record=bool(record))
+    _, rec = runner.simulate(params, seeds, cfg, sim.CHUNK)
+    rec = jax.tree.map(lambda a: a[0], rec) if rec is not None else None
     out = {k: v[0] for k, v in params.items()}
     out.update(stored_outcomes=stored, replayed_outcomes=replayed)
     return one, out, rec

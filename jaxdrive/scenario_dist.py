@@ -73,13 +73,8 @@ SCHEMA: dict[str, Param] = {p.name: p for p in (
 
 # What the simulator honours per scene today: True, or the single value it implements (a parameter fixed
 # at that value is accepted, anything else refused). Flip entries as the simulator gains them.
-SIM_SUPPORT: dict[str, object] = {
-    "density": True, "n_tvs": True, "mu": False, "curvature": False, "tv_frac_idm": 0.0,
-    "tv_frac_aggressive": 0.0, "idm_v0": False, "idm_T": False, "idm_s0": False, "idm_a": False, "idm_b": False,
-    "mobil_politeness": False, "mobil_b_safe": False, "mobil_threshold": False, "event": "none",
-    "cutin_gap": False, "cutin_rel_speed": False, "brake_decel": False, "jam_speed": False, "jam_distance": False,
-    "event_time": False,
-}
+SIM_SUPPORT: dict[str, object] = {k: True for k in SCHEMA}  # jaxdrive.sim.scenario (issue 11)
+SIM_SUPPORT["curvature"] = False  # the road's curvature profile is fixed per run (jaxdrive.scenarios)
 
 DISTS = ("fixed", "uniform", "loguniform", "categorical", "beta")
 _TOP_KEYS = {"name", "description", "road", "n_vehicles", "parameters"}

@@ -350,3 +350,29 @@ def summarize_events(log: EventLog) -> dict:
             "event_slot": [int(x) if f else None for x, f in zip(lg.slot, lg.fired)],
             "event_gap": fin(lg.gap), "event_rel_speed": fin(lg.rel_speed), "event_decel": fin(lg.decel),
             "event_speed": fin(lg.speed)}
+
+
+def scene_tvs(batch: dict, n: int, road_name: str, n_lanes: int, n_vehicles: int) -> np.ndarray:
+    """(n,) TV counts of a scenario_dist batch: n_tvs, else from density, else the road's default (dense
+    roads fill every slot, others a third)."""
+    from jaxdrive import scenario_dist as sd
+
+    if "n_tvs" in batch:
+        return np.clip(np.asarray(batch["n_tvs"], np.int64), 0, n_vehicles - 1)
+    if "density" in batch:
+        return sd.density_to_n_tvs(batch["density"], n_lanes, n_vehicles)
+    return np.full(n, n_vehicles - 1 if road_name.startswith("dense") else max(1, (n_vehicles - 1) // 3), np.int64)
+
+
+def dist_batch(dist, keys, index, seed: int, sc, stream: int = 0):
+    """Host: (scenes, ScenarioValues) of scenes ``index`` of a scenario distribution on scenario ``sc``
+    (jaxdrive.scenarios): parameters from dist.sample(seed, stream, index), random scenes from ``keys``."""
+    from jaxdrive.sim.scenes import random_scene
+
+    index = np.asarray(index, np.int64)
+    batch = dist.sample(seed, stream, index)
+    n, N = len(index), int(dist.n_vehicles)
+    tvs = scene_tvs(batch, n, dist.road, sc.road.n_lanes, N)
+    make = jax.jit(jax.vmap(lambda k, m: random_scene(k, N, sc.params, sc.road, n_tvs=m)))
+    scenes = make(keys, jnp.asarray(tvs, jnp.int32))
+    return scenes, scenario_values(batch, n, sc.params.tyre)
