@@ -20,7 +20,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest
 
 test-all: $(STAMP)
-	$(BIN)/python -m pytest -m ''
+	JAXDRIVE_FUZZ_EXAMPLES=10000 $(BIN)/python -m pytest -m ''
 
 lint: $(STAMP)
 	$(BIN)/ruff check jaxdrive kernels experiments tests
