@@ -2,8 +2,8 @@
 
 A spec (``TuneSpec``; JSON/TOML via ``load_spec``) names the training and held-out distributions of lane
 changes, the objective weights, the parametrisation of the gains, the optimiser and the budget.
-Parametrisations (all give a gain table ``kernels.control.Gains`` on ``spec.grid``, interpolated in V_x by
-``control.gains_at`` as in the rollout):
+Parametrisations (default ``schedule``; all give a gain table ``kernels.control.Gains`` on ``spec.grid``,
+interpolated in V_x by ``control.gains_at`` as in the rollout):
 
 - ``lqr``: Q = diag(softplus(q)), R = softplus(r) -> G(V) = -R^-1 B' P by a differentiable Riccati solve
   (``care``); stabilising by construction.
@@ -84,7 +84,7 @@ class TuneSpec:
     train: Distribution = Distribution()
     heldout: Distribution = HELDOUT_DEFAULT
     objective: Objective = Objective()
-    parametrisation: str = "lqr"
+    parametrisation: str = "schedule"
     grid: tuple = (6.0, 8.0, 10.0, 12.0, 14.0, 16.0)  # gain-schedule speeds [m/s]
     sigma: float = 0.5  # required stability margin: spectral abscissa of A + B G below -sigma [1/s]
     barrier_weight: float = 1e-3

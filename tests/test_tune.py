@@ -13,7 +13,7 @@ from jaxdrive import tracking, tune
 from jaxdrive.errors import ParameterError, UsageError
 
 TINY = {"train": {"n": 2}, "heldout": {"n": 2}, "duration": 1.0, "segment": 10, "table_points": 201,
-        "cma": False, "steps": 3, "checkpoint_every": 1, "eval_every": 2}
+        "cma": False, "steps": 3, "checkpoint_every": 1, "eval_every": 2, "parametrisation": "lqr"}
 
 
 def test_care_gain_matches_scipy():

@@ -9,10 +9,28 @@ Usage: python experiments/bench/tune.py [--json] [--quick] [--n N] [--steps S] [
 from __future__ import annotations
 
 import argparse
+import resource
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+
+def cpu_time_call(fn, *args, repeats=3):
+    """Least process CPU time (user + system, all threads) of fn(*args) over repeats: less sensitive to other
+    processes sharing the cores than wall time."""
+    import jax
+
+    def cpu():
+        r = resource.getrusage(resource.RUSAGE_SELF)
+        return r.ru_utime + r.ru_stime
+
+    best = float("inf")
+    for _ in range(repeats):
+        c0 = cpu()
+        jax.block_until_ready(fn(*args))
+        best = min(best, cpu() - c0)
+    return best
 
 
 def main(argv=None):
@@ -21,7 +39,7 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="8 lane changes x 4 s, 6 steps")
     ap.add_argument("--n", type=int, default=None)
     ap.add_argument("--steps", type=int, default=None, help="gradient steps of the tuning race")
-    ap.add_argument("--parametrisation", choices=["lqr", "gain", "schedule"], default="lqr")
+    ap.add_argument("--parametrisation", choices=["lqr", "gain", "schedule"], default="schedule")
     ap.add_argument("--no-race", action="store_true", help="skip the gradient vs CMA-ES tuning race")
     ap.add_argument("--out", default=None, help="folder for the race's outputs (default: a temporary folder)")
     a = ap.parse_args(argv)
@@ -52,15 +70,19 @@ def main(argv=None):
     grad_s = time_call(fn.value_and_grad, theta, batch, repeats=2 if a.quick else 3, warmup=0)
     rss_grad = peak_rss_mb()
     compile_fwd, compile_grad = max(first_fwd - fwd_s, 0.0), max(first_grad - grad_s, 0.0)
+    fwd_cpu = cpu_time_call(fn.value, theta, batch)
+    grad_cpu = cpu_time_call(fn.value_and_grad, theta, batch)
     cfg = tune.loop_config(spec)
     print(f"{n} lane changes x {spec.duration:g} s at dt {cfg.dt * 1e3:g} ms ({cfg.n_ctrl} controller steps, "
           f"{cfg.n_seg} checkpointed segments of {cfg.seg_len}): compile forward {compile_fwd:.1f} s, first gradient "
-          f"{compile_grad:.1f} s; forward {fwd_s:.3f} s, gradient {grad_s:.3f} s ({grad_s / fwd_s:.2f}x); "
+          f"{compile_grad:.1f} s; forward {fwd_s:.3f} s, gradient {grad_s:.3f} s ({grad_s / fwd_s:.2f}x; CPU time "
+          f"{fwd_cpu:.3f} / {grad_cpu:.3f} s = {grad_cpu / fwd_cpu:.2f}x); "
           f"peak RSS {rss0:.0f} -> {rss_fwd:.0f} (forward) -> {rss_grad:.0f} MB (gradient)", file=log)
     results = [result("forward", n, n / fwd_s, compile_s=round(compile_fwd, 2)),
                result("gradient", n, n / grad_s, compile_s=round(compile_grad, 2))]
     keys = {"compile_first_gradient_s": round(compile_grad, 2), "compile_forward_s": round(compile_fwd, 2),
             "forward_s": fwd_s, "gradient_s": grad_s, "gradient_over_forward": grad_s / fwd_s,
+            "forward_cpu_s": fwd_cpu, "gradient_cpu_s": grad_cpu, "gradient_over_forward_cpu": grad_cpu / fwd_cpu,
             "peak_rss_forward_mb": round(rss_fwd, 1), "peak_rss_gradient_mb": round(rss_grad, 1),
             "n": n, "duration_s": spec.duration, "dt": cfg.dt, "mode": spec.mode,
             "parametrisation": spec.parametrisation}

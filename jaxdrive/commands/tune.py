@@ -10,7 +10,8 @@ HELP = "tune the ORT steering gains by gradient descent over a distribution of l
 
 def add_arguments(p):
     p.add_argument("spec", nargs="?", default=None, metavar="SPEC",
-                   help="tuning spec (.json or .toml; default: speeds 8-14 m/s, kappa up to 0.8 mu g/V^2, rolling)")
+                   help="tuning spec (.json or .toml; default: gain schedule over 6-16 m/s, speeds 8-14 m/s, "
+                        "kappa up to 0.8 mu g/V^2, rolling mode, 40 Adam steps)")
     p.add_argument("--out", required=True, help="output directory (config.json, checkpoint.npz, controller.json, "
                                                 "result.json, figures)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
