@@ -92,7 +92,7 @@ def physics(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, l
         beta = tire.atan(x[:, veh.VY] / jnp.maximum(vx, tire.SPEED_EPS))
         G, H = scheduled_gains(G_tab, H_tab, vx)
         xe = jnp.stack([beta, x[:, veh.R], dy, dpsi], -1)
-        delta = jnp.clip(jnp.sum(G * xe, -1) + H * rho, -ctrl.steer_max, ctrl.steer_max)
+        delta = jnp.clip(jax.vmap(ctl.ort_steer)(xe, rho, G, H), -ctrl.steer_max, ctrl.steer_max)
         # longitudinal: set-point and gap keeping (22), saturation (24)/(30), torque (26)
         a_spd = ctl.speed_accel(vx, state.v_set, ctrl)
         gap = pick(s) - s - len_pair
