@@ -188,19 +188,22 @@ def test_closed_loop_column_follows_the_policy():
 def test_greedy_return_closed_form():
     """Always-maintain policy (never unsafe) with reward 1 per maintain: return = episode length exactly;
     an always-accelerate policy with reward = accident weight counts the accidents (≤ 1 per episode)."""
+    import jax
     import jax.numpy as jnp
     from jaxdrive.kernels import qlearning as QL
     from jaxdrive.kernels import traffic as T
 
     seeds = jnp.arange(1, 9, dtype=jnp.uint32)
+    ret = jax.jit(QL.greedy_return, static_argnums=(3, 4))  # one compile for the three checks
     w = np.zeros(9)
     w[2] = 1.0  # maintain
     p = mdp.make_params(w, episode_len=7)
     q = jnp.asarray(np.eye(5, dtype=np.float32)[np.full((3, 320), T.MAINTAIN)])
-    np.testing.assert_array_equal(np.asarray(QL.greedy_return(q, p, seeds, 20, 5)), 7.0)
-    np.testing.assert_array_equal(np.asarray(QL.greedy_return(q, p, seeds, 4, 5)), 4.0)
+    np.testing.assert_array_equal(np.asarray(ret(q, p, seeds, 20, 5)), 7.0)
+    p30 = mdp.make_params(w, episode_len=30)
+    np.testing.assert_array_equal(np.asarray(ret(q, p30, seeds, 20, 5)), 20.0)  # n_steps bound
     w = np.zeros(9)
     w[8] = -1.0  # accident
     p = mdp.make_params(w, episode_len=50, init_density=1.0)  # full window: accelerating into FC is unsafe
     q = jnp.asarray(np.eye(5, dtype=np.float32)[np.full((3, 320), T.ACCELERATE)])
-    np.testing.assert_array_equal(np.asarray(QL.greedy_return(q, p, seeds, 50, 5)), -1.0)
+    np.testing.assert_array_equal(np.asarray(ret(q, p, seeds, 20, 5)), -1.0)
