@@ -371,6 +371,10 @@ def train(style="overtaking", steps=1500, envs=1024, seed=0, bootstrap="expected
         if out is None or not (out / CHECKPOINT).exists():
             raise UsageError(f"--resume: no {CHECKPOINT} in {out}")
         old = read_run_config(out / "config.json")
+        missing, extra = sorted(set(config) - set(old)), sorted(set(old) - set(config))
+        if missing or extra:
+            raise UsageError(f"--resume: {str(out / 'config.json')!r} is damaged: "
+                             + (f"missing key(s) {missing}" if missing else f"unknown key(s) {extra}"))
         same = {k: v for k, v in old.items() if k != "steps"} == {k: v for k, v in config.items() if k != "steps"}
         if not same:
             raise UsageError(f"--resume: the run in {str(out)!r} has a different configuration "

@@ -82,9 +82,11 @@ def _read_spec_file(path) -> dict:
     if str(path).strip() == "":
         raise UsageError("SPEC: an empty path is not a sweep spec")
     try:
-        text = p.read_text()
+        text = p.read_text(encoding="utf-8")
     except OSError as e:
         raise UsageError(f"cannot read sweep spec {str(p)!r}: {e}") from None
+    except UnicodeDecodeError:
+        raise UsageError(f"sweep spec {str(p)!r} is not a UTF-8 text file (JSON or TOML)") from None
     try:
         if p.suffix.lower() == ".toml":
             import tomllib

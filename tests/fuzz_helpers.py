@@ -145,9 +145,7 @@ COMMANDS = {
 # Found by the surveys (JAXDRIVE_FUZZ_ALL=1) of 2026-12-15 10:50 and 11:15; see the issue-10 report.
 KNOWN_FAILING: set = {
     ("demo", "--out", "run_dir_damaged"),  # --resume with a damaged paths/result.json starts the step again
-    ("sweep", "spec", "file_damaged"),  # UnicodeDecodeError on a binary spec (jaxdrive/sweep.py:85)
     ("safety", "--scenario-dist", "file_damaged"),  # an unknown key: the message names the key, not the file
-    ("train", "--out", "run_dir_real"),  # config.json missing a key: "different configuration", file not named
     # simulate reads --policy only after building its params (> 8 s of work before the error)
     *{("simulate", "--policy", f) for f in ("file_damaged", "file_is_dir", "file_missing")},
 }
