@@ -376,3 +376,75 @@ def dist_batch(dist, keys, index, seed: int, sc, stream: int = 0):
     make = jax.jit(jax.vmap(lambda k, m: random_scene(k, N, sc.params, sc.road, n_tvs=m)))
     scenes = make(keys, jnp.asarray(tvs, jnp.int32))
     return scenes, scenario_values(batch, n, sc.params.tyre)
+
+
+def preset_run(name: str, scenes: int, seconds: int, seed: int = 0, mode: str = "rolling", brakes: str = "both",
+               q=None, record: bool = False, n_vehicles: int | None = None):
+    """Host: run ``scenes`` scenes x ``seconds`` of a scenario_dist preset (or ScenarioDist) under the exact
+    overtaking policy (or Q ``q``). Returns (final states, records | None, values, dist, scenario)."""
+    from jaxdrive import scenario_dist as sd
+    from jaxdrive import scenarios
+    from jaxdrive.sim import overtaking_q
+    from jaxdrive.sim.config import SimConfig
+
+    dist = sd.preset(name) if isinstance(name, str) else name
+    sd.check_supported(dist)
+    if n_vehicles is not None and n_vehicles != dist.n_vehicles:
+        dist = sd.ScenarioDist(dist.marginals, dist.name, dist.description, dist.road, int(n_vehicles))
+    sc = scenarios.get(dist.road, n_vehicles=dist.n_vehicles)
+    cfg = SimConfig(n_vehicles=dist.n_vehicles, mode=mode, brakes=brakes, record=record)
+    seeds = np.arange(scenes) + seed
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds))
+    scenes_, values = dist_batch(dist, keys, np.arange(scenes), seed, sc)
+    q = overtaking_q(sc.road.n_lanes) if q is None else q
+    st, rec = compiled_scenarios(cfg, int(seconds))(keys, scenes_, values, sc.params, sc.road, q)
+    return jax.block_until_ready(st), rec, values, dist, sc
+
+
+def preset_rates(name: str, scenes: int, seconds: int, seed: int = 0, mode: str = "rolling",
+                 brakes: str = "both", q=None) -> dict:
+    """HV collision rate of a preset with its exact Clopper-Pearson 95% interval, plus TV-only collisions,
+    hard brakes and the events fired."""
+    from jaxdrive.safety import clopper_pearson
+
+    st, _, _, _, _ = preset_run(name, scenes, seconds, seed, mode, brakes, q)
+    m = jax.tree.map(np.asarray, st.metrics)
+    k = int(np.sum(m.hv_collisions > 0))
+    lo, hi = clopper_pearson(k, scenes)
+    return {"preset": name, "scenes": scenes, "seconds": seconds, "fidelity": mode, "brakes": brakes,
+            "hv_collision_scenes": k, "hv_collision_rate": k / scenes, "ci95": [lo, hi],
+            "tv_only_collisions": int(np.sum(m.collisions - m.hv_collisions)),
+            "hard_brakes": int(np.sum(m.hard_brakes)), "events_fired": int(np.sum(np.asarray(st.event.fired)))}
+
+
+def demo_gifs(out_dir, quick: bool) -> dict:
+    """Demo step: one GIF per adversarial / traffic preset (scene 0 of a short run) and the run's counts."""
+    from pathlib import Path
+
+    from jaxdrive import io, render
+
+    out = io.check_output_path("out", out_dir, kind="dir")
+    out.mkdir(parents=True, exist_ok=True)
+    res = {}
+    for name in ("highway-idm", "cut-in", "hard-brake", "wet", "jam"):
+        secs = 15 if quick else 40
+        dist = _early_event(name)
+        st, rec, values, dist, sc = preset_run(dist, 1, secs, seed=0, record=True)
+        r0 = jax.tree.map(lambda a: np.asarray(a[0]), rec)
+        path = Path(out) / f"{name}.gif"
+        frames = render.save_gif(path, r0, sc.road, sc.params, every=5)
+        m = jax.tree.map(lambda a: np.asarray(a)[0], st.metrics)
+        res[name] = {"gif": str(path), "frames": int(frames), "event": EVENTS[int(np.asarray(values.event)[0])],
+                     "event_t": float(np.asarray(st.event.t)[0]), "hv_collisions": int(m.hv_collisions),
+                     "collisions": int(m.collisions), "hard_brakes": int(m.hard_brakes)}
+    return res
+
+
+def _early_event(name: str):
+    """The preset with its event moved to t = 3 s (so a short GIF shows it)."""
+    from jaxdrive import scenario_dist as sd
+
+    dist = sd.preset(name)
+    if "event_time" in dist.marginals:
+        dist = dist.replace(event_time=sd.parse_marginal("event_time", 3.0))
+    return dist

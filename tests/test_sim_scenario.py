@@ -1,0 +1,153 @@
+"""sim.scenario: per-scene friction, IDM/MOBIL TVs and adversarial events in the continuous simulator,
+checked against closed forms (stopping distance v^2 / (2 mu g), IDM free-road speed v0, the requested event
+geometry) and by exhaustive counting (no collisions among IDM/MOBIL TVs)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jaxdrive.kernels import vehicle as veh
+
+from jaxdrive import road as rd
+from jaxdrive import scenarios, sim
+from jaxdrive.errors import ParameterError
+from jaxdrive.params import GRAVITY, VehicleParams
+from jaxdrive.sim import scenario as scen
+
+N = 4
+
+
+@pytest.fixture(scope="module")
+def setup():
+    road = scenarios.get("dense", n_vehicles=N).road
+    params = sim.make_params(spawn=0.0, tv_random=0.0, despawn=5000.0, spawn_max=200.0)
+    return road, params, sim.overtaking_q(5)
+
+
+def _run(setup, entries, batch, seconds, brakes="both", mode="rolling", n=None):
+    road, params, q = setup
+    n = n or len(next(iter(batch.values())))
+    scene = sim.fixed_scene(N, entries)
+    scenes = jax.tree.map(lambda a: jnp.broadcast_to(a, (n,) + a.shape), scene)
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(n))
+    cfg = sim.SimConfig(n_vehicles=N, brakes=brakes, mode=mode, record=True)
+    vals = scen.scenario_values(batch, n, params.tyre)
+    st, rec = scen.compiled_scenarios(cfg, seconds)(keys, scenes, vals, params, road, q)
+    return st, jax.tree.map(np.asarray, rec)
+
+
+PHI = VehicleParams().brake_front
+
+
+def split_decel(mu, phi=PHI, lf=1.5, lr=0.9, h=0.5, g=GRAVITY):
+    """Deceleration of a friction-limited stop with a fixed front share phi of the brake force, each axle
+    at most mu x its load, loads with longitudinal transfer (fixed-point iteration; sedan geometry)."""
+    L, a_c, a = lf + lr, mu * g, mu * g
+    for _ in range(200):
+        a = min(phi * a_c, mu * (g * lr + h * a) / L) + min((1 - phi) * a_c, mu * (g * lf - h * a) / L)
+    return a
+
+
+def test_hard_brake_stopping_distance_per_scene_mu_no_reversing(setup):
+    # HV in lane 2, its leader 60 m ahead; the leader brakes at the friction limit at t = 1 s.
+    # Two scenes, mu 0.9 and 0.4, one compile: stopping distance v^2 / (2 a) within 10%, a the decel of the
+    # fixed brake split (split_decel: 0.89 mu g at 0.9, 0.79 mu g at 0.4 for Table II's rear-biased CG); no
+    # reaction time (the command acts from the firing block on); it stays stopped (no reversing).
+    v0 = 20.0
+    entries = [(50.0, 2, v0, 0), (110.0, 2, v0, 0)]
+    batch = {"mu": np.array([0.9, 0.4]), "event": np.array(["hard_brake"] * 2, object),
+             "brake_decel": np.array([1.0, 1.0]), "event_time": np.array([1.0, 1.0])}
+    st, rec = _run(setup, entries, batch, 12)
+    assert np.asarray(st.event.fired).all() and (np.asarray(st.event.slot) == 1).all()
+    for b, mu in enumerate((0.9, 0.4)):
+        t, s, v = rec.t[b], rec.s[b, :, 1], rec.v[b, :, 1]
+        k0 = int(np.argmin(np.abs(t - float(st.event.t[b]))))  # record at the firing time (block start)
+        stop = int(np.argmax(v < 0.05))
+        assert stop > k0
+        dist = s[-1] - s[k0]
+        expect = v0**2 / (2 * split_decel(mu))
+        print("stopping distance", mu, float(dist), expect, v0**2 / (2 * mu * GRAVITY))
+        assert dist > v0**2 / (2 * mu * GRAVITY)  # never shorter than the friction limit allows
+        assert abs(dist - expect) < 0.1 * expect, (mu, dist, expect)
+        assert v.min() >= -1e-3 and np.all(np.diff(s[stop:]) > -1e-3)  # stopped, never backwards
+        assert abs(float(st.event.decel[b]) - mu * GRAVITY) < 1e-3
+    m = jax.tree.map(np.asarray, st.metrics)
+    assert m.hv_collisions[0] == 0  # dry: the HV (both axles) stops behind it
+    assert m.hard_brakes[0] >= 1  # ... braking harder than 4 m/s^2, beyond the rear-only bound of eq. (30)
+
+
+def test_rear_only_braking_cannot_brake_hard(setup):
+    # the paper's rear-wheel braking: the event leader decelerates at most at eq. (30)'s bound (< mu g)
+    entries = [(50.0, 2, 20.0, 0), (110.0, 2, 20.0, 0)]
+    batch = {"mu": np.array([0.9]), "event": np.array(["hard_brake"], object), "brake_decel": np.array([1.0]),
+             "event_time": np.array([1.0])}
+    _, rec = _run(setup, entries, batch, 4, brakes="rear")
+    a = np.diff(rec.v[0, :, 1]) / 0.1
+    assert a.min() > -0.6 * 0.9 * GRAVITY
+
+
+def test_cut_in_geometry_and_free_road_idm():
+    # cut-in: the last slot appears next to the HV at the requested bumper gap and relative speed, then
+    # ends in the HV's lane; an IDM TV alone on its lane reaches its desired speed v0 (closed form: the
+    # free-road IDM fixed point).
+    road = scenarios.get("dense", n_vehicles=N).road
+    params = sim.make_params(spawn=0.0, tv_random=0.0, despawn=5000.0, spawn_max=200.0)
+    q = sim.overtaking_q(5)
+    entries = [(50.0, 2, 22.0, 0), (-400.0, 4, 18.0, 0)]
+    gap, rel = 12.0, -3.0
+    batch = {"event": np.array(["cut_in"], object), "cutin_gap": np.array([gap]),
+             "cutin_rel_speed": np.array([rel]), "event_time": np.array([2.0]), "tv_frac_idm": np.array([1.0]),
+             "idm_v0": np.array([25.0])}
+    st, rec = _run((road, params, q), entries, batch, 40)
+    log = jax.tree.map(lambda a: np.asarray(a)[0], st.event)
+    assert log.fired and log.slot == N - 1
+    k = int(np.argmin(np.abs(rec.t[0] - log.t))) + 1  # the firing block's record (its end, 0.1 s later)
+    s, v = rec.s[0, k], rec.v[0, k]
+    half = 0.5 * (4.5 + 4.5)
+    assert abs(s[N - 1] - s[0] - half - gap) < 0.5  # placed at the block start, recorded 0.1 s later
+    assert abs(v[N - 1] - v[0] - rel) < 0.5
+    assert abs(rec.d[0, -1, N - 1] - rec.d[0, -1, 0]) < 0.5 * road.lane_width or rec.valid[0, -1, N - 1] == 0
+    drv = scen.scenario_params(jax.random.PRNGKey(0), scen.scenario_values(batch, 1, params.tyre), N).driver
+    v0 = float(np.asarray(drv.v0)[1])
+    assert abs(rec.v[0, -1, 1] - v0) < 0.02 * v0, (rec.v[0, -1, 1], v0)
+
+
+def test_scenario_values_errors():
+    with pytest.raises(ParameterError, match="mu"):
+        scen.scenario_values({"mu": 3.0}, 2)
+    with pytest.raises(ParameterError, match="event"):
+        scen.scenario_values({"event": "meteor"}, 1)
+    with pytest.raises(ParameterError, match="scenario parameters"):
+        scen.scenario_values({"nope": 1.0}, 1)
+    with pytest.raises(ParameterError):
+        scen.scenario_values({"tv_frac_idm": 0.8, "tv_frac_aggressive": 0.5}, 1)
+    with pytest.raises(ParameterError, match="brakes"):
+        sim.SimConfig(brakes="front")
+
+
+@pytest.mark.slow
+def test_idm_mobil_traffic_1000_scenes_60s_no_collisions():
+    # IDM/MOBIL-only TVs (highway-idm preset, random drivers and densities): no collision between TVs
+    st, _, _, _, _ = scen.preset_run("highway-idm", 1024, 60, seed=7, n_vehicles=16)
+    m = jax.tree.map(np.asarray, st.metrics)
+    assert int(np.sum(m.collisions - m.hv_collisions)) == 0
+
+
+@pytest.mark.slow
+def test_adversarial_presets_collide_sometimes():
+    # the adversarial presets produce HV collisions at a measurable (non-zero) rate
+    rates = [scen.preset_rates(p, 128, 45)["hv_collision_scenes"] for p in ("cut-in", "hard-brake", "jam")]
+    assert sum(rates) > 0, rates
+
+
+def test_kinematic_fidelity_runs_and_keeps_lane():
+    # kinematic bicycle level (dt 0.05 s): a straight drive stays on its lane centre at constant speed
+    road = scenarios.get("dense", n_vehicles=N).road
+    params = sim.make_params(spawn=0.0, tv_random=0.0, despawn=5000.0, spawn_max=200.0)
+    cfg = sim.SimConfig(n_vehicles=N, mode="kinematic")
+    assert cfg.dt == sim.default_dt("kinematic")
+    scene = sim.fixed_scene(N, [(50.0, 2, 20.0, 0)])
+    st, _ = sim.compiled(cfg, 5, False)(jax.random.PRNGKey(0), scene, params, road, jnp.zeros((3, 320, 5)))
+    s, d, _ = rd.global_to_frenet(road, st.x[:, veh.X], st.x[:, veh.Y])
+    assert abs(float(d[0]) - float(rd.lane_center(road, 2))) < 0.05
+    assert abs(float(s[0]) - 50.0 - 5 * 20.0) < 1.0
