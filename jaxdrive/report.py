@@ -113,6 +113,32 @@ def safety_section(res):
     return lines + _table([("metric", lambda r: r[0]), ("value", lambda r: fmt(r[1]))], rows)
 
 
+def _stats_row(name, st):
+    return (name, st.get("mean"), st.get("min"), st.get("max")) if isinstance(st, dict) else (name, st, None, None)
+
+
+def sweep_section(res):
+    lines = [f"{res.get('n_learners')} learners (axes: "
+             + ", ".join(f"{k} × {v}" for k, v in (res.get("axes") or {}).items())
+             + f"), {_fmt(res.get('transitions'))} transitions in all, trained in one compiled call per chunk and "
+             "certified against the exact policy of each learner's own weights (batched value iteration). "
+             f"{res.get('learners_with_zero_style_failures')} of {res.get('n_learners')} learners pass all seven "
+             f"{res.get('style')} predicates.", ""]
+    rows = [_stats_row(k, res.get(k)) for k in ("agreement_with_exact", "agreement_all_states", "style_failures",
+                                                "mean_return")]
+    return lines + _table([("metric", lambda r: r[0]), ("mean", lambda r: r[1]), ("min", lambda r: r[2]),
+                           ("max", lambda r: r[3])], rows)
+
+
+def ppo_section(res):
+    return [f"PPO (purejaxrl-style, one jitted `lax.scan`, gymnax API only) on `GridEnv` ({res.get('style')}, "
+            f"{res.get('n_lanes')} lanes): greedy mean return {_fmt(res.get('eval_return_ppo'))} vs "
+            f"{_fmt(res.get('eval_return_exact'))} for the exact policy (`jaxdrive solve`) on the same "
+            f"{res.get('eval_episodes')} evaluation episodes (ratio {_fmt(res.get('ratio_to_exact'), 3)}); "
+            f"always-maintain baseline {_fmt(res.get('eval_return_maintain'))}; "
+            f"training {_fmt(res.get('train_seconds'), 3)} s.", ""]
+
+
 def write_report(out_dir, results: dict, timings: dict, total_s: float, quick=False, steps=None) -> Path:
     """out_dir/REPORT.md: timings, then per result a section (the step's title and renderer from ``steps``,
     default the demo registry), its figures and a link to its result.json."""

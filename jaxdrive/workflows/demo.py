@@ -46,8 +46,12 @@ STEPS: list[Step] = [
          "jaxdrive.report:tracking_section"),
     Step("scenarios", "Traffic scenarios (Section VI, Figure 14)", "jaxdrive.paper.scenarios:run",
          "jaxdrive.report:scenarios_section"),
-    Step("safety", "Monte Carlo safety evaluation in dense traffic", "jaxdrive.safety:monte_carlo_demo",
-         "jaxdrive.report:safety_section"),
+    Step("safety", "Monte Carlo safety evaluation (jaxdrive safety, random traffic, trained pi*_1)",
+         "jaxdrive.safety:safety_demo", "jaxdrive.report:safety_section"),
+    Step("sweep", "Policy sweep (jaxdrive sweep): style mix x alpha x seeds, certified",
+         "jaxdrive.sweep_plots:demo_step", "jaxdrive.report:sweep_section"),
+    Step("ppo", "RL on the gymnax contract: PPO on GridEnv vs the exact policy",
+         "jaxdrive.rl.example:learning_curve", "jaxdrive.report:ppo_section"),
 ]
 
 
