@@ -105,8 +105,9 @@ def test_cut_in_geometry_and_free_road_idm():
     s, v = rec.s[0, k], rec.v[0, k]
     half = 0.5 * (4.5 + 4.5)
     assert abs(s[N - 1] - s[0] - half - gap) < 0.5  # placed at the block start, recorded 0.1 s later
-    assert abs(v[N - 1] - v[0] - rel) < 0.5
-    assert abs(rec.d[0, -1, N - 1] - rec.d[0, -1, 0]) < 0.5 * road.lane_width or rec.valid[0, -1, N - 1] == 0
+    assert abs(v[N - 1] - rec.v[0, k - 1, 0] - rel) < 0.3  # vs the HV's speed at firing (it brakes after)
+    hv_lane = rd.lane_of(road, jnp.asarray(rec.d[0, k - 1, 0]))  # it cuts into the HV's lane of that moment
+    assert abs(rec.d[0, -1, N - 1] - float(rd.lane_center(road, hv_lane))) < 0.3
     drv = scen.scenario_params(jax.random.PRNGKey(0), scen.scenario_values(batch, 1, params.tyre), N).driver
     v0 = float(np.asarray(drv.v0)[1])
     assert abs(rec.v[0, -1, 1] - v0) < 0.02 * v0, (rec.v[0, -1, 1], v0)
