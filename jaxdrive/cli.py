@@ -97,6 +97,29 @@ class _StdoutGuard:
         return getattr(self._stream, name)
 
 
+def enable_compilation_cache():
+    """JAX's persistent compilation cache for CLI runs, so a second invocation does not compile again.
+
+    Folder: $JAXDRIVE_COMPILATION_CACHE, default ~/.cache/jaxdrive/xla; set it to "" (or "off") to disable.
+    """
+    import os
+
+    path = os.environ.get("JAXDRIVE_COMPILATION_CACHE", os.path.join(os.path.expanduser("~"), ".cache",
+                                                                     "jaxdrive", "xla"))
+    if path.strip() in ("", "off", "0"):
+        return None
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError:  # an unwritable home: run without the cache rather than fail
+        return None
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return path
+
+
 def main(argv=None) -> int:
     name = "jaxdrive"
     stdout = sys.stdout
@@ -115,6 +138,8 @@ def main(argv=None) -> int:
             sys.stdout.flush()
             return 2
         name = f"jaxdrive {args._name}"
+        if argv is None:  # a real command-line run (not an in-process call from Python or the tests)
+            enable_compilation_cache()
         try:
             rc = int(args._run(args) or 0)
         except (ParameterError, UsageError) as e:
