@@ -139,6 +139,16 @@ def ppo_section(res):
             f"training {_fmt(res.get('train_seconds'), 3)} s.", ""]
 
 
+def tune_section(res):
+    rows = [(k, res.get(k)) for k in ("parametrisation", "train_cost_before", "train_cost_after",
+                                      "heldout_cost_before", "heldout_cost_after", "min_stability_margin_before",
+                                      "min_stability_margin", "controller_file") if k in res]
+    return ["Gradient tuning of the ORT gain schedule (optax) on a distribution of lane changes; held-out "
+            "costs on unseen speeds, curvatures and μ; the stability margin is minus the closed loop's "
+            "spectral abscissa, minimised over speed [1/s].", ""] + _table(
+        [("metric", lambda r: r[0]), ("value", lambda r: r[1])], rows)
+
+
 def write_report(out_dir, results: dict, timings: dict, total_s: float, quick=False, steps=None) -> Path:
     """out_dir/REPORT.md: timings, then per result a section (the step's title and renderer from ``steps``,
     default the demo registry), its figures and a link to its result.json."""

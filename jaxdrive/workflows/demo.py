@@ -52,6 +52,8 @@ STEPS: list[Step] = [
          "jaxdrive.sweep_plots:demo_step", "jaxdrive.report:sweep_section"),
     Step("ppo", "RL on the gymnax contract: PPO on GridEnv vs the exact policy",
          "jaxdrive.rl.example:learning_curve", "jaxdrive.report:ppo_section"),
+    Step("tune", "Differentiable tuning of the ORT gains (jaxdrive tune) vs CMA-ES",
+         "jaxdrive.tune:demo", "jaxdrive.report:tune_section"),
 ]
 
 
