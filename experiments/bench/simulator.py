@@ -3,7 +3,8 @@
 1, 256 and 4096 scenes x 16 vehicles: rolling mode (RK4 and Heun, dt = 10 ms), full mode (RK4, dt = 1 ms),
 scenes split over 2 host devices (impl "jax-sharded", child process with
 XLA_FLAGS=--xla_force_host_platform_device_count=2) and, when highway-env is importable, its
-highway-fast-v0 (kinematic bicycle) in the same run.
+highway-fast-v0 (kinematic bicycle) in the same run, also at the kinematic level's step frequency. Fidelity
+ladder: kinematic (dt 50 ms), rolling, full; and sim.scenario's IDM/MOBIL traffic (impl "jax-idm").
 
 One unit = one vehicle simulated for one second (valid vehicles only). Compile time excluded (AOT).
 """
@@ -44,6 +45,33 @@ def bench_jax(batch, seconds, mode="rolling", dt=None, integrator="rk4", n_vehic
                                       "dt": cfg.dt, "integrator": integrator, "seconds": seconds,
                                       "vehicles_per_scene": round(n_valid / batch, 2),
                                       "devices": len(jax.devices()) if sharded else 1}
+
+
+def bench_scenario(batch, seconds, mode="rolling", n_vehicles=16):
+    """sim.scenario path: the highway-idm preset (IDM/MOBIL TVs, per-scene drivers and density)."""
+    import jax
+
+    from jaxdrive import benchmark, scenarios, sim
+    from jaxdrive import scenario_dist as sd
+    from jaxdrive.sim import scenario as scen
+
+    d = sd.preset("highway-idm")
+    dist = sd.ScenarioDist(d.marginals, d.name, d.description, d.road, n_vehicles)
+    sc = scenarios.get(dist.road, n_vehicles=n_vehicles)
+    cfg = sim.SimConfig(n_vehicles=n_vehicles, mode=mode, brakes="both")
+    keys = jax.vmap(jax.random.PRNGKey)(jax.numpy.arange(batch))
+    scenes, values = scen.dist_batch(dist, keys, np.arange(batch), 0, sc)
+    q = sim.overtaking_q(sc.road.n_lanes)
+    f = scen.compiled_scenarios(cfg, seconds)
+    t0 = time.perf_counter()
+    c = f.lower(keys, scenes, values, sc.params, sc.road, q).compile()
+    compile_s = time.perf_counter() - t0
+    best = benchmark.time_call(c, keys, scenes, values, sc.params, sc.road, q, repeats=1, warmup=0)
+    st, _ = c(keys, scenes, values, sc.params, sc.road, q)
+    n_valid = float(np.asarray(st.valid).sum())
+    return n_valid * seconds / best, {"compile_s": round(compile_s, 1), "wall_s": round(best, 3), "mode": mode,
+                                      "dt": cfg.dt, "integrator": "rk4", "seconds": seconds, "preset": "highway-idm",
+                                      "vehicles_per_scene": round(n_valid / batch, 2)}
 
 
 def bench_highway_env(seconds, sim_freq=None):
@@ -118,7 +146,17 @@ def main(argv=None):
     per_s, extra = bench_jax(fb, 1, mode="full")
     results.append(benchmark.result("jax", fb, per_s, **extra))
     print(f"jax full rk4 dt=1ms  scenes={fb:5d}: {per_s:10.4g} vehicle-s/s", file=out)
-    for freq in (None, 100):
+    # fidelity ladder, kinematic level (dt = sim.default_dt("kinematic"), 20 Hz): the paper traffic and
+    # sim.scenario's IDM/MOBIL traffic (highway-idm preset, both-axle braking)
+    per_s, extra = bench_jax(big, 2, mode="kinematic")
+    results.append(benchmark.result("jax", big, per_s, **extra))
+    print(f"jax kinematic rk4 dt={extra['dt']:g}s scenes={big:5d}: {per_s:10.4g} vehicle-s/s", file=out)
+    for mode, nb in (("kinematic", big), ("rolling", fb)):
+        per_s, extra = bench_scenario(nb, 2, mode)
+        results.append(benchmark.result("jax-idm", nb, per_s, **extra))
+        print(f"jax-idm (highway-idm) {mode} scenes={nb:5d}: {per_s:10.4g} vehicle-s/s", file=out)
+    kin_hz = int(round(1.0 / results[-2]["dt"]))
+    for freq in (None, 100, kin_hz):
         hw = bench_highway_env(3.0 if a.quick else 10.0, freq)
         if hw is None:
             print("highway-env not importable: peer skipped", file=out)
@@ -141,6 +179,13 @@ def main(argv=None):
         for p in peers:
             print(f"ratio jax (best rolling @ {big} scenes: {keys['best_impl']}) / highway-env @ "
                   f"{p['simulation_frequency']} Hz: {best['per_s'] / p['per_s']:.1f}x", file=out)
+    for mode in ("kinematic", "rolling", "full"):
+        rs = [r for r in results if r["impl"] in ("jax", "jax-sharded") and r.get("mode") == mode]
+        keys[f"vehicle_seconds_per_s_{mode}"] = max(r["per_s"] for r in rs)
+    if peers:
+        matched = [p for p in peers if p["simulation_frequency"] == kin_hz] or peers[:1]
+        keys["ratio_kinematic_vs_highway_env"] = keys["vehicle_seconds_per_s_kinematic"] / matched[0]["per_s"]
+        keys["highway_env_matched_hz"] = matched[0]["simulation_frequency"]
     benchmark.emit("vehicle_seconds", results, a.json, issue=6, bench="simulator", **keys)
 
 
