@@ -435,7 +435,7 @@ def demo_gifs(out_dir, quick: bool) -> dict:
         frames = render.save_gif(path, r0, sc.road, sc.params, every=5)
         m = jax.tree.map(lambda a: np.asarray(a)[0], st.metrics)
         res[name] = {"gif": str(path), "frames": int(frames), "event": EVENTS[int(np.asarray(values.event)[0])],
-                     "event_t": float(np.asarray(st.event.t)[0]), "hv_collisions": int(m.hv_collisions),
+                     "event_t": summarize_events(st.event)["event_t"][0], "hv_collisions": int(m.hv_collisions),
                      "collisions": int(m.collisions), "hard_brakes": int(m.hard_brakes)}
     return res
 
