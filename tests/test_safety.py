@@ -185,8 +185,8 @@ def test_bad_input_fails_before_any_scene(tmp_path):
     np.save(tmp_path / "q.npy", np.zeros((3, 320, 4)))
     with pytest.raises(ParameterError, match="'q'"):
         safety.run_campaign(sd.preset("random-traffic"), tmp_path / "p", policy=tmp_path / "q.npy", scenes=5)
-    with pytest.raises(ParameterError, match="'mu'"):
-        safety.run_campaign(sd.preset("wet"), tmp_path / "p", scenes=5)
+    with pytest.raises(ParameterError, match="'curvature'"):
+        safety.run_campaign(sd.from_dict({"parameters": {"n_tvs": 3, "curvature": 0.001}}), tmp_path / "p", scenes=5)
     assert not (tmp_path / "o" / "parts").exists() and not (tmp_path / "p").exists()
 
 
@@ -200,8 +200,9 @@ def test_cli_errors_exit_2_naming_the_parameter(tmp_path, capsys):
                                                                         "probs": [-1]}}}))
     assert cli.main(["safety", "--scenario-dist", str(tmp_path / "n.json"), "--out", str(tmp_path / "o")]) == 2
     assert "mu.probs" in capsys.readouterr().err
-    assert cli.main(["safety", "--scenario", "cut-in", "--out", str(tmp_path / "o")]) == 2
-    assert "'mu'" in capsys.readouterr().err
+    (tmp_path / "c.json").write_text(json.dumps({"parameters": {"n_tvs": 3, "curvature": 0.001}}))
+    assert cli.main(["safety", "--scenario-dist", str(tmp_path / "c.json"), "--out", str(tmp_path / "o")]) == 2
+    assert "'curvature'" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
 
 

@@ -134,20 +134,17 @@ def test_presets_load_and_the_support_table_is_honoured():
         sd.preset(n)
     with pytest.raises(ParameterError, match="'scenario'"):
         sd.preset("nope")
-    sd.check_supported(sd.preset("random-traffic"))
-    for n in ("cut-in", "hard-brake", "wet", "jam", "highway-idm"):
-        with pytest.raises(ParameterError):
-            sd.check_supported(sd.preset(n))
+    for n in ("random-traffic", "cut-in", "hard-brake", "wet", "jam", "highway-idm"):
+        sd.check_supported(sd.preset(n))  # the simulator honours every preset
     with pytest.raises(ParameterError) as e:
-        sd.check_supported(sd.from_dict({"parameters": {"n_tvs": 4, "mu": 0.5}}))
-    assert e.value.name == "mu"
-    sd.check_supported(sd.from_dict({"parameters": {"n_tvs": 4, "event": "none", "tv_frac_idm": 0}}))
-    with pytest.raises(ParameterError, match="'event'"):
-        sd.check_supported(sd.from_dict({"parameters": {"event": "cut_in"}}))
-    # flipping entries is all the simulator integration has to do
-    sd.check_supported(sd.preset("cut-in"), {k: True for k in sd.SCHEMA})
+        sd.check_supported(sd.from_dict({"parameters": {"n_tvs": 4, "curvature": 0.001}}))
+    assert e.value.name == "curvature"
+    sd.check_supported(sd.from_dict({"parameters": {"n_tvs": 4, "event": "cut_in", "mu": 0.5}}))
+    # what is not honoured yet is refused by the table; flipping entries is all an integration has to do
+    sd.check_supported(sd.from_dict({"parameters": {"curvature": 0.001}}), {k: True for k in sd.SCHEMA})
     assert set(sd.SIM_SUPPORT) == set(sd.SCHEMA)
-    assert "| mu | - | [0.05, 1.2] | no |" in sd.schema_table()
+    assert "| mu | - | [0.05, 1.2] | yes |" in sd.schema_table()
+    assert "| curvature |" in sd.schema_table() and "| no |" in sd.schema_table()
 
 
 def test_density_and_scene_seeds():
