@@ -149,6 +149,16 @@ def tune_section(res):
         [("metric", lambda r: r[0]), ("value", lambda r: r[1])], rows)
 
 
+def traffic_section(res):
+    rows = [dict(name=k, **v) for k, v in res.items() if isinstance(v, dict)]
+    return ["Scene 0 of each traffic preset (`jaxdrive simulate --scenario NAME`), event moved to t = 3 s so "
+            "the GIF shows it; both-axle braking, per-scene μ, IDM/MOBIL and aggressive TVs mixed with the "
+            "paper's cell-policy TVs.", ""] + _table(
+        [("preset", lambda r: r["name"]), ("event", lambda r: r["event"]), ("event t [s]", lambda r: r["event_t"]),
+         ("HV collisions", lambda r: r["hv_collisions"]), ("all collisions", lambda r: r["collisions"]),
+         ("hard brakes", lambda r: r["hard_brakes"])], rows)
+
+
 def write_report(out_dir, results: dict, timings: dict, total_s: float, quick=False, steps=None) -> Path:
     """out_dir/REPORT.md: timings, then per result a section (the step's title and renderer from ``steps``,
     default the demo registry), its figures and a link to its result.json."""

@@ -46,6 +46,8 @@ STEPS: list[Step] = [
          "jaxdrive.report:tracking_section"),
     Step("scenarios", "Traffic scenarios (Section VI, Figure 14)", "jaxdrive.paper.scenarios:run",
          "jaxdrive.report:scenarios_section"),
+    Step("traffic", "Dangerous traffic: IDM/MOBIL, cut-in, hard brake, wet road, jam tail",
+         "jaxdrive.sim.scenario:demo_gifs", "jaxdrive.report:traffic_section"),
     Step("safety", "Monte Carlo safety evaluation (jaxdrive safety, random traffic, trained pi*_1)",
          "jaxdrive.safety:safety_demo", "jaxdrive.report:safety_section"),
     Step("sweep", "Policy sweep (jaxdrive sweep): style mix x alpha x seeds, certified",
