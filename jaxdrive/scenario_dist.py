@@ -24,9 +24,10 @@ from pathlib import Path
 import numpy as np
 
 from jaxdrive.errors import ParameterError, UsageError
+from jaxdrive.params import ROAD_FRICTION
 
 G = 9.81
-MU_PRESETS = {"dry": 0.9, "wet": 0.5, "snow": 0.2}
+MU_PRESETS = ROAD_FRICTION  # one table of road-friction presets (jaxdrive.params)
 EVENTS = ("none", "cut_in", "hard_brake", "jam_tail")
 ROADS = ("dense", "sparse", "dense-curvy")  # jaxdrive.scenarios with random traffic
 N_LANES = 5  # every road in ROADS
@@ -48,7 +49,8 @@ class Param:
 SCHEMA: dict[str, Param] = {p.name: p for p in (
     Param("density", "real", "veh/km/lane", 1.0, 150.0, description="initial traffic density"),
     Param("n_tvs", "int", "vehicles", 0, 63, description="number of target vehicles in the scene"),
-    Param("mu", "real", "-", 0.05, 1.2, description="road friction coefficient (presets dry 0.9, wet 0.5, snow 0.2)"),
+    Param("mu", "real", "-", 0.05, 1.2,
+          description="road friction coefficient (presets dry 0.9, wet 0.6, snow 0.2, ice 0.1)"),
     Param("curvature", "real", "1/m", -0.01, 0.01, description="road curvature (+ left)"),
     Param("tv_frac_idm", "real", "-", 0.0, 1.0, description="fraction of TVs driven by IDM/MOBIL"),
     Param("tv_frac_aggressive", "real", "-", 0.0, 1.0, description="fraction of aggressive TVs (short headway, "

@@ -27,7 +27,7 @@ def test_json_and_toml_give_the_same_distribution(tmp_path):
         '[parameters.brake_decel]\ndist = "beta"\nlow = 0.2\nhigh = 1.0\na = 2.0\nb = 5.0\n')
     a, b = sd.load(tmp_path / "d.json"), sd.load(tmp_path / "d.toml")
     assert a.to_json() == b.to_json()
-    assert a.marginals["mu"].values == (0.9, 0.5, 0.3)  # presets resolved
+    assert a.marginals["mu"].values == (0.9, 0.6, 0.3)  # presets resolved
     assert a.marginals["n_tvs"].values == tuple(range(3, 10))
 
 
@@ -102,7 +102,7 @@ def test_marginals_follow_their_distributions():
     assert stats.kstest(x["cutin_gap"], stats.loguniform(lo, hi).cdf).pvalue > 1e-3
     assert stats.kstest(x["cutin_rel_speed"], stats.uniform(-10, 12).cdf).pvalue > 1e-3
     assert stats.kstest(x["brake_decel"], stats.beta(2, 5, loc=0.2, scale=0.8).cdf).pvalue > 1e-3
-    counts = np.array([(x["mu"] == v).sum() for v in (0.9, 0.5, 0.3)])
+    counts = np.array([(x["mu"] == v).sum() for v in (0.9, 0.6, 0.3)])
     assert stats.chisquare(counts, n * np.array([0.5, 0.3, 0.2])).pvalue > 1e-3
     ints = np.bincount(x["n_tvs"] - 3, minlength=7)
     assert ints.sum() == n and stats.chisquare(ints).pvalue > 1e-3
@@ -116,7 +116,7 @@ def test_log_prob_matches_scipy():
     x = d.sample(1, 0, np.arange(500))
     want = (stats.loguniform(2, 40).logpdf(x["cutin_gap"]) + stats.uniform(-10, 12).logpdf(x["cutin_rel_speed"])
             + stats.beta(2, 5, loc=0.2, scale=0.8).logpdf(x["brake_decel"])
-            + np.log(np.select([x["mu"] == 0.9, x["mu"] == 0.5], [0.5, 0.3], 0.2)) + np.log(1 / 7))
+            + np.log(np.select([x["mu"] == 0.9, x["mu"] == 0.6], [0.5, 0.3], 0.2)) + np.log(1 / 7))
     np.testing.assert_allclose(d.log_prob(x), want, rtol=1e-10)
     log_beta = sd.Marginal("beta", low=2.0, high=40.0, a=0.7, b=3.0, log=True)
     g = np.geomspace(2.01, 39.9, 50)
