@@ -26,7 +26,8 @@ def static(default, **kw):
     return field(default=default, metadata={"static": True}, **kw)
 
 
-def _is_concrete(v):
+def is_concrete(v):
+    """False for a JAX tracer (inside jit/vmap/grad: validation is skipped), True for a concrete value."""
     return not isinstance(v, jax.core.Tracer)
 
 
@@ -58,8 +59,9 @@ def pytree_dataclass(cls):
     return cls
 
 
-def _as_real(owner, name, v):
-    """v as a float ndarray, or ParameterError: strings, bools, None, complex and object arrays are refused."""
+def as_real(owner, name, v):
+    """v as a float ndarray, or ParameterError naming ``owner.name``: strings, bools, None, complex and object
+    arrays are refused, and so are NaN and +-inf (the type and finiteness check of every params class)."""
     a = np.asarray(v)
     if isinstance(v, str | bytes | bool | np.bool_) or a.dtype.kind not in "iuf":
         raise ParameterError(f"{owner}.{name}", "a real number or numeric array", _show_any(v))
@@ -81,9 +83,9 @@ class _Validated:
         vals = {}
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if f.metadata.get("static") or not _is_concrete(v):
+            if f.metadata.get("static") or not is_concrete(v):
                 continue
-            vals[f.name] = _as_real(type(self).__name__, f.name, v)
+            vals[f.name] = as_real(type(self).__name__, f.name, v)
         self._validate(vals)
 
     def _validate(self, v):  # pragma: no cover - overridden
@@ -229,9 +231,10 @@ def road_tyre(mu, tyre: TyreParams | None = None) -> TyreParams:
     tyre = TyreParams() if tyre is None else tyre
     if isinstance(mu, str):
         if mu not in ROAD_FRICTION:
-            raise ParameterError("road friction", f"one of {sorted(ROAD_FRICTION)} or a number", mu)
+            raise ParameterError("road.mu", f"one of {sorted(ROAD_FRICTION)} or a number in "
+                                 f"[{ROAD_MU_RANGE[0]:g}, {ROAD_MU_RANGE[1]:g}] (peak road friction)", mu)
         mu = ROAD_FRICTION[mu]
-    a = _as_real("road", "mu", mu)
+    a = as_real("road", "mu", mu)
     lo, hi = ROAD_MU_RANGE
     if not np.all((a >= lo) & (a <= hi)):
         raise ParameterError("road.mu", f"in [{lo:g}, {hi:g}] (peak road friction)", _show(a))

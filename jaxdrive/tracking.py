@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from jaxdrive.errors import ParameterError, check_finite, check_range
+from jaxdrive.errors import ParameterError, check_finite, check_int, check_range
 from jaxdrive.params import ControllerParams, TyreParams, VehicleParams
 
 SPEED_RANGE = (1.0, 40.0)  # speeds the CLI and the gain design accept [m/s]
@@ -25,6 +25,9 @@ KAPPA_RANGE = (1e-4, 1.0)  # path curvature bound kappa_max [1/m] (turn radius 1
 PREVIEW_RANGE = (0.0, 10.0)  # preview distance l_s of eq. (31) [m]
 DT_MIN = 1e-4  # smallest RK4 step accepted [s]
 MAX_DURATION = 600.0  # longest closed-loop run accepted [s]
+# RunConfig sizes: (lo, hi); n_records up to MAX_DURATION at DT_MIN per record
+RUN_SIZE_RANGES = {"sub_steps": (1, 100_000), "record_every": (1, 10_000_000), "n_records": (1, 10_000_000),
+                   "window": (1, 4096), "chunk": (1, 1_000_000)}
 MODES = ("full", "rolling")
 VARIANTS = ("corrected", "paper")
 BEYOND_PEAK = ("literal", "saturate")
@@ -186,6 +189,19 @@ class RunConfig:
     window: int = 16
     record: bool = True
     chunk: int = 512  # lax.map over vmapped chunks: keeps the working set in cache (2x faster at 4096 on CPU)
+
+    def __post_init__(self):
+        """Every field checked (ParameterError naming it): dt in [DT_MIN, 1] s, sizes in RUN_SIZE_RANGES."""
+        object.__setattr__(self, "dt", check_range("dt", self.dt, DT_MIN, 1.0))
+        for name, (lo, hi) in RUN_SIZE_RANGES.items():
+            object.__setattr__(self, name, check_int(name, getattr(self, name), lo, hi))
+        if self.mode not in MODES:
+            raise ParameterError("mode", f"one of {MODES}", self.mode)
+        if self.beyond_peak not in BEYOND_PEAK:
+            raise ParameterError("beyond_peak", f"one of {BEYOND_PEAK}", self.beyond_peak)
+        if not isinstance(self.record, bool | np.bool_):
+            raise ParameterError("record", "True or False", self.record)
+        object.__setattr__(self, "record", bool(self.record))
 
     @property
     def duration(self):

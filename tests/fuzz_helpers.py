@@ -772,16 +772,8 @@ PARAM_TARGETS = {
                                       fields=("dt", "sub_steps", "record_every", "n_records", "window", "chunk")),
 }
 # (target label, field or "*", family) kept out of the default suite until fixed (survey 2026-12-15 10:50)
-_TYPES3 = ("array_bad", "huge", "type")
-KNOWN_FAILING_PARAMS: set = {
-    *{("SimConfig", f, fam) for f in ("block_period", "decision_period") for fam in _TYPES3},
-    *{("SimParams.replace", "*", fam) for fam in _TYPES3},
-    ("road_tyre", "mu", "type"),  # names 'road friction', not mu
-    *{("sim.make_params", "lane_width", fam) for fam in _TYPES3},
-    *{("sim.make_params", f, fam) for f in ("tv_probs", "type_probs")
-      for fam in ("type", "element_huge", "element_type")},
-    *{("tracking.RunConfig", "*", fam) for fam in ("nonfinite", "huge", "type", "array_bad")},  # no validation
-}
+KNOWN_FAILING_PARAMS: set = set()  # every params target clear (2026-12-15: SimConfig periods, SimParams, road_tyre,
+# make_params lane_width / probs, tracking.RunConfig fixed)
 
 
 def _style(name):

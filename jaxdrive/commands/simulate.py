@@ -29,6 +29,12 @@ def add_arguments(p):
                    help="physics step [s] (default 0.01 rolling, 0.001 full: sim.default_dt)")
     p.add_argument("--gif", default=None, help="write an animated GIF of scene 0 to this file")
     p.add_argument("--png", default=None, help="write the last frame of scene 0 to this PNG")
+    p.add_argument("--controller", default=None,
+                   help="tuned controller file (.json from `jaxdrive tune`): its G(V) replaces the LQR gain tables "
+                        "(H by eq. (33) per vehicle type; refused unless Hurwitz for every type and speed)")
+    p.add_argument("--replay", default=None,
+                   help="safety campaign folder (`jaxdrive safety --out`): re-run exactly the listed scene --scene")
+    p.add_argument("--scene", type=int, default=None, help="scene seed of the campaign to replay (with --replay)")
     p.add_argument("--json", action="store_true", help="print metrics (per scene and aggregate) as JSON")
 
 
@@ -41,18 +47,62 @@ def load_q(path):
 
 
 SEED_MAX = 2**31 - 1  # seeds become int32 PRNG keys; seed + scenes - 1 must fit
+SCENE_SEED_MAX = 2**63 - 1  # campaign scene seeds (scenario_dist.scene_seed) are 64-bit
+# flags a replay takes from the campaign: giving one with --replay is an error, not silently ignored
+REPLAY_MANIFEST_KEYS = ("dist", "runner", "seconds", "chunk")  # what safety.replay_scene reads from manifest.json
+REPLAY_FIXED = ("scenario", "scenario_dist", "policy", "controller", "seconds", "vehicles", "brakes", "dt", "png")
+
+
+def validate_replay(args):
+    """--replay DIR --scene SEED [--gif F]: the folder, the seed and the gif path checked before work."""
+    import json
+    from pathlib import Path
+
+    from jaxdrive import io
+    from jaxdrive.errors import UsageError, check_int
+
+    if args.scene is None:
+        raise UsageError("--replay needs --scene SEED (a scene seed listed by the campaign)")
+    for name in REPLAY_FIXED:
+        if getattr(args, name) is not None:
+            raise UsageError(f"--{name.replace('_', '-')} is not used with --replay (the campaign fixes it)")
+    if args.seed != 0 or args.scenes != 1:
+        raise UsageError("--seed/--scenes are not used with --replay (give the scene seed with --scene)")
+    if not str(args.replay).strip():
+        raise UsageError("--replay: an empty path is not a campaign folder")
+    args.scene = check_int("scene", args.scene, 0, SCENE_SEED_MAX)
+    if args.gif is not None:
+        io.check_output_path("--gif", args.gif, "file", suffixes=(".gif",))
+    out = Path(args.replay)
+    if not out.is_dir():
+        raise UsageError(f"--replay: {str(out)!r} is not a folder")
+    man = out / "manifest.json"
+    if not man.is_file():
+        raise UsageError(f"--replay: {str(out)!r} holds no safety campaign (no manifest.json)")
+    try:
+        m = json.loads(man.read_text())
+    except (OSError, ValueError, UnicodeDecodeError) as e:
+        raise UsageError(f"--replay: {str(man)!r} is damaged ({type(e).__name__}: {e})") from None
+    if not isinstance(m, dict) or not all(k in m for k in REPLAY_MANIFEST_KEYS) or not isinstance(
+            m.get("runner"), dict):
+        raise UsageError(f"--replay: {str(man)!r} is damaged or not a safety campaign manifest (needs the keys "
+                         f"{', '.join(REPLAY_MANIFEST_KEYS)})")
 
 
 def validate(args):
     """Every flag and output path checked before any work starts (ParameterError / UsageError)."""
     from jaxdrive import io
     from jaxdrive import scenario_dist as sd
-    from jaxdrive.errors import ParameterError, check_int, check_range
+    from jaxdrive.errors import ParameterError, UsageError, check_int, check_range
     from jaxdrive.kernels.vehicle import BRAKES, MODES
     from jaxdrive.scenarios import NAMES
     from jaxdrive.sim.config import check_dt
 
-    args.dist = None
+    args.dist = args.q = args.cf = None
+    if args.replay is not None:
+        return validate_replay(args)
+    if args.scene is not None:
+        raise UsageError("--scene is only used with --replay DIR")
     if args.scenario_dist is not None and args.scenario is not None:
         raise ParameterError("scenario", "left out with --scenario-dist (one source of scenes)", args.scenario)
     if args.scenario_dist is not None:
@@ -87,6 +137,45 @@ def validate(args):
         io.check_output_path("--gif", args.gif, "file", suffixes=(".gif",))
     if args.png is not None:
         io.check_output_path("--png", args.png, "file", suffixes=(".png",))
+    if args.policy is not None:  # read and validated before any params or scenes are built
+        args.q = load_q(args.policy)
+    if args.controller is not None:
+        from jaxdrive import tune
+
+        args.cf = tune.load_controller(args.controller)
+
+
+def replay(args) -> int:
+    """Re-run campaign scene args.scene (safety.replay_gif / replay_scene) and print its parameters, outcomes
+    and whether the re-run reproduced the stored outcomes bit for bit."""
+    import json
+    import math
+    import sys
+
+    import numpy as np
+
+    from jaxdrive import safety
+
+    print(f"replaying scene {args.scene} of {args.replay}...", file=sys.stderr)
+    if args.gif is not None:
+        res = safety.replay_gif(args.replay, args.scene, args.gif, check=True)
+        print(f"wrote {args.gif} ({res.get('frames')} frames)", file=sys.stderr)
+    else:
+        _, params, _ = safety.replay_scene(args.replay, args.scene, record=False, check=True)
+        stored, replayed = params.pop("stored_outcomes"), params.pop("replayed_outcomes")
+        plain = lambda v: (lambda x: None if isinstance(x, float) and not math.isfinite(x) else x)(
+            v.item() if hasattr(v, "item") else v)
+        res = {"scene_seed": args.scene, "gif": None,
+               "bit_identical": all(np.array_equal(stored[k], replayed[k]) for k in stored),
+               "params": {k: plain(v) for k, v in params.items()},
+               "outcomes": {k: plain(v) for k, v in stored.items()}}
+    if args.json:
+        print(json.dumps(res))
+    else:
+        print(f"{'bit_identical':>22}: {res['bit_identical']}")
+        for k, v in res["outcomes"].items():
+            print(f"{k:>22}: {v}")
+    return 0 if res["bit_identical"] is not False else 1
 
 
 def _with_slots(dist, n_vehicles):
@@ -100,6 +189,10 @@ def run(args) -> int:
     import sys
 
     validate(args)
+    if args.replay is not None:
+        return replay(args)
+    import dataclasses
+
     from jaxdrive import scenarios
 
     dist = args.dist
@@ -110,7 +203,11 @@ def run(args) -> int:
 
     from jaxdrive import sim
 
-    q = load_q(args.policy) if args.policy else sim.overtaking_q(sc.road.n_lanes)
+    if args.cf is not None:  # tuned gains (Hurwitz-checked per type, ParameterError otherwise) before any scene
+        tuned = sim.make_params(float(sc.params.lane_width), controller=args.cf)
+        sc = dataclasses.replace(sc, params=sc.params.replace(
+            ctrl=args.cf.controller_params(sc.params.ctrl), gains_G=tuned.gains_G, gains_H=tuned.gains_H))
+    q = args.q if args.q is not None else sim.overtaking_q(sc.road.n_lanes)
     dt = args.dt if args.dt is not None else sim.default_dt(args.mode)
     record = args.gif is not None or args.png is not None
     cfg = sim.SimConfig(n_vehicles=args.vehicles, dt=dt, mode=args.mode, record=record, brakes=args.brakes)
@@ -140,6 +237,7 @@ def run(args) -> int:
     summ["seconds"] = secs
     summ["brakes"] = args.brakes
     summ["vehicle_model"] = f"{args.mode} single-track, {cfg.integrator.upper()}, dt={dt:g} s"
+    summ["controller"] = None if args.cf is None else args.cf.path
     if record:
         from jaxdrive import render
 

@@ -9,15 +9,14 @@ per scene of a sweep.
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Any
 
 import jax
 import numpy as np
 
-from jaxdrive.errors import ParameterError, check_finite, check_int
+from jaxdrive.errors import ParameterError, check_finite, check_int, check_range
 from jaxdrive.kernels import vehicle as veh
-from jaxdrive.params import pytree_dataclass
+from jaxdrive.params import as_real, is_concrete, pytree_dataclass
 
 HV = 0  # slot of the host vehicle
 INTEGRATORS = ("rk4", "heun")
@@ -27,6 +26,7 @@ BEYOND_PEAK = ("literal", "saturate")
 # Kinematic bicycle: no tyre slip state, any dt the zero-order hold allows (block_period at most).
 DT_DEFAULT = {"rolling": 0.01, "full": 0.001, "kinematic": 0.05}
 DT_MAX = {"rolling": 0.02, "full": 0.002, "kinematic": 0.1}
+PERIOD_MAX = {"decision_period": 60.0, "block_period": 1.0}  # upper bounds of SimConfig's periods [s]
 
 
 def default_dt(mode: str) -> float:
@@ -75,10 +75,8 @@ class SimConfig:
         if self.beyond_peak not in BEYOND_PEAK:
             raise ParameterError("beyond_peak", "'literal' or 'saturate'", self.beyond_peak)
         object.__setattr__(self, "dt", default_dt(self.mode) if self.dt is None else check_dt(self.dt, self.mode))
-        for name in ("decision_period", "block_period"):
-            v = getattr(self, name)
-            if isinstance(v, (str, bool)) or not math.isfinite(float(v)) or not float(v) > 0:
-                raise ParameterError(name, "a finite number > 0 s", v)
+        for name, hi in PERIOD_MAX.items():
+            object.__setattr__(self, name, check_range(name, getattr(self, name), 0.0, hi, lo_open=True))
         if not _is_multiple(self.block_period, self.dt):
             raise ParameterError("block_period", f"a whole multiple of dt = {self.dt:g} s", self.block_period)
         if not _is_multiple(self.decision_period, self.block_period):
@@ -95,6 +93,38 @@ class SimConfig:
 
 
 _NESTED = ("ctrl", "tyre", "types", "scenario")  # validated by their own classes
+_TABLES = ("gains_G", "gains_H", "lc_table", "lc_len", "lc_kappa", "type_probs", "tv_probs")  # None until designed
+# Documented physical range of each scalar SimParams field: name -> (lo, hi, unit, lo open) [choice: wide bounds
+# around the defaults, tight only where the design tables end (hv_v_max <= 40 m/s: GAIN_SPEEDS)]
+SIM_RANGES = {
+    "lane_width": (0.0, 10.0, "m", True),
+    "hv_headway": (0.0, 10.0, "s", True),
+    "tv_headway": (0.0, 10.0, "s", True),
+    "cell_dt": (0.0, 10.0, "s", True),
+    "tv_cell_dt": (0.0, 30.0, "s", True),
+    "standstill_gap": (0.0, 50.0, "m", False),
+    "hv_v_max": (0.0, 40.0, "m/s (gain schedule range)", True),
+    "kappa_design": (0.0, 1.0, "1/m", True),
+    "kappa_margin": (0.0, 1.0, "(kappa_bar within mu g / V^2)", True),
+    "lookahead": (0.0, 1000.0, "m", False),
+    "kappa_threshold": (0.0, 1.0, "1/m", False),
+    "spawn": (0.0, 1.0, "", False),
+    "tv_random": (0.0, 1.0, "", False),
+    "spawn_prob": (0.0, 1.0, "", False),
+    "spawn_min": (0.0, 2000.0, "m", True),
+    "spawn_max": (0.0, 2000.0, "m", True),
+    "spawn_margin": (0.0, 100.0, "m", False),
+    "spawn_decel": (0.0, 30.0, "m/s^2", True),
+    "despawn": (0.0, 5000.0, "m", True),
+    "hv_hold": (0.0, 60.0, "s", True),
+    "tv_maintain_hold": (0.0, 60.0, "s", True),
+    "brake_hold": (0.0, 60.0, "s", True),
+    "brake_light": (-30.0, 0.0, "m/s^2", False),
+    "hard_brake": (-30.0, 0.0, "m/s^2", False),
+    "lc_done_dist": (0.0, 10.0, "m", True),
+    "lc_done_angle": (0.0, 1.5, "rad", True),
+    "lc_timeout": (0.0, 1000.0, "m", True),
+}
 
 
 @pytree_dataclass
@@ -141,18 +171,13 @@ class SimParams:
     scenario: Any = None  # scenario.ScenarioParams of the scene (TV models, drivers, event, mu); None = paper
 
     def __post_init__(self):
+        # type and finiteness of every concrete field, float or array (tracers skip: params.as_real / is_concrete)
         vals = {}
         for f in dataclasses.fields(self):
             val = getattr(self, f.name)
-            if f.name in _NESTED or val is None or isinstance(val, jax.core.Tracer):
+            if f.name in _NESTED or not is_concrete(val) or (val is None and f.name in _TABLES):
                 continue
-            try:
-                a = np.asarray(val, float)
-            except (TypeError, ValueError):
-                raise ParameterError(f"SimParams.{f.name}", "a finite number (or array)", val) from None
-            if isinstance(val, (str, bool)) or not np.all(np.isfinite(a)):
-                raise ParameterError(f"SimParams.{f.name}", "finite", val)
-            vals[f.name] = a
+            vals[f.name] = as_real("SimParams", f.name, val)
         self._validate(vals)
 
     def replace(self, **kw) -> SimParams:
@@ -170,17 +195,12 @@ class SimParams:
             raise ParameterError(f"SimParams.{name}", requirement, a.item() if a.ndim == 0 else a.tolist())
 
     def _validate(self, v):
-        for name in ("hv_headway", "tv_headway", "cell_dt", "tv_cell_dt", "hv_v_max", "kappa_design",
-                     "kappa_margin", "spawn_max", "despawn", "hv_hold", "tv_maintain_hold", "brake_hold",
-                     "lane_width", "lc_done_dist", "lc_done_angle", "spawn_decel", "lc_timeout"):
-            self._need(v, name, lambda x: x > 0, "> 0")
-        self._need(v, "standstill_gap", lambda x: x >= 0, ">= 0 m")
-        self._need(v, "spawn_margin", lambda x: x >= 0, ">= 0 m")
-        self._need(v, "hv_v_max", lambda x: x <= 40.0, "<= 40 m/s (gain schedule range)")
-        self._need(v, "spawn_prob", lambda x: (x >= 0) & (x <= 1), "in [0, 1]")
+        for name, (lo, hi, unit, lo_open) in SIM_RANGES.items():
+            left = "(" if lo_open else "["
+            self._need(v, name, lambda x, lo=lo, hi=hi, o=lo_open: ((x > lo) if o else (x >= lo)) & (x <= hi),
+                       f"in {left}{lo:g}, {hi:g}] {unit}".rstrip())
         self._need(v, "spawn", lambda x: (x == 0) | (x == 1), "0 or 1")
         self._need(v, "tv_random", lambda x: (x == 0) | (x == 1), "0 or 1")
-        self._need(v, "kappa_margin", lambda x: x <= 1, "<= 1 (kappa_bar within mu g / V^2)")
         for name in ("type_probs", "tv_probs"):
             self._need(v, name, lambda x: np.all(x >= 0) & np.all(np.abs(np.sum(x, -1) - 1) < 1e-5),
                        "non-negative weights summing to 1 (make_params normalises)")

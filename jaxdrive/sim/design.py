@@ -81,13 +81,31 @@ def _type_vehicle(table, k) -> VehicleParams:
 
 
 @functools.lru_cache(maxsize=8)
-def _gain_tables(type_key, ctrl_key):
-    """ORT gain schedules (G, H) per type over GAIN_SPEEDS (tracking.design_gains, cached)."""
+def _gain_tables(type_key, ctrl_key, cf_key=None):
+    """ORT gain schedules (G, H) per type over GAIN_SPEEDS (cached): tracking.design_gains, or with ``cf_key`` a
+    tuned controller file's G(V) (interpolated, clamped) with H of eq. (33) per type, each G checked Hurwitz."""
     from jaxdrive import tracking
 
     table = dict(type_key)
     ctrl = ControllerParams(**dict(ctrl_key))
     Gs, Hs = [], []
+    if cf_key is not None:
+        from jaxdrive.tune import ControllerFile
+
+        path, speeds, G = cf_key
+        cf = ControllerFile(np.asarray(speeds), np.asarray(G), np.zeros(len(speeds)), None, path)
+        for k in range(len(TYPE_NAMES)):
+            veh = _type_vehicle(table, k)
+            Gk, Hk = cf.schedule(GAIN_SPEEDS, veh, TyreParams())
+            for g, v in zip(Gk, GAIN_SPEEDS):
+                try:
+                    tracking.check_gain(g, float(v), veh, TyreParams())
+                except ParameterError as e:
+                    raise ParameterError("controller", f"a G(V) that stabilises every vehicle type ({TYPE_NAMES[k]}"
+                                         f" at V = {v:g} m/s: {e.requirement})", path) from None
+            Gs.append(np.asarray(Gk))
+            Hs.append(np.asarray(Hk))
+        return np.stack(Gs), np.stack(Hs)
     for k in range(len(TYPE_NAMES)):
         try:
             g = tracking.design_gains(GAIN_SPEEDS, _type_vehicle(table, k), TyreParams(), ctrl)
@@ -120,31 +138,61 @@ def _path_tables(lane_width):
     return np.stack(tabs), np.asarray(lens)
 
 
+PROB_WEIGHT_MAX = 1e6  # upper bound of one spawn / TV-action weight (weights are normalised)
+
+
 def _probs(name, p, n):
-    a = np.asarray(p, float)
-    if a.shape != (n,) or not np.all(np.isfinite(a)) or np.any(a < 0) or not a.sum() > 0:
-        raise ParameterError(name, f"{n} finite non-negative weights with a positive sum", np.ravel(a).tolist())
+    req = f"{n} non-negative weights in [0, {PROB_WEIGHT_MAX:g}] with a positive sum"
+    try:
+        a = np.asarray(p)
+    except (TypeError, ValueError):
+        raise ParameterError(name, req, p) from None
+    elems = p if isinstance(p, list | tuple) else ()
+    if isinstance(p, str | bytes | bool) or a.dtype.kind not in "iuf" or any(isinstance(x, bool) for x in elems):
+        raise ParameterError(name, req, p)
+    a = a.astype(float)
+    if a.shape != (n,) or not np.all(np.isfinite(a)) or np.any(a < 0) or np.any(a > PROB_WEIGHT_MAX) \
+            or not a.sum() > 0:
+        raise ParameterError(name, req, np.ravel(a).tolist())
     return jnp.asarray(a / a.sum(), jnp.float32)
 
 
+def _controller_key(controller):
+    """Hashable cache key (path, speeds, G) of a tuned controller (a tune.ControllerFile or a file path)."""
+    if controller is None:
+        return None, None
+    from jaxdrive import tune
+
+    cf = controller if isinstance(controller, tune.ControllerFile) else tune.load_controller(controller)
+    return cf, (cf.path, tuple(float(v) for v in cf.speeds), tuple(tuple(float(x) for x in g) for g in cf.G))
+
+
 def make_params(lane_width=4.0, ctrl=None, tyre=None, types=None, type_probs=TYPE_PROBS,
-                tv_probs=traffic.TV_PROBS, **kw) -> SimParams:
+                tv_probs=traffic.TV_PROBS, controller=None, **kw) -> SimParams:
     """Validated SimParams with gain schedules and lane-change paths designed for ``lane_width`` (host).
 
-    ``types``: a TYPE_TABLE-like dict; ``type_probs`` / ``tv_probs``: weights (normalised here); any other
+    ``types``: a TYPE_TABLE-like dict; ``type_probs`` / ``tv_probs``: weights (normalised here); ``controller``:
+    a tuned controller (jaxdrive.tune.load_controller result or its file path) whose G(V) replaces the LQR
+    design in the gain tables (H by eq. (33) per type) and whose speed gain replaces ctrl's; any other
     SimParams field by keyword."""
+    from jaxdrive.errors import check_range
+    from jaxdrive.sim.config import SIM_RANGES
+
+    lo, hi, unit, _ = SIM_RANGES["lane_width"]
+    lane_width = check_range("lane_width", lane_width, lo, hi, lo_open=True)
+    cf, cf_key = _controller_key(controller)
     ctrl = ctrl or ControllerParams()
+    if cf is not None:
+        ctrl = cf.controller_params(ctrl)
     tyre = tyre or TyreParams()
     vt = vehicle_types(types)
-    if isinstance(lane_width, (str, bool)) or not np.isfinite(lane_width) or lane_width <= 0:
-        raise ParameterError("lane_width", "> 0 m", lane_width)
     names = {f.name for f in dataclasses.fields(SimParams)}
     for k in kw:
         if k not in names:
             raise ParameterError(k, "a SimParams field", kw[k])
     type_key = tuple(sorted((k, tuple(float(x) for x in v)) for k, v in (types or TYPE_TABLE).items()))
     ctrl_key = tuple((f.name, float(getattr(ctrl, f.name))) for f in dataclasses.fields(ControllerParams))
-    G, H = _gain_tables(type_key, ctrl_key)
+    G, H = _gain_tables(type_key, ctrl_key, cf_key)
     tab, lens = _path_tables(float(lane_width))
     f32 = lambda a: jnp.asarray(a, jnp.float32)
     return SimParams(ctrl=ctrl, tyre=tyre, types=vt, gains_G=f32(G), gains_H=f32(H), lc_table=f32(tab),
