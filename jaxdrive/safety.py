@@ -503,34 +503,60 @@ class _Store:
     """Chunk files parts/<phase>/chunk_NNNNNN.parquet: load when present (resume), else run and write atomically."""
 
     def __init__(self, out: Path, dist, runner, seed: int, chunk: int, resume: bool, bar=None):
+        from jaxdrive import distributed
+
         self.out, self.dist, self.runner, self.seed, self.chunk, self.resume = out, dist, runner, seed, chunk, resume
         self.bar, self.sim_wall, self.sim_scenes, self.runs, self.first = bar, 0.0, 0, 0, None
+        self.dist_mod, self.ready = distributed, set()
+
+    def _path(self, phase: str, c: int) -> Path:
+        return self.out / "parts" / phase / f"chunk_{c:06d}.parquet"
+
+    def _prefetch(self, phase: str, stream: int, proposal, c: int, limit: int):
+        """Multi-process: chunks c..c+N-1 of the phase (scenes < limit), chunk b by process b % N; barrier."""
+        d = self.dist_mod
+        n = d.process()[1]
+        block = range(c, min(c + n, -(-limit // self.chunk)))
+        for b in block:
+            if d.mine(b) and not (self.resume and self._path(phase, b).exists()):
+                self._run(phase, stream, proposal, b, min(self.chunk, limit - b * self.chunk))
+        d.barrier(f"safety-{phase}-{c}")
+        self.ready.update((phase, b) for b in block)
+
+    def _run(self, phase: str, stream: int, proposal, c: int, size: int):
+        from jaxdrive import io
+
+        t0 = time.perf_counter()
+        res = run_chunk(self.dist, proposal, self.runner, self.seed, stream, c * self.chunk, size)
+        if self.runs or self.first is not None:  # the first chunk run includes the compile
+            self.sim_wall += time.perf_counter() - t0
+            self.sim_scenes += size
+        else:
+            self.first = (time.perf_counter() - t0, size)
+        self.runs += 1
+        params, out, log_w, seeds = res
+        cols = {"scene_seed": seeds, "stream": np.full(size, stream), "index": seeds & ((1 << 28) - 1),
+                "log_w": log_w, **{f"p_{k}": v for k, v in params.items()},
+                **{f"o_{k}": v for k, v in out.items()}}
+        io.write_bytes(self._path(phase, c), _table_bytes(cols))
+        return res
 
     def throughput(self, seconds: int):
         """Scene-seconds per wall-second of the chunks run (the first excluded as compile, unless it is the only)."""
         wall, n = (self.sim_wall, self.sim_scenes) if self.sim_scenes else (self.first or (0.0, 0))
         return n * seconds / wall if wall > 0 else None
 
-    def get(self, phase: str, stream: int, proposal, c: int, size: int):
-        from jaxdrive import io
-
-        path = self.out / "parts" / phase / f"chunk_{c:06d}.parquet"
-        if self.resume and path.exists():
+    def get(self, phase: str, stream: int, proposal, c: int, size: int, limit: int):
+        """Chunk c of a phase (``limit`` = the phase's scene count, for the multi-process prefetch)."""
+        path = self._path(phase, c)
+        if self.dist_mod.process()[1] > 1:  # every process reads every chunk from the files
+            if (phase, c) not in self.ready:
+                self._prefetch(phase, stream, proposal, c, limit)
+            res = _read_part(path, self.dist)
+        elif self.resume and path.exists():
             res = _read_part(path, self.dist)
         else:
-            t0 = time.perf_counter()
-            res = run_chunk(self.dist, proposal, self.runner, self.seed, stream, c * self.chunk, size)
-            if self.runs or self.first is not None:  # the first chunk run includes the compile
-                self.sim_wall += time.perf_counter() - t0
-                self.sim_scenes += size
-            else:
-                self.first = (time.perf_counter() - t0, size)
-            self.runs += 1
-            params, out, log_w, seeds = res
-            cols = {"scene_seed": seeds, "stream": np.full(size, stream), "index": seeds & ((1 << 28) - 1),
-                    "log_w": log_w, **{f"p_{k}": v for k, v in params.items()},
-                    **{f"o_{k}": v for k, v in out.items()}}
-            io.write_bytes(path, _table_bytes(cols))
+            res = self._run(phase, stream, proposal, c, size)
         if self.bar is not None and phase == "main":
             self.bar.update(size)
         return res
@@ -594,8 +620,12 @@ def run_campaign(dist, out_dir, runner=None, policy=None, scenes: int | None = N
         diff = [k for k in (*_MANIFEST_KEYS, "policy") if io.to_jsonable(old.get(k)) != io.to_jsonable(cfg.get(k))]
         if diff:
             raise UsageError(f"--resume: {out} holds a different campaign (differs in {', '.join(diff)})")
+    from jaxdrive import distributed
+
+    distributed.barrier("safety-checked")  # every process checked --out before process 0 writes
     out.mkdir(parents=True, exist_ok=True)
-    io.write_json(man_path, {**cfg, "version": 1, "status": "running"})
+    if distributed.is_writer():
+        io.write_json(man_path, {**cfg, "version": 1, "status": "running"})
     t0 = time.perf_counter()
     total = (scenes if scenes is not None else None)
     bar = tqdm(total=total, unit="scene", desc=f"safety {dist.name}", disable=not progress, leave=False)
@@ -614,7 +644,8 @@ def run_campaign(dist, out_dir, runner=None, policy=None, scenes: int | None = N
                                                         and acc.rel_halfwidth(method) <= rel_halfwidth)):
             break
         size = min(chunk, (scenes if scenes is not None else max_scenes) - done)
-        params, o, log_w, seeds = store.get("main", 0, proposal, c, size)
+        params, o, log_w, seeds = store.get("main", 0, proposal, c, size,
+                                            scenes if scenes is not None else max_scenes)
         acc.update(params, o, log_w, seeds)
         for j in np.flatnonzero(np.asarray(o["collision"], bool))[: max(0, 100 - len(listed))]:
             listed.append({"scene_seed": int(seeds[j]), "weight": float(np.exp(log_w[j])),
@@ -625,6 +656,9 @@ def run_campaign(dist, out_dir, runner=None, policy=None, scenes: int | None = N
         c += 1
     bar.close()
     res = _result(dist, acc, method, cfg, proposal, ce_log, ce_used, listed, store, time.perf_counter() - t0)
+    res["processes"] = distributed.process()[1]
+    if not distributed.is_writer():  # the same result on every process; process 0 writes it
+        return res
     io.write_json(out / "result.json", res)
     io.write_json(man_path, {**cfg, "version": 1, "status": "done", "proposal": proposal.to_json(),
                              "ce_rounds": ce_log})
@@ -640,7 +674,7 @@ def _cross_entropy(dist, store, ce):
     log, used = [], 0
     n, chunk = ce["scenes"], store.chunk
     for r in range(1, ce["rounds"] + 1):
-        parts = [store.get(f"ce{r}", r, proposal if r > 1 else dist, c, min(chunk, n - c * chunk))
+        parts = [store.get(f"ce{r}", r, proposal if r > 1 else dist, c, min(chunk, n - c * chunk), n)
                  for c in range(-(-n // chunk))]
         used += n
         params = {k: np.concatenate([p[0][k] for p in parts]) for k in dist.names}

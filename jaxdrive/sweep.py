@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxdrive import io, mdp
+from jaxdrive import distributed, io, mdp
 from jaxdrive.errors import ParameterError, UsageError, check_int, check_range
 
 HYPER = tuple(mdp.HYPER_RANGES)  # epsilon, alpha, gamma, episode_len, init_density, kappa_period
@@ -437,9 +437,12 @@ class SweepWriter:
         self._doc = doc
 
     def start(self):
-        self.chunks.mkdir(parents=True, exist_ok=True)
-        if not (self.out / "spec.json").exists():
-            io.write_json(self.out / "spec.json", self._doc)
+        distributed.barrier("sweep-checked")  # every process checked --out before process 0 writes
+        if distributed.is_writer():
+            self.chunks.mkdir(parents=True, exist_ok=True)
+            if not (self.out / "spec.json").exists():
+                io.write_json(self.out / "spec.json", self._doc)
+        distributed.barrier("sweep-started")
 
     def chunk_path(self, group: int, chunk: int) -> Path:
         return self.chunks / f"g{group:03d}_c{chunk:06d}.npz"
@@ -575,7 +578,9 @@ def run_sweep(spec, out_dir, resume: bool = False, progress: bool = True, max_ch
     """Train and certify every learner of ``spec`` (see ``load_spec``); write DIR; return the summary dict.
 
     ``max_chunks`` stops after that many newly computed chunks without writing tables (testing hook for
-    --resume). Row order = ``itertools.product`` of the axes in the order given.
+    --resume). Row order = ``itertools.product`` of the axes in the order given. Under ``jax.distributed``
+    (``distributed.initialize``) process i computes the chunks k of the plan with k % N == i, then process 0
+    reads every chunk file and writes the tables; the others return {"complete": True, "writer": False}.
     """
     t0 = time.perf_counter()
     spec = spec if isinstance(spec, Spec) else load_spec(spec)
@@ -597,7 +602,10 @@ def run_sweep(spec, out_dir, resume: bool = False, progress: bool = True, max_ch
 
         bar = tqdm(total=spec.n_learners, unit="learner", desc="sweep", leave=False)
     parts, computed, chunk_seconds = {}, 0, []
-    for g, static, ci, idx, c in plan:
+    multi = distributed.process()[1] > 1
+    for k, (g, static, ci, idx, c) in enumerate(plan):
+        if multi and not distributed.mine(k):
+            continue
         path = writer.chunk_path(g, ci)
         res = writer.load_chunk(path, idx) if resume else None
         if res is None:
@@ -619,6 +627,18 @@ def run_sweep(spec, out_dir, resume: bool = False, progress: bool = True, max_ch
             bar.set_postfix(chunk=f"{len(parts)}/{len(plan)}")
     if bar is not None:
         bar.close()
+    if multi:  # every chunk file written: process 0 reads them all, the others are done
+        distributed.barrier("sweep-chunks")
+        if not distributed.is_writer():
+            return {"complete": True, "writer": False, "chunks_done": len(parts), "chunks": len(plan)}
+        if max_chunks is None:
+            for g, _, ci, idx, _ in plan:
+                if (g, ci) not in parts:
+                    res = writer.load_chunk(writer.chunk_path(g, ci), idx)
+                    if res is None:
+                        break
+                    res.pop("policy")
+                    parts[(g, ci)] = res
     if len(parts) < len(plan):
         return {"complete": False, "chunks_done": len(parts), "chunks": len(plan)}
     order = np.concatenate([parts[(g, ci)]["index"] for g, _, ci, _, _ in plan])
@@ -636,6 +656,7 @@ def run_sweep(spec, out_dir, resume: bool = False, progress: bool = True, max_ch
             spec, np.arange(spec.n_learners)), spec.closed_loop)
     summary = writer.write_tables(spec, res, closed)
     summary.update(complete=True, chunks=len(plan), groups=len({p[0] for p in plan}), devices=n_dev,
+                   processes=distributed.process()[1],
                    chunk_seconds=[round(t, 3) for t in chunk_seconds],
                    wall_seconds=time.perf_counter() - t0, out=str(writer.out))
     io.write_json(writer.out / "summary.json", summary)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from jaxdrive import distributed
+
 HELP = "safety campaign: collision probability and rates with 95% intervals, naive or importance sampling"
 
 
@@ -27,6 +29,7 @@ def add_arguments(p):
     p.add_argument("--ce-scenes", type=int, default=None, help="scenes per CE round (default max(chunk, 1000))")
     p.add_argument("--resume", action="store_true", help="continue an interrupted campaign in --out")
     p.add_argument("--json", action="store_true", help="print the result as one JSON line (last line of stdout)")
+    distributed.add_arguments(p)
 
 
 def run(args) -> int:
@@ -36,15 +39,20 @@ def run(args) -> int:
     from jaxdrive import io
     from jaxdrive import scenario_dist as sd
 
+    distributed.check_args(args)
+
     dist = sd.load(args.scenario_dist) if args.scenario_dist is not None else sd.preset(args.scenario)
     io.check_output_path("--out", args.out, kind="dir")
     from jaxdrive.safety import run_campaign
 
     scenes = args.scenes if args.scenes is not None or args.rel_halfwidth is not None else 1024
+    distributed.initialize(args)
     res = run_campaign(dist, args.out, policy=args.policy, scenes=scenes, rel_halfwidth=args.rel_halfwidth,
                        seconds=args.seconds, method=args.method, seed=args.seed, resume=args.resume,
                        chunk=args.chunk, max_scenes=args.max_scenes, ce_rounds=args.ce_rounds,
                        ce_scenes=args.ce_scenes, progress=True)
+    if not distributed.is_writer():  # process 0 reports
+        return 0
     p = res["collision_probability"]
     f = lambda x: "-" if x is None else f"{x:.3g}"
     print(f"{res['scenes']} scenes ({res['method']}): {res['collisions']} with an HV collision; collision "

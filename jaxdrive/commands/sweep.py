@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import sys
 
+from jaxdrive import distributed
+
 HELP = "policy sweep: train and certify many Q-learners over the axes of a JSON/TOML spec"
 
 
@@ -23,6 +25,7 @@ def add_arguments(p):
     p.add_argument("--resume", action="store_true", help="continue a killed sweep from its chunk checkpoints")
     p.add_argument("--no-figures", action="store_true", help="skip the figures")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line")
+    distributed.add_arguments(p)
 
 
 def use_host_cores():
@@ -36,11 +39,15 @@ def use_host_cores():
 
 
 def run(args) -> int:
+    distributed.check_args(args)
     use_host_cores()
     from jaxdrive import io, sweep
 
     spec = sweep.load_spec(args.spec)
+    distributed.initialize(args)
     summary = sweep.run_sweep(spec, args.out, resume=args.resume, progress=True)
+    if not distributed.is_writer():  # process 0 writes and prints
+        return 0
     if not args.no_figures:
         from jaxdrive import sweep_plots
 

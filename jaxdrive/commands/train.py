@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import sys
 
+from jaxdrive import distributed
+
 HELP = "learn a driving style (overtaking / tailgating) with batched tabular Q-learning"
 
 # hyper-parameter flags (ranges: mdp.HYPER_RANGES, shared with `jaxdrive sweep`)
@@ -35,6 +37,7 @@ def add_arguments(p):
     p.add_argument("--out", required=True, help="output directory (q.npz, config.json, metrics.json, checkpoint)")
     p.add_argument("--resume", action="store_true", help="continue from the checkpoint in --out")
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON document")
+    distributed.add_arguments(p)
 
 
 def hyper_from_args(args) -> dict:
@@ -52,6 +55,10 @@ def hyper_from_args(args) -> dict:
 def run(args) -> int:
     from jaxdrive import io, mdp
 
+    distributed.check_args(args)
+    distributed.initialize(args)
+    if not distributed.is_writer():  # one learner, replicated: process 0 trains and writes (see docs/scaling.md)
+        return 0
     res = mdp.train(args.style, steps=args.steps, envs=args.envs, seed=args.seed, bootstrap=args.bootstrap,
                     weights=args.weights, n_lanes=args.lanes, out=args.out, resume=args.resume,
                     chunk=args.chunk, progress=sys.stderr.isatty() or not args.json, **hyper_from_args(args))
