@@ -125,8 +125,10 @@ COMMANDS = {
                      files={"--weights": ".json"}, ranges={"--lanes": (2, 6), "--gamma": (0.0, 0.999)},
                      aliases={"--lanes": ("n_lanes",)}),
     "simulate": Command("simulate", ("--seconds", "1", "--scenes", "1", "--json"),
-                        kinds={"--gif": "out_file", "--png": "out_file", "--policy": "in_file", "--scenario": "text"},
-                        suffixes={"--gif": (".gif",), "--png": (".png",)}, files={"--policy": ".npz"}),
+                        kinds={"--gif": "out_file", "--png": "out_file", "--policy": "in_file", "--scenario": "text",
+                               "--controller": "in_file"},
+                        suffixes={"--gif": (".gif",), "--png": (".png",)},
+                        files={"--policy": ".npz", "--controller": ".json"}, aliases={"--fidelity": ("fidelity",)}),
     "sweep": Command("sweep", ("{tmp}/spec.json", "--out", "{tmp}/sw", "--json"),
                      kinds={"spec": "in_file", "--out": "out_dir"}, files={"spec": ".json"},
                      base_files={"spec.json": b'{"steps": 1, "envs": 1}'}),
@@ -137,17 +139,15 @@ COMMANDS = {
     "tune": Command("tune", ("{tmp}/spec.json", "--out", "{tmp}/t", "--steps", "0", "--json"),
                     kinds={"spec": "in_file", "--out": "out_dir"}, files={"spec": ".json"},
                     base_files={"spec.json": b"{}"}, ranges={"--steps": (0, 100_000)}),
-    "demo": Command("demo", ("--only", "paths", "--out", "{tmp}/demo", "--json"), kinds={"--out": "out_dir"},
-                    run_dirs={"--out": (("--resume",), {"paths/result.json": "json"})}),
+    # no run_dir family for demo: by design, --resume with a damaged or empty step result.json runs that step
+    # again (exit 0, saying so on stderr and naming the file), not exit 2; tests/test_demo_resume.py checks it.
+    "demo": Command("demo", ("--only", "paths", "--out", "{tmp}/demo", "--json"), kinds={"--out": "out_dir"}),
 }
 
 # (command, flag, family) kept out of the default suite until fixed; JAXDRIVE_FUZZ_ALL=1 runs them too.
 # Found by the surveys (JAXDRIVE_FUZZ_ALL=1) of 2026-12-15 10:50 and 11:15; see the issue-10 report.
 KNOWN_FAILING: set = {
-    ("demo", "--out", "run_dir_damaged"),  # --resume with a damaged paths/result.json starts the step again
     ("safety", "--scenario-dist", "file_damaged"),  # an unknown key: the message names the key, not the file
-    # simulate reads --policy only after building its params (> 8 s of work before the error)
-    *{("simulate", "--policy", f) for f in ("file_damaged", "file_is_dir", "file_missing")},
 }
 
 

@@ -73,6 +73,7 @@ def test_destabilising_controller_is_refused(tmp_path, capsys):
     assert "controller" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # ~40 s: compiles the rolling simulator
 def test_simulate_with_controller_runs(tmp_path, capsys):
     G, H = _heavy_q_gains()
     f = _write_controller(tmp_path / "c.json", G, H)

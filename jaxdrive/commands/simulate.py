@@ -41,9 +41,13 @@ def add_arguments(p):
 def load_q(path):
     """Validated Q table from a policy folder or file (jaxdrive.mdp.load_policy)."""
     from jaxdrive import mdp
+    from jaxdrive.errors import ParameterError
     from jaxdrive.sim import check_q
 
-    return check_q(mdp.load_policy(path))
+    try:
+        return check_q(mdp.load_policy(path))
+    except ParameterError as e:  # name the flag and the file, not check_q's argument
+        raise ParameterError("policy", f"a file holding a Q table {e.requirement} ({str(path)!r})", e.value) from None
 
 
 SEED_MAX = 2**31 - 1  # seeds become int32 PRNG keys; seed + scenes - 1 must fit
