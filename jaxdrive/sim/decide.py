@@ -160,7 +160,7 @@ def decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimCo
         hold = jnp.where((i != HV) & (a == MAINTAIN), params.tv_maintain_hold, params.hv_hold)
         hold = jnp.where(a == BRAKE, params.brake_hold, hold)
         tgt = lane_i + jnp.where(a == LEFT, -1, jnp.where(a == RIGHT, 1, 0))
-        lc_k = scen.path_index(vi, params)
+        lc_k = scen.path_index(vi, params) if params.scenario is None else scen.tv_path_index(i, vi, params)
         upd = lambda name, val: c[name].at[i].set(jnp.where(decide_i, val, c[name][i]))
         c["maneuver"] = upd("maneuver", a)
         c["v_set"] = upd("v_set", v_set)

@@ -41,6 +41,7 @@ EV_NONE, EV_CUT_IN, EV_HARD_BRAKE, EV_JAM = range(4)
 HOLD = 1.0e6  # maneuver timer of an event vehicle [s]: busy, it takes no decision of its own
 PLACE_MARGIN = 2.0  # clearance of a placed event vehicle beyond body contact [m]
 V0_SPREAD = 0.1  # per-driver uniform spread of the desired speed around the scene's value [choice]
+IDM_LC_KAPPA = 0.4  # kappa_bar scale of IDM / MOBIL lane-change paths (tv_path_index) [choice]
 SLOT_STREAM = 0x5CE7E  # fold_in constant of the per-slot model / driver draws (decisions use 0..n-1)
 
 
@@ -175,13 +176,22 @@ def mu_g(params: SimParams):
     return tire.peak_mu(params.tyre) * GRAVITY
 
 
-def path_index(v, params: SimParams):
-    """Lane-change path of a vehicle at speed v: kappa_bar = min(kappa_design, margin mu* g / V^2) on LC_KAPPAS."""
-    kbar = jnp.minimum(params.kappa_design, params.kappa_margin * mu_g(params) / jnp.maximum(v, 1.0) ** 2)
+def path_index(v, params: SimParams, scale=1.0):
+    """Lane-change path of a vehicle at speed v: kappa_bar = scale min(kappa_design, margin mu* g / V^2) on
+    LC_KAPPAS."""
+    kbar = scale * jnp.minimum(params.kappa_design, params.kappa_margin * mu_g(params) / jnp.maximum(v, 1.0) ** 2)
     return jnp.clip(jnp.sum(params.lc_kappa <= kbar) - 1, 0, params.lc_kappa.shape[0] - 1).astype(jnp.int32)
 
 
 # ----------------------------------------------------------------------------------------- IDM + MOBIL
+
+def tv_path_index(i, v, params: SimParams):
+    """Lane-change path of slot i: path_index, kappa_bar scaled by IDM_LC_KAPPA for IDM / AGGRESSIVE slots.
+    The HV's paths (kappa_design) track badly on a 12 m truck: it overshoots the target lane by up to a lane
+    width into vehicles that never saw it (highway-idm: 22 TV-TV collisions in 1024 x 60 s, all trucks)."""
+    scale = jnp.where(params.scenario.model[i] == CELL, 1.0, IDM_LC_KAPPA)
+    return path_index(v, params, scale)
+
 
 def lane_neighbours(i, s, v, length, lanes, valid, lane):
     """((gap, speed) of the nearest vehicle ahead, (gap, speed) behind) of vehicle i in ``lane`` (vehicles
@@ -224,7 +234,8 @@ def accel(a_cmd, vx, v_lead, gap, has_leader, t, state, params: SimParams):
     N = vx.shape[0]
     ev = state.event
     is_ev = ev.active & (jnp.arange(N) == ev.slot)
-    a_idm = idm.idm_accel(vx, v_lead, jnp.where(has_leader, gap, jnp.inf), scn.driver)
+    drv = scn.driver._replace(v0=jnp.minimum(scn.driver.v0, params.types.v_max[state.vtype]))  # type's top speed
+    a_idm = idm.idm_accel(vx, v_lead, jnp.where(has_leader, gap, jnp.inf), drv)
     a = jnp.where((scn.model != CELL) & ~is_ev, a_idm, a_cmd)
     kind = scn.values.event
     ek = jnp.where(kind == EV_HARD_BRAKE, idm.HARD_BRAKE, jnp.where(kind == EV_JAM, idm.SLOW, idm.NO_EVENT))
