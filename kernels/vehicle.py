@@ -20,7 +20,8 @@ Fidelity ladder (static ``mode``), SPEC.md §3:
 Braking (static ``brakes``): "rear" (default, the paper's model: the rear wheel alone, eq. (30) bounds) or
 "both": a braking command T_R < 0 is a total brake force f = T_R/(R_w + I_w/(m R_w)) split front/rear by
 VehicleParams.brake_front, each axle held at its friction limit mu* f_z (ideal ABS) with longitudinal load
-transfer, so decelerations up to mu* g are reachable (mu* = D mu_scale, tire.peak_mu); a straight-line limit
+transfer and the surplus of a saturated axle moved to the other (EBD, brake_split), so every deceleration up
+to mu* g is reached as commanded (mu* = D mu_scale, tire.peak_mu); a straight-line limit
 (lateral slip does not reduce it, unlike eq. (30)). Driving (T_R >= 0) is rear-wheel drive in both. In "full"
 mode the front axle force is the ABS-ideal one (no front wheel state) and the rear brake torque is held below
 ABS_MARGIN of the peak force.
@@ -134,18 +135,16 @@ def _lateral_force(s_y, f_z, tyre, beyond_peak, s_star):
 def brake_split(f_cmd, vehicle, mu, load_transfer=True):
     """Both-axle braking of a total brake force command f_cmd < 0: (f_Fx, f_Rx, F = f_Fx + f_Rx).
 
-    Front / rear shares brake_front f_cmd, (1 - brake_front) f_cmd, each held at its friction limit
-    -mu f_z (ideal ABS), loads with longitudinal transfer f_Fz = (m g l_r - h F)/L, f_Rz = (m g l_f + h F)/L
-    (eq. (27) with the total force). F solves F = max(phi f, -mu f_Fz(F)) + max((1-phi) f, -mu f_Rz(F)); with
-    slopes mu h / L < 1 that fixed point is the largest of the four per-case solutions. |F| <= mu m g.
-    Domain: f_cmd <= 0, mu in (0, 2], h mu < L (VehicleParams checks it)."""
+    Ideal ABS with electronic brake-force distribution: the total F = max(f_cmd, -mu m g) is split
+    brake_front F, (1 - brake_front) F, and an axle's share beyond its friction limit -mu f_z goes to the
+    other axle, loads with longitudinal transfer f_Fz = (m g l_r - h F)/L, f_Rz = (m g l_f + h F)/L (eq. (27)
+    with the total force). The limits sum to mu m g >= |F|, so |F| = min(|f_cmd|, mu m g) is always reached:
+    f_Fx = clip(phi F, -mu f_Fz, F + mu f_Rz). Domain: f_cmd <= 0, mu in (0, 2], h mu < L."""
     phi, m_g, L = vehicle.brake_front, vehicle.mass * vehicle.gravity, vehicle.wheelbase
-    k = mu * vehicle.cg_height / L if load_transfer else 0.0 * mu
-    f_front, f_rear = phi * f_cmd, (1.0 - phi) * f_cmd
-    F = jnp.maximum(jnp.maximum(f_cmd, (f_rear - mu * m_g * vehicle.lr / L) / (1.0 - k)),
-                    jnp.maximum((f_front - mu * m_g * vehicle.lf / L) / (1.0 + k), -mu * m_g))
+    F = jnp.maximum(f_cmd, -mu * m_g)
     f_fz = (m_g * vehicle.lr - vehicle.cg_height * F) / L if load_transfer else vehicle.fz_front + 0.0 * F
-    f_fx = jnp.maximum(f_front, -mu * f_fz)
+    f_rz = m_g - f_fz
+    f_fx = jnp.minimum(jnp.maximum(phi * F, -mu * f_fz), F + mu * f_rz)
     return f_fx, F - f_fx, F
 
 

@@ -11,7 +11,7 @@ from jaxdrive.kernels import vehicle as veh
 from jaxdrive import road as rd
 from jaxdrive import scenarios, sim
 from jaxdrive.errors import ParameterError
-from jaxdrive.params import GRAVITY, VehicleParams
+from jaxdrive.params import GRAVITY
 from jaxdrive.sim import scenario as scen
 
 N = 4
@@ -36,23 +36,11 @@ def _run(setup, entries, batch, seconds, brakes="both", mode="rolling", n=None):
     return st, jax.tree.map(np.asarray, rec)
 
 
-PHI = VehicleParams().brake_front
-
-
-def split_decel(mu, phi=PHI, lf=1.5, lr=0.9, h=0.5, g=GRAVITY):
-    """Deceleration of a friction-limited stop with a fixed front share phi of the brake force, each axle
-    at most mu x its load, loads with longitudinal transfer (fixed-point iteration; sedan geometry)."""
-    L, a_c, a = lf + lr, mu * g, mu * g
-    for _ in range(200):
-        a = min(phi * a_c, mu * (g * lr + h * a) / L) + min((1 - phi) * a_c, mu * (g * lf - h * a) / L)
-    return a
-
-
 def test_hard_brake_stopping_distance_per_scene_mu_no_reversing(setup):
     # HV in lane 2, its leader 60 m ahead; the leader brakes at the friction limit at t = 1 s.
-    # Two scenes, mu 0.9 and 0.4, one compile: stopping distance v^2 / (2 a) within 10%, a the decel of the
-    # fixed brake split (split_decel: 0.89 mu g at 0.9, 0.79 mu g at 0.4 for Table II's rear-biased CG); no
-    # reaction time (the command acts from the firing block on); it stays stopped (no reversing).
+    # Two scenes, mu 0.9 and 0.4, one compile: stopping distance within 10% of v^2 / (2 mu g) + reaction
+    # distance v t_r, t_r = 0 (the command acts from the firing block on: both-axle ABS + EBD reaches mu g);
+    # it stays stopped (no reversing).
     v0 = 20.0
     entries = [(50.0, 2, v0, 0), (110.0, 2, v0, 0)]
     batch = {"mu": np.array([0.9, 0.4]), "event": np.array(["hard_brake"] * 2, object),
@@ -65,9 +53,10 @@ def test_hard_brake_stopping_distance_per_scene_mu_no_reversing(setup):
         stop = int(np.argmax(v < 0.05))
         assert stop > k0
         dist = s[-1] - s[k0]
-        expect = v0**2 / (2 * split_decel(mu))
-        print("stopping distance", mu, float(dist), expect, v0**2 / (2 * mu * GRAVITY))
-        assert dist > v0**2 / (2 * mu * GRAVITY)  # never shorter than the friction limit allows
+        t_react = 0.0
+        expect = v0 * t_react + v0**2 / (2 * mu * GRAVITY)
+        print("stopping distance", mu, float(dist), expect)
+        assert dist > 0.98 * expect  # never (beyond discretisation) shorter than the friction limit allows
         assert abs(dist - expect) < 0.1 * expect, (mu, dist, expect)
         assert v.min() >= -1e-3 and np.all(np.diff(s[stop:]) > -1e-3)  # stopped, never backwards
         assert abs(float(st.event.decel[b]) - mu * GRAVITY) < 1e-3

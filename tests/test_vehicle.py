@@ -404,31 +404,35 @@ def test_default_path_is_the_rear_only_option_and_mu_scale_one_is_the_paper_tyre
                                np.asarray(_roll(x0, up, 0.005, VEH, TYRE, mode="rolling")), rtol=1e-6, atol=1e-6)
 
 
-def _np_brake_fixed_point(f_cmd, mu, veh, phi, iters=200):
-    """Brute force: iterate F <- max(phi f, -mu f_Fz(F)) + max((1 - phi) f, -mu f_Rz(F))."""
+def _np_brake_brute(f_cmd, mu, veh, phi, n=20001):
+    """Brute force: the total |F| = min(|f_cmd|, mu m g) (loads from F, eq. (27)) and, on a grid of front
+    forces within both axles' friction limits, the one closest to the nominal share phi F."""
     m_g, L, h = veh.mass * veh.gravity, veh.wheelbase, veh.cg_height
-    F = 0.0
-    for _ in range(iters):
-        f_fz, f_rz = (m_g * veh.lr - h * F) / L, (m_g * veh.lf + h * F) / L
-        F = max(phi * f_cmd, -mu * f_fz) + max((1 - phi) * f_cmd, -mu * f_rz)
-    return F
+    F = max(f_cmd, -mu * m_g)
+    f_fz, f_rz = (m_g * veh.lr - h * F) / L, (m_g * veh.lf + h * F) / L
+    grid, tol = np.linspace(F, 0.0, n), abs(F) / (n - 1)
+    ok = (grid >= -mu * f_fz - tol) & (F - grid >= -mu * f_rz - tol)
+    cand = grid[ok]
+    return F, cand[np.argmin(np.abs(cand - phi * F))], tol
 
 
 @pytest.mark.parametrize("phi", [0.0, 0.3, 0.65, 1.0])
 @pytest.mark.parametrize("mu", [0.2, 0.9, 1.4])
-def test_brake_split_is_the_fixed_point_and_capped_at_mu_m_g(phi, mu):
+def test_brake_split_reaches_the_command_up_to_mu_m_g_each_axle_within_its_limit(phi, mu):
+    # ideal ABS + EBD: the commanded force is reached up to mu m g whatever the nominal split; each axle stays
+    # within mu x its load (with transfer); the front share is the feasible one nearest brake_front
     with jax.enable_x64(True):
         veh = VEH.replace(brake_front=phi)
+        m_g, L, h = veh.mass * G, veh.wheelbase, veh.cg_height
         for f_cmd in (-100.0, -2000.0, -5000.0, -9000.0, -1e6):
             f_fx, f_rx, F = (float(x) for x in V.brake_split(jnp.asarray(f_cmd), veh, mu))
-            assert F == pytest.approx(_np_brake_fixed_point(f_cmd, mu, veh, phi), rel=1e-9, abs=1e-9)
+            F_b, f_fx_b, step = _np_brake_brute(f_cmd, mu, veh, phi)
+            assert F == pytest.approx(F_b, rel=1e-12)
+            assert f_fx == pytest.approx(f_fx_b, abs=2 * step + 1e-9)
             assert f_fx + f_rx == pytest.approx(F, rel=1e-12)
-            assert -mu * veh.mass * G * (1 + 1e-12) <= F <= 0.0
-        F_max = float(V.brake_split(jnp.asarray(-1e6), veh, mu)[2])
-        if 0 < phi < 1:  # both axles braked: a strong enough command reaches mu m g (ideal ABS on both axles)
-            assert F_max == pytest.approx(-mu * veh.mass * G)
-        else:  # one axle only: its own share of the load
-            assert F_max > -0.9 * mu * veh.mass * G
+            f_fz, f_rz = (m_g * veh.lr - h * F) / L, (m_g * veh.lf + h * F) / L
+            assert f_fx >= -mu * f_fz * (1 + 1e-9) and f_rx >= -mu * f_rz * (1 + 1e-9)
+        assert float(V.brake_split(jnp.asarray(-1e6), veh, mu)[2]) == pytest.approx(-mu * m_g)
 
 
 def test_road_friction_scales_tyre_and_controller_bounds():
