@@ -66,8 +66,7 @@ def initialize(args) -> tuple[int, int]:
     import jax
 
     _native_stdout_to_stderr()
-    if jax.config.jax_platforms in (None, "", "cpu") or "cpu" in str(jax.config.jax_platforms):
-        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU devices' collectives (GPUs: NCCL)
     try:
         jax.distributed.initialize(**(kw or {}))
     except (RuntimeError, ValueError) as e:

@@ -131,7 +131,7 @@ def test_sweep_two_processes_bit_identical(tmp_path):
     assert sorted(p.name for p in (d2 / "chunks").iterdir()) == ["g000_c000000.npz", "g000_c000001.npz"]
     s2 = json.loads(r2[0][1].strip().splitlines()[-1])
     assert s2["processes"] == 2 and s2["n_learners"] == 4 and s2["complete"]
-    assert "{" not in r2[1][1]  # process 1 prints no result
+    assert r2[1][1] == ""  # process 1 prints nothing on stdout
     # a learner's row is its own: chunk 1 (learners 2, 3) written by process 1 holds seed 0/1 at alpha 0.75
     res = table(d2 / "results.parquet")
     assert res["alpha"] == [0.5, 0.5, 0.75, 0.75] and res["seed"] == [0, 1, 0, 1]
