@@ -112,12 +112,17 @@ def enable_compilation_cache():
         os.makedirs(path, exist_ok=True)
     except OSError:  # an unwritable home: run without the cache rather than fail
         return None
-    import jax
+    # through the environment, so jax is not imported here (commands set XLA_FLAGS before their import)
+    settings = {"jax_compilation_cache_dir": (path, str), "jax_persistent_cache_min_compile_time_secs": ("0.5", float),
+                "jax_persistent_cache_min_entry_size_bytes": ("0", int)}
+    for k, (v, _) in settings.items():
+        os.environ.setdefault(k.upper(), v)
+    if "jax" in sys.modules:  # already imported (an in-process call): set the live config too
+        import jax
 
-    jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    return path
+        for k, (_, conv) in settings.items():
+            jax.config.update(k, conv(os.environ[k.upper()]))
+    return os.environ["JAX_COMPILATION_CACHE_DIR"]
 
 
 def main(argv=None) -> int:
