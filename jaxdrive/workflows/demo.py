@@ -5,7 +5,7 @@
 Append a step with ``register(Step(...))``; functions are given as ``"module:attribute"`` strings (imported
 only when the step runs or renders) or as callables. Each step's result is written atomically to
 out/<name>/result.json; ``resume=True`` skips steps whose result.json holds a JSON object and re-runs a step
-whose result.json is empty or corrupt (saying so on stderr, naming the file).
+whose result.json is empty, ``{}`` or corrupt (saying so on stderr, naming the file).
 """
 
 from __future__ import annotations
@@ -91,7 +91,7 @@ def read_result(path: Path):
         res = json.loads(Path(path).read_text())
     except (OSError, UnicodeDecodeError, ValueError):
         return None
-    return res if isinstance(res, dict) else None
+    return res if isinstance(res, dict) and res else None  # an empty {} is not a finished step
 
 
 def run_demo(out_dir, quick=False, only=None, resume=False, log=None) -> dict:
