@@ -426,7 +426,10 @@ def load(path) -> ScenarioDist:
             raise UsageError(f"--scenario-dist: {path} must be a .json or .toml file")
     except (ValueError, UnicodeDecodeError) as e:  # JSONDecodeError, TOMLDecodeError
         raise UsageError(f"--scenario-dist: {path} is not valid {path.suffix[1:].upper()}: {e}") from None
-    return from_dict(d, str(path))
+    try:
+        return from_dict(d, str(path))
+    except ParameterError as e:  # name the file as well as the key
+        raise ParameterError(e.name, f"{e.requirement} (in --scenario-dist {path})", e.value) from None
 
 
 PRESET_DIR = Path(__file__).resolve().parent / "scenario_presets"

@@ -146,9 +146,7 @@ COMMANDS = {
 
 # (command, flag, family) kept out of the default suite until fixed; JAXDRIVE_FUZZ_ALL=1 runs them too.
 # Found by the surveys (JAXDRIVE_FUZZ_ALL=1) of 2026-12-15 10:50 and 11:15; see the issue-10 report.
-KNOWN_FAILING: set = {
-    ("safety", "--scenario-dist", "file_damaged"),  # an unknown key: the message names the key, not the file
-}
+KNOWN_FAILING: set = set()  # every family passes; add (command, flag, family) here only while a fix is pending
 
 
 # ---------------------------------------------------------------------------------------------- value families
