@@ -194,8 +194,8 @@ def tv_path_index(i, v, params: SimParams):
 
 
 def lane_neighbours(i, s, v, length, lanes, valid, lane):
-    """((gap, speed) of the nearest vehicle ahead, (gap, speed) behind) of vehicle i in ``lane`` (vehicles
-    occupying it: any of their lane set); gap = inf when there is none (kernels.idm convention)."""
+    """((gap, speed) of the nearest vehicle ahead, (gap, speed) behind, slot behind) of vehicle i in ``lane``
+    (vehicles occupying it: any of their lane set); gap = inf when there is none (kernels.idm convention)."""
     N = s.shape[0]
     inl = jnp.any(lanes == lane, -1) & valid & (jnp.arange(N) != i)
     ds = s - s[i]
@@ -204,7 +204,7 @@ def lane_neighbours(i, s, v, length, lanes, valid, lane):
     jb = jnp.argmax(jnp.where(behind, ds, -jnp.inf))
     g_a = jnp.where(jnp.any(ahead), ds[ja] - 0.5 * (length[i] + length[ja]), jnp.inf)
     g_b = jnp.where(jnp.any(behind), -ds[jb] - 0.5 * (length[i] + length[jb]), jnp.inf)
-    return (g_a, v[ja]), (g_b, v[jb])
+    return (g_a, v[ja]), (g_b, v[jb]), jb
 
 
 def tv_action(i, a_cell, safe, s, v, length, lanes, valid, lane, n_lanes: int, params: SimParams):
@@ -213,11 +213,13 @@ def tv_action(i, a_cell, safe, s, v, length, lanes, valid, lane, n_lanes: int, p
     cells' veto allows, else maintain."""
     scn = params.scenario
     p = jax.tree.map(lambda a: a[i], scn.driver)
-    lead, old_follow = lane_neighbours(i, s, v, length, lanes, valid, lane)
+    lead, old_follow, j_of = lane_neighbours(i, s, v, length, lanes, valid, lane)
+    drv = lambda j: jax.tree.map(lambda a: a[j], scn.driver)
 
-    def side(dl, act):
-        new_lead, new_follow = lane_neighbours(i, s, v, length, lanes, valid, lane + dl)
-        m = idm.mobil_decision(v[i], lead, new_lead, new_follow, old_follow, p, length=length[i])
+    def side(dl, act):  # followers judged with their own IDM parameters (safety: the new follower's decel)
+        new_lead, new_follow, j_nf = lane_neighbours(i, s, v, length, lanes, valid, lane + dl)
+        m = idm.mobil_decision(v[i], lead, new_lead, new_follow, old_follow, p, p_new_follow=drv(j_nf),
+                               p_old_follow=drv(j_of), length=length[i])
         ok = m.change & safe[act] & (lane + dl >= 0) & (lane + dl < n_lanes)
         return ok, jnp.where(ok, m.incentive, -jnp.inf)
 
