@@ -440,7 +440,7 @@ def demo_gifs(out_dir, quick: bool) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     res = {}
     for name in ("highway-idm", "cut-in", "hard-brake", "wet", "jam"):
-        secs = 15 if quick else 40
+        secs = 15 if quick else 20
         dist = _early_event(name)
         st, rec, values, dist, sc = preset_run(dist, 1, secs, seed=0, record=True)
         r0 = jax.tree.map(lambda a: np.asarray(a[0]), rec)
