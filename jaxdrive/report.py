@@ -131,12 +131,12 @@ def sweep_section(res):
 
 
 def ppo_section(res):
-    return [f"PPO (purejaxrl-style, one jitted `lax.scan`, gymnax API only) on `GridEnv` ({res.get('style')}, "
-            f"{res.get('n_lanes')} lanes): greedy mean return {_fmt(res.get('eval_return_ppo'))} vs "
-            f"{_fmt(res.get('eval_return_exact'))} for the exact policy (`jaxdrive solve`) on the same "
-            f"{res.get('eval_episodes')} evaluation episodes (ratio {_fmt(res.get('ratio_to_exact'), 3)}); "
-            f"always-maintain baseline {_fmt(res.get('eval_return_maintain'))}; "
-            f"training {_fmt(res.get('train_seconds'), 3)} s.", ""]
+    return [f"PPO (purejaxrl-style, one jitted `lax.scan`, gymnax API only) on `GridEnv`, "
+            f"{_fmt(res.get('timesteps'))} environment steps in {_fmt(res.get('train_seconds'), 3)} s: greedy mean "
+            f"return {_fmt(res.get('eval_return_ppo'))} against {_fmt(res.get('eval_return_exact'))} for the exact "
+            f"policy (`jaxdrive solve`) on the same evaluation episodes (ratio {_fmt(res.get('ratio_to_exact'), 3)}; "
+            "the exact policy is optimal for γ = 0.5 on the expected-state model, PPO maximises the undiscounted "
+            "return). Details: ppo.json.", ""]
 
 
 def tune_section(res):
