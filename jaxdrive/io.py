@@ -123,3 +123,17 @@ def check_output_path(name: str, path, kind: str = "file", suffixes=None):
     except OSError as e:
         raise UsageError(f"{name}: {str(p)!r} cannot be used: {e.strerror or e}") from None
     return p
+
+
+def read_json_object(path, what: str) -> dict:
+    """A JSON object read from ``path``, or a UsageError that names ``what`` (the flag) and the file."""
+    from jaxdrive.errors import UsageError
+
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:  # ValueError covers JSONDecodeError and UnicodeDecodeError
+        raise UsageError(f"{what}: cannot read {str(path)!r} ({type(e).__name__}: {e})") from None
+    if not isinstance(doc, dict):
+        raise UsageError(f"{what}: {str(path)!r} is not a JSON object")
+    return doc

@@ -301,14 +301,7 @@ def read_checkpoint(path, envs) -> dict:
 
 def read_run_config(path) -> dict:
     """config.json of a run folder (a dict), or a UsageError naming the file."""
-    path = Path(path)
-    try:
-        doc = json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise UsageError(f"--resume: cannot read {str(path)!r} ({type(e).__name__}: {e})") from None
-    if not isinstance(doc, dict):
-        raise UsageError(f"--resume: {str(path)!r} is not a JSON object")
-    return doc
+    return io.read_json_object(path, "--resume")
 
 
 def _arrays_to_state(d):

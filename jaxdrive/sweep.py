@@ -426,10 +426,7 @@ class SweepWriter:
         if resume:
             if not spec_file.exists():
                 raise UsageError(f"--resume: no spec.json in {str(self.out)!r} (nothing to resume)")
-            try:
-                old = json.loads(spec_file.read_text())
-            except (OSError, ValueError) as e:
-                raise UsageError(f"--resume: cannot read {str(spec_file)!r} ({e})") from None
+            old = io.read_json_object(spec_file, "--resume")
             if old != json.loads(json.dumps(doc)):
                 raise UsageError(f"--resume: {str(spec_file)!r} holds a different sweep spec")
         elif spec_file.exists() or self.chunks.exists():

@@ -973,11 +973,8 @@ def tune(spec: TuneSpec | None = None, out=None, *, resume=False, steps=None, pr
     if resume:
         if not cfg_path.is_file():
             raise UsageError(f"--resume: {str(cfg_path)!r} not found (nothing to resume)")
-        try:
-            old = json.loads(cfg_path.read_text())
-        except (ValueError, UnicodeDecodeError) as e:
-            raise UsageError(f"--resume: {str(cfg_path)!r} is damaged ({e})") from None
-        if not isinstance(old, dict) or {k: v for k, v in old.items() if k != "steps"} != \
+        old = io.read_json_object(cfg_path, "--resume")
+        if {k: v for k, v in old.items() if k != "steps"} != \
                 {k: v for k, v in spec_d.items() if k != "steps"}:
             raise UsageError(f"--resume: {str(cfg_path)!r} holds a different spec than the one given")
     elif ck_path.exists():
