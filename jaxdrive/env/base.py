@@ -15,6 +15,7 @@ limits. Adapters that must show the episode's last observation (gymnasium) call 
 
 from __future__ import annotations
 
+import abc
 from typing import Any, NamedTuple
 
 import jax
@@ -53,16 +54,17 @@ class Box(NamedTuple):
         return x.shape == tuple(self.shape) and bool(np.all((x >= self.low) & (x <= self.high)))
 
 
-class Environment:
-    """Functional environment base class (gymnax ``Environment``)."""
+class Environment(abc.ABC):
+    """Functional environment base class (gymnax ``Environment``); subclasses define the abstract methods."""
 
+    @abc.abstractmethod
     def static_key(self) -> tuple:
         """Hashable static configuration (same key ⇒ same compiled functions)."""
-        raise NotImplementedError
 
     @property
+    @abc.abstractmethod
     def default_params(self):
-        raise NotImplementedError
+        """The environment's default (traced) params."""
 
     @property
     def name(self) -> str:
@@ -72,24 +74,28 @@ class Environment:
     def num_actions(self) -> int:
         return self.action_space(self.default_params).n
 
+    @abc.abstractmethod
     def reset_env(self, key, params):
-        raise NotImplementedError
+        """(obs, state) of a new episode."""
 
     def get_obs(self, state, params):
         """Observation of ``state`` (optional; when defined, ``step_env``'s obs must equal it)."""
-        raise NotImplementedError
+        raise TypeError(f"{type(self).__name__} defines no get_obs")
 
     def has_get_obs(self) -> bool:
         return type(self).get_obs is not Environment.get_obs
 
+    @abc.abstractmethod
     def step_env(self, key, state, action, params):
-        raise NotImplementedError
+        """(obs, state, reward, terminated, info) of one step without auto-reset."""
 
+    @abc.abstractmethod
     def observation_space(self, params) -> Box:
-        raise NotImplementedError
+        """Observation space (finite bounds)."""
 
+    @abc.abstractmethod
     def action_space(self, params) -> Discrete:
-        raise NotImplementedError
+        """Action space."""
 
     def reset(self, key, params=None):
         """(obs, state) of a new episode."""
