@@ -94,7 +94,11 @@ class SimEnv(Environment):
     def action_space(self, params=None) -> Discrete:
         return Discrete(T.N_ACTIONS)
 
-    def get_obs(self, st, params: SimEnvParams):
+    def get_obs(self, es: SimEnvState, params: SimEnvParams):
+        """Observation of an env state (the gymnax contract: the base's auto-reset observes the selected state)."""
+        return self._observe(es.sim, params)
+
+    def _observe(self, st, params: SimEnvParams):
         from jaxdrive import sim
 
         bits, kappa, lane, _ = sim.hv_view(st, params.sim, params.road)
@@ -106,7 +110,7 @@ class SimEnv(Environment):
         from jaxdrive import sim
 
         st = sim.init_state(self.scenario.make_scene(key), params.sim, params.road)
-        return self.get_obs(st, params), SimEnvState(st, jnp.int32(0))
+        return self._observe(st, params), SimEnvState(st, jnp.int32(0))
 
     def step_env(self, key, es: SimEnvState, action, params: SimEnvParams):
         from jaxdrive import sim
@@ -125,7 +129,7 @@ class SimEnv(Environment):
         terminated = hits > 0
         info = {"truncated": ~terminated & (step >= params.max_steps), "accident": bad, "executed_action": executed,
                 "hv_collisions": hits, "state_index": st.hv_index, "speed": st.x[sim.HV, 0]}
-        return self.get_obs(st, params), SimEnvState(st, step), r.astype(jnp.float32), terminated, info
+        return self._observe(st, params), SimEnvState(st, step), r.astype(jnp.float32), terminated, info
 
     # ---------------------------------------------------------------------------------------- rendering
 
