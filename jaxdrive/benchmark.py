@@ -25,8 +25,19 @@ def block(x):
 
 def time_call(fn, *args, repeats=3, min_time=0.0, warmup=1):
     """Best wall time of ``fn(*args)`` over repeats, after ``warmup`` untimed calls (compile excluded)."""
+    return time_and_compile(fn, *args, repeats=repeats, min_time=min_time, warmup=warmup)[0]
+
+
+def time_and_compile(fn, *args, repeats=3, min_time=0.0, warmup=1):
+    """(best wall time, compile seconds) of ``fn(*args)``: compile = first call minus the best call (>= 0).
+
+    ``warmup`` untimed calls come first; the first of them carries the trace + compile (compile None when
+    ``warmup`` is 0: an AOT-compiled ``fn`` whose compile the caller timed)."""
+    first = None
     for _ in range(warmup):
+        t0 = time.perf_counter()
         block(fn(*args))
+        first = time.perf_counter() - t0 if first is None else first
     best = float("inf")
     total = 0.0
     n = 0
@@ -37,11 +48,15 @@ def time_call(fn, *args, repeats=3, min_time=0.0, warmup=1):
         best = min(best, dt)
         total += dt
         n += 1
-    return best
+    return best, (None if first is None else max(first - best, 0.0))
 
 
-def result(impl: str, n: int, per_s: float, **extra) -> dict:
-    return {"impl": impl, "n": int(n), "per_s": float(per_s), "peak_rss_mb": round(peak_rss_mb(), 1), **extra}
+def result(impl: str, n: int, per_s: float, compile_s=None, **extra) -> dict:
+    """One results row; ``compile_s`` (trace + XLA compile, user time) is its own column, None where nothing
+    compiles (NumPy / Python baselines, peers)."""
+    c = None if compile_s is None else round(float(compile_s), 2)
+    return {"impl": impl, "n": int(n), "per_s": float(per_s), "peak_rss_mb": round(peak_rss_mb(), 1),
+            "compile_s": c, **extra}
 
 
 def device_info() -> dict:
@@ -59,9 +74,11 @@ def device_info() -> dict:
 def emit(metric: str, results: list[dict], as_json: bool, **keys):
     """Print a human table, then (with --json) one JSON line: issue keys + metric + results."""
     for r in results:
-        extra = {k: v for k, v in r.items() if k not in ("impl", "n", "per_s", "peak_rss_mb")}
+        extra = {k: v for k, v in r.items() if k not in ("impl", "n", "per_s", "peak_rss_mb", "compile_s")}
         tail = " ".join(f"{k}={v}" for k, v in extra.items())
-        print(f"{r['impl']:>12}  n={r['n']:<8d} {r['per_s']:14.4g} {metric}/s  rss={r['peak_rss_mb']}MB {tail}",
+        comp = "-" if r.get("compile_s") is None else f"{r['compile_s']:.2f}s"
+        print(f"{r['impl']:>12}  n={r['n']:<8d} {r['per_s']:14.4g} {metric}/s  compile={comp:>7} "
+              f"rss={r['peak_rss_mb']}MB {tail}",
               file=sys.stderr if as_json else sys.stdout)
     line = {**keys, "metric": metric, "results": results, "device": device_info()}
     if as_json:

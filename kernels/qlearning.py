@@ -80,7 +80,7 @@ def rollout_step(tables, env: EnvState, seed, step, params, n_lanes: int, bootst
     (``train_steps_batched``).
     """
     v_tab, g_tab = tables
-    words = T.rand_words(seed, step, T.n_words(n_lanes))
+    words = T.rand_word_list(seed, step, T.n_words(n_lanes))
     kappa = T.kappa_mode(env.t, env.phase, params.kappa_period)
     fam = T.family(env.lane, n_lanes)
     b = T.neighbour_bits(env.occ, env.lane, n_lanes)
@@ -112,12 +112,14 @@ def combine_updates(q, sa, target, alpha):
 
 
 def _target_sums(sa, target):
-    """(N_SA, 2) float32 (sum of targets, visitor count) per (κ,s,a): one scatter-add of pairs.
+    """(N_SA, 2) float32 (sum of targets, visitor count) per (κ,s,a): two scatter-adds of (N,) columns (a
+    scatter of (N, 2) pairs made XLA:CPU build the targets interleaved, element by element).
 
     Counts are exact in float32 up to 2**24 visitors per step.
     """
-    pairs = jnp.stack([jnp.asarray(target, jnp.float32), jnp.ones(jnp.shape(target), jnp.float32)], -1)
-    return jnp.zeros((N_SA, 2), jnp.float32).at[sa].add(pairs)
+    tsum = jnp.zeros(N_SA, jnp.float32).at[sa].add(jnp.asarray(target, jnp.float32))
+    cnt = jnp.zeros(N_SA, jnp.float32).at[sa].add(jnp.ones(jnp.shape(target), jnp.float32))
+    return jnp.stack([tsum, cnt], -1)
 
 
 def _apply_sums(q, sums, alpha):

@@ -15,6 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import trig
+
 SLIP_EPS = 1e-6  # s = sqrt(sx^2 + sy^2 + eps^2): forces exactly 0 at zero slip, finite gradients
 SPEED_EPS = 0.1  # eq. (6) denominator regularisation max(wR, 0.1 m/s) [m/s]
 
@@ -100,8 +102,8 @@ def _mf_core(x, tyre):
     bx = tyre.B * x
     d = peak_mu(tyre)
     if is_static_zero(tyre.E):  # E = 0 (Table II): eq. (7) is D sin(C atan(B x)), one atan
-        return d * jnp.sin(tyre.C * atan(bx))
-    return d * jnp.sin(tyre.C * atan(bx - tyre.E * (bx - atan(bx))))
+        return d * trig.sin(tyre.C * atan(bx))
+    return d * trig.sin(tyre.C * atan(bx - tyre.E * (bx - atan(bx))))
 
 
 def _peak_u(tyre, iters):

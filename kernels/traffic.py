@@ -93,9 +93,14 @@ def hash32(x):
 
 def rand_words(seed, step, n_words: int):
     """``n_words`` pseudo-random uint32 words for (environment seed, step); counter-based, order free."""
+    return jnp.stack(rand_word_list(seed, step, n_words), axis=-1)
+
+
+def rand_word_list(seed, step, n_words: int):
+    """rand_words as a tuple of ``n_words`` scalars (same bits): under vmap each word is its own (N,) array, so
+    XLA fuses its hash into the consumers instead of materialising an interleaved (N, n_words) table."""
     base = hash32(_u32(seed) ^ hash32(_u32(step) * _u32(0x9E3779B1) + _u32(0x632BE5AB)))
-    j = jnp.arange(1, n_words + 1, dtype=jnp.uint32) * _u32(0x85EBCA77)
-    return hash32(base + j)
+    return tuple(hash32(base + _u32(((j + 1) * 0x85EBCA77) & 0xFFFFFFFF)) for j in range(n_words))
 
 
 def n_words(n_lanes: int) -> int:

@@ -41,7 +41,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import tire
+from . import tire, trig
 
 VX, VY, R, OMEGA, X, Y, PSI = range(7)
 STATE_DIM = 7
@@ -112,7 +112,8 @@ def input_terms(u, vehicle):
     """InputTerms of u = [delta, T_R]."""
     delta, torque = u[0], u[1]
     scale = 1.0 / (vehicle.wheel_radius + vehicle.wheel_inertia / (vehicle.mass * vehicle.wheel_radius))
-    return InputTerms(jnp.cos(delta), jnp.sin(delta), torque, torque * scale)
+    cd, sd = trig.sincos(delta)
+    return InputTerms(cd, sd, torque, torque * scale)
 
 
 def split_state(x):
@@ -216,18 +217,19 @@ def kinematic_lateral(vx, ui, vehicle):
     return vehicle.lr * r, r
 
 
-def derivatives(s, ui, mc, vehicle, tyre, *, mode="full", beyond_peak="literal", load_transfer=True, trig=None,
+def derivatives(s, ui, mc, vehicle, tyre, *, mode="full", beyond_peak="literal", load_transfer=True,
+                heading_trig=None,
                 brakes="rear"):
     """single_track on the split state: tuple of the 7 derivatives of eqs. (5a)-(5c), (25) and the pose.
 
-    trig: (cos psi, sin psi) if already known (rk4_soa rotates them between stages)."""
+    heading_trig: (cos psi, sin psi) if already known (rk4_soa rotates them between stages)."""
     _check(mode, brakes)
     f = forces_soa(s, ui, mc, vehicle, tyre, mode=mode, beyond_peak=beyond_peak, load_transfer=load_transfer,
                    brakes=brakes)
     vx, vy, r, psi = s[VX], s[VY], s[R], s[PSI]
     c, sn = ui.cos_delta, ui.sin_delta
     braking = ui.torque < 0
-    cp, sp = (jnp.cos(psi), jnp.sin(psi)) if trig is None else trig
+    cp, sp = trig.sincos(psi) if heading_trig is None else heading_trig
     if mode == "kinematic":
         dvx = (f.f_rx + f.f_fx * c) * mc.inv_mass
         dvx = jnp.where(braking & (vx <= 0), jnp.maximum(dvx, 0.0), dvx)  # held at standstill
@@ -298,14 +300,14 @@ def rk4_soa(s, ui, mc, dt, vehicle, tyre, *, mode="full", beyond_peak="literal",
     _check(mode, brakes)
     kw = dict(mode=mode, beyond_peak=beyond_peak, load_transfer=load_transfer, brakes=brakes)
     ui_cmd, ui = ui, _hold_input(s, ui)
-    c0, s0 = jnp.cos(s[PSI]), jnp.sin(s[PSI])
+    c0, s0 = trig.sincos(s[PSI])
 
     def stage(h, k):
         cd, sd = _cos_sin_small(h * k[PSI])
         st = tuple(ai + h * ki for ai, ki in zip(s, k))
-        return derivatives(st, ui, mc, vehicle, tyre, trig=(c0 * cd - s0 * sd, s0 * cd + c0 * sd), **kw)
+        return derivatives(st, ui, mc, vehicle, tyre, heading_trig=(c0 * cd - s0 * sd, s0 * cd + c0 * sd), **kw)
 
-    k1 = derivatives(s, ui, mc, vehicle, tyre, trig=(c0, s0), **kw) if k1 is None else k1
+    k1 = derivatives(s, ui, mc, vehicle, tyre, heading_trig=(c0, s0), **kw) if k1 is None else k1
     k2 = stage(0.5 * dt, k1)
     k3 = stage(0.5 * dt, k2)
     k4 = stage(dt, k3)
@@ -351,7 +353,10 @@ def linear_model(v_x, vehicle, tyre=None, cf=None, cr=None):
 
 def rk4_step(x, u, dt, vehicle, tyre, *, mode="full", beyond_peak="literal", load_transfer=True,
         brakes="rear"):
-    """RK4 step of the single-track model (s* and cos/sin(delta) evaluated once for the 4 stages)."""
+    """RK4 step of the single-track model (s* and cos/sin(delta) evaluated once for the 4 stages).
+
+    In a time loop carry split_state(x) through rk4_soa instead: with an (N, 7) carry XLA:CPU fuses the
+    step into the stacked output and evaluates it element by element (experiments/bench/dynamics.py)."""
     mc = model_constants(vehicle, tyre, mode=mode, beyond_peak=beyond_peak)
     return stack_state(rk4_soa(split_state(x), input_terms(u, vehicle), mc, dt, vehicle, tyre, mode=mode,
                                beyond_peak=beyond_peak, load_transfer=load_transfer, brakes=brakes))

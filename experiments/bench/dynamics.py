@@ -4,8 +4,10 @@ One "vehicle RK4 step" = one classical RK4 step (4 evaluations of eqs. 5a-5c, 25
 of one vehicle. Fidelity levels: "full" (wheel-speed state, dt = 1 ms), "rolling" (zero-slip wheel, dt = 5 ms)
 and "kinematic" (kinematic bicycle, dt = 50 ms); each result also reports vehicle-seconds per wall-second
 (steps/s x dt).
-N vehicles x 1000 steps, constant per-vehicle inputs. The NumPy model below is written independently of
-kernels/ (same equations) and is timed over fewer steps at large N (per-step throughput is reported).
+N vehicles x 1000 steps, constant per-vehicle inputs. "jax" carries the state's 7 columns through the scan
+(vehicle.rk4_soa, as the simulator and tracking loops do); "jax-vector" carries the (N, 7) array through
+vehicle.rk4_step. The NumPy model below is written independently of kernels/ (same equations) and is timed
+over fewer steps at large N (per-step throughput is reported).
 
     python experiments/bench/dynamics.py [--quick] [--json]
 """
@@ -106,9 +108,21 @@ def np_rollout(x, u, dt, steps, veh, ty, mode):
 # ----------------------------------------------------------------------------- JAX
 
 
-def make_jax(steps, dt, veh, ty, mode):
+def make_jax(steps, dt, veh, ty, mode, layout="columns"):
+    """jit(vmap) of ``steps`` RK4 steps under a constant input. layout "columns": the scan carries the state's
+    7 columns (vehicle.split_state, how the simulator and tracking loops run it); "vector": it carries the
+    (N, 7) state through vehicle.rk4_step, whose stacked output XLA:CPU evaluates element by element once
+    the step is fused into it (4x slower in rolling mode on this CPU)."""
+    mc = V.model_constants(veh, ty, mode=mode)
+
     def one(x0, u):
-        return jax.lax.scan(lambda x, _: (V.rk4_step(x, u, dt, veh, ty, mode=mode), None), x0, None, length=steps)[0]
+        if layout == "vector":
+            return jax.lax.scan(lambda x, _: (V.rk4_step(x, u, dt, veh, ty, mode=mode), None), x0, None,
+                                length=steps)[0]
+        ui = V.input_terms(u, veh)
+        s = jax.lax.scan(lambda s, _: (V.rk4_soa(s, ui, mc, dt, veh, ty, mode=mode), None), V.split_state(x0),
+                         None, length=steps)[0]
+        return V.stack_state(s)
 
     return jax.jit(jax.vmap(one))
 
@@ -135,11 +149,22 @@ def bench(sizes, steps, np_budget_steps, repeats):
             x0, u = inputs(n, mode=mode)
             xj, uj = jnp.asarray(x0), jnp.asarray(u)
             reps = repeats if n * steps < 10**7 else 1  # the largest size takes tens of seconds per call on CPU
+            t0 = time.perf_counter()
             compiled = fn.lower(xj, uj).compile()  # compile excluded from timing without a warm-up run
+            comp = time.perf_counter() - t0
             t = time_call(compiled, xj, uj, repeats=reps, warmup=0)
             out = np.asarray(compiled(xj, uj))
-            results.append(result("jax", n, n * steps / t, mode=mode, dt=dt, steps=steps,
-                                  vehicle_s_per_s=n * steps * dt / t))
+            results.append(result("jax", n, n * steps / t, compile_s=comp, mode=mode, dt=dt, steps=steps,
+                                  layout="columns", vehicle_s_per_s=n * steps * dt / t))
+            if n > 1:  # the (N, 7) carry of rk4_step, for the record
+                t0 = time.perf_counter()
+                cv = make_jax(steps, dt, veh, ty, mode, "vector").lower(xj, uj).compile()
+                comp_v = time.perf_counter() - t0
+                tv = time_call(cv, xj, uj, repeats=reps, warmup=0)
+                dv = float(np.abs(np.asarray(cv(xj, uj)) - out).max())
+                results.append(result("jax-vector", n, n * steps / tv, compile_s=comp_v, mode=mode, dt=dt,
+                                      steps=steps, layout="vector", vehicle_s_per_s=n * steps * dt / tv,
+                                      max_abs_diff_vs_jax=dv))
             # numpy: fewer steps at large N; check it against JAX over the same number of steps
             ns = int(min(steps, max(5, np_budget_steps // n)))
             t0 = time.perf_counter()
@@ -152,7 +177,9 @@ def bench(sizes, steps, np_budget_steps, repeats):
             if mesh is not None and n % 2 == 0:
                 sh = NamedSharding(mesh, P("batch"))
                 xs, us = jax.device_put(xj, sh), jax.device_put(uj, sh)
+                t0 = time.perf_counter()
                 compiled_sh = fn.lower(xs, us).compile()
+                comp_sh = time.perf_counter() - t0
                 ts = time_call(compiled_sh, xs, us, repeats=reps, warmup=0)
                 outs = compiled_sh(xs, us)
                 diff = np.abs(np.asarray(outs) - out)
@@ -160,7 +187,8 @@ def bench(sizes, steps, np_budget_steps, repeats):
                 # and ulp differences grow over 1000 steps near the saturated force bound; report relative to the
                 # column scale of each state component
                 rel = float((diff / np.maximum(np.abs(out).max(0), 1e-6)).max())
-                results.append(result("jax-sharded", n, n * steps / ts, mode=mode, dt=dt, steps=steps, devices=2,
+                results.append(result("jax-sharded", n, n * steps / ts, compile_s=comp_sh, mode=mode, dt=dt,
+                                      steps=steps, devices=2,
                                       vehicle_s_per_s=n * steps * dt / ts,
                                       shards=len(outs.sharding.device_set), bit_equal_to_unsharded=bool(
                                           np.array_equal(np.asarray(outs), out)), max_abs_diff=float(diff.max()),
@@ -189,6 +217,8 @@ def main(argv=None):
             ratio = row["jax"]["per_s"] / row["numpy"]["per_s"]
             shs = f", sharded/jax = {row['jax-sharded']['per_s'] / row['jax']['per_s']:.2f}x" \
                 if "jax-sharded" in row else ""
+            shs += f", vector-carry/jax = {row['jax-vector']['per_s'] / row['jax']['per_s']:.2f}x" \
+                if "jax-vector" in row else ""
             print(f"{mode:>7} dt={MODES[mode] * 1e3:g} ms n={n:<6d} jax {row['jax']['per_s']:.3e}/s  numpy "
                   f"{row['numpy']['per_s']:.3e}/s ({row['numpy']['steps']} steps)  jax/numpy = {ratio:.1f}x{shs}",
                   file=out)
@@ -197,6 +227,7 @@ def main(argv=None):
          ratio=j["per_s"] / nmp["per_s"], sharded_steps_per_s=sh["per_s"] if sh else None,
          headline=f"full mode, dt=1 ms, n={j['n']}, {j['steps']} steps (numpy over {nmp['steps']} steps)",
          steps_per_s_by_level={m: big[m]["per_s"] for m in MODES},
+         rolling_over_full_per_step=big["rolling"]["per_s"] / big["full"]["per_s"],
          vehicle_s_per_s_by_level={m: big[m]["vehicle_s_per_s"] for m in MODES},
          modes={"full": "dt=1 ms, wheel-speed state (eq. 25)", "rolling": "dt=5 ms, zero-slip rolling wheel",
                 "kinematic": "dt=50 ms, kinematic bicycle (no tyre slip)"})

@@ -21,8 +21,8 @@ if "xla_force_host_platform_device_count" not in _flags:  # 2 host devices for t
     os.environ["XLA_FLAGS"] = (_flags + " --xla_force_host_platform_device_count=2").strip()
 
 HORIZON = 5.0  # seconds of driving per lane change
-DT = 1e-3
-PERIOD = 0.01
+PERIOD = 0.01  # control period; the RK4 step is tracking.make_config's default for the mode (capped by its
+# stability bound at the slowest speed, 8 m/s)
 
 
 # ----------------------------------------------------------------------------- independent NumPy model
@@ -157,7 +157,7 @@ def setup(n, seed=0):
     return sp, tab, gains, x0, G, H
 
 
-def bench_jax(n, mode, dt, quick, devices=1):
+def bench_jax(n, mode, quick, devices=1):
     import jax
     import jax.numpy as jnp
 
@@ -166,7 +166,7 @@ def bench_jax(n, mode, dt, quick, devices=1):
     from jaxdrive.params import ControllerParams, TyreParams, VehicleParams
 
     sp, tab, gains, x0, _, _ = setup(n)
-    cfg = tracking.make_config(HORIZON, 8.0, mode, dt, record=False)
+    cfg = tracking.make_config(HORIZON, 8.0, mode, None, record=False)
     params = (VehicleParams(), TyreParams(), ControllerParams())
     fn = tracking.compiled_runner(cfg, *params, devices=devices)
     args = (x0, tab, gains, jnp.asarray(sp, jnp.float32), *params)
@@ -177,22 +177,22 @@ def bench_jax(n, mode, dt, quick, devices=1):
     return n / best, float(np.mean(np.asarray(m.completed))), compile_s, cfg, m
 
 
-def bench_numpy(n, mode, dt, t_np):
+def bench_numpy(n, mode, cfg, t_np):
     from jaxdrive.params import ControllerParams, TyreParams, VehicleParams
 
     sp, tab, _, x0, G, H = setup(n)
     model = NpModel(VehicleParams(), TyreParams(), ControllerParams())
     tabn = tuple(np.asarray(getattr(tab, f), float) for f in ("x", "y", "heading", "curvature"))
-    sub = int(round(PERIOD / dt))
+    sub, dt = cfg.sub_steps, cfg.dt
     n_ctrl = max(1, int(round(t_np / PERIOD)))
     x = np.asarray(x0, float).T.copy()
     t0 = time.perf_counter()
-    model.run(x, tabn, np.zeros(n, int), G, H, sp, n_ctrl, sub, PERIOD / sub, mode)
+    model.run(x, tabn, np.zeros(n, int), G, H, sp, n_ctrl, sub, dt, mode)
     el = time.perf_counter() - t0
     return n / (el * HORIZON / (n_ctrl * PERIOD))
 
 
-def parity(mode):
+def parity(cfg):
     """Max |Y_jax - Y_numpy| after 1 s of closed-loop driving, 8 runs (sanity check of the baseline)."""
     import jax
     import jax.numpy as jnp
@@ -201,12 +201,13 @@ def parity(mode):
     from jaxdrive.params import ControllerParams, TyreParams, VehicleParams
 
     vp, tp, cp = VehicleParams(), TyreParams(), ControllerParams()
+    mode, dt, sub = cfg.mode, cfg.dt, cfg.sub_steps
     sp, tab, gains, x0, G, H = setup(8)
     f = jax.jit(jax.vmap(lambda x, t, g, v: control.lane_change_closed_loop(
-        x, t, g, v, vp, tp, cp, dt=DT, n_records=101, record_every=1, sub_steps=10, mode=mode)[1]))
+        x, t, g, v, vp, tp, cp, dt=dt, n_records=101, record_every=1, sub_steps=sub, mode=mode)[1]))
     tr = f(x0, tab, gains, jnp.asarray(sp, jnp.float32))
     tabn = tuple(np.asarray(getattr(tab, fl), float) for fl in ("x", "y", "heading", "curvature"))
-    xn, _ = NpModel(vp, tp, cp).run(np.asarray(x0, float).T.copy(), tabn, np.zeros(8, int), G, H, sp, 100, 10, DT,
+    xn, _ = NpModel(vp, tp, cp).run(np.asarray(x0, float).T.copy(), tabn, np.zeros(8, int), G, H, sp, 100, sub, dt,
                                     mode)
     return float(np.max(np.abs(np.asarray(tr.Y)[:, 100] - xn[5]))), float(np.max(np.abs(np.asarray(tr.Y)[:, 100])))
 
@@ -229,9 +230,9 @@ def main(argv=None):
 
     n_dev = 2 if len(jax.devices()) >= 2 and n % 2 == 0 else 1
     for mode in modes:
-        per_s, done, comp, cfg, m1 = bench_jax(n, mode, DT, a.quick)
-        np_per_s = bench_numpy(n, mode, DT, t_np)
-        dev, ymax = parity(mode)
+        per_s, done, comp, cfg, m1 = bench_jax(n, mode, a.quick)
+        np_per_s = bench_numpy(n, mode, cfg, t_np)
+        dev, ymax = parity(cfg)
         print(f"[{mode}] parity: max |Y_jax - Y_numpy| after 1 s = {dev:.2e} m (|Y| up to {ymax:.2f} m)", file=log)
         print(f"[{mode}, dt {cfg.dt * 1e3:g} ms, {HORIZON:g} s] jax {per_s:.1f} lane changes/s (compile {comp:.1f} s, "
               f"completed {done:.3f}); numpy {np_per_s:.2f}/s (timed over {t_np:g} s, scaled); "
@@ -240,7 +241,7 @@ def main(argv=None):
                               parity_m=dev))
         results.append(result("numpy", n, np_per_s, mode=mode, dt=cfg.dt, horizon_s=HORIZON, timed_s=t_np))
         if n_dev > 1:
-            sh_per_s, sh_done, sh_comp, _, m2 = bench_jax(n, mode, DT, a.quick, devices=n_dev)
+            sh_per_s, sh_done, sh_comp, _, m2 = bench_jax(n, mode, a.quick, devices=n_dev)
             diff = float(np.max(np.abs(np.asarray(m2.max_lateral_error) - np.asarray(m1.max_lateral_error))))
             print(f"[{mode}] jax-sharded ({n_dev} devices) {sh_per_s:.1f} lane changes/s (compile {sh_comp:.1f} s); "
                   f"ratio {sh_per_s / np_per_s:.1f}x vs numpy, {sh_per_s / per_s:.2f}x vs jax; "

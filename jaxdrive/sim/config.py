@@ -62,7 +62,7 @@ class SimConfig:
     brakes: str = "rear"  # "rear" (the paper's rear-wheel-only braking) | "both" (both axles, up to mu g)
     beyond_peak: str = "literal"  # magic formula beyond the peak slip (kernels.tire)
     record: bool = False  # keep per-block snapshots for rendering
-    integrator: str = "rk4"  # "rk4" (kernels.vehicle.rk4_step) | "heun" (2-stage, half the cost)
+    integrator: str = "rk4"  # "rk4" (kernels.vehicle.rk4_soa) | "heun" (2-stage, half the cost)
 
     def __post_init__(self):
         object.__setattr__(self, "n_vehicles", check_int("n_vehicles", self.n_vehicles, 2, 4096))

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 
 from jaxdrive import road as rd
 from jaxdrive.kernels import control as ctl
-from jaxdrive.kernels import tire
+from jaxdrive.kernels import tire, trig
 from jaxdrive.kernels import vehicle as veh
 from jaxdrive.sim import scenario as scen
 from jaxdrive.sim.config import HV, SimConfig, SimParams
@@ -18,14 +18,15 @@ from jaxdrive.sim.design import GAIN_SPEEDS
 from jaxdrive.sim.state import SimState
 
 
-def integrate(x, u, vp, tyre, cfg: SimConfig):
-    """One step dt of the single-track model (5), (25): RK4 (kernels.vehicle.rk4_step) or Heun's method."""
+def integrate(xs, ui, mc, vp, tyre, cfg: SimConfig):
+    """One step dt of the single-track model (5), (25) on the split state (kernels.vehicle.split_state):
+    RK4 (kernels.vehicle.rk4_soa) or Heun's method; ``ui`` from input_terms, ``mc`` from model_constants."""
+    kw = dict(mode=cfg.mode, beyond_peak=cfg.beyond_peak, brakes=cfg.brakes)
     if cfg.integrator == "rk4":
-        return veh.rk4_step(x, u, cfg.dt, vp, tyre, mode=cfg.mode, beyond_peak=cfg.beyond_peak, brakes=cfg.brakes)
-    f = lambda x_: veh.single_track(x_, u, vp, tyre, mode=cfg.mode, beyond_peak=cfg.beyond_peak, brakes=cfg.brakes)
-    k1 = f(x)
-    k2 = f(x + cfg.dt * k1)
-    return x + 0.5 * cfg.dt * (k1 + k2)
+        return veh.rk4_soa(xs, ui, mc, cfg.dt, vp, tyre, **kw)
+    k1 = veh.derivatives(xs, ui, mc, vp, tyre, **kw)
+    k2 = veh.derivatives(tuple(a + cfg.dt * b for a, b in zip(xs, k1)), ui, mc, vp, tyre, **kw)
+    return tuple(a + 0.5 * cfg.dt * (b + c) for a, b, c in zip(xs, k1, k2))
 
 
 def headways(params: SimParams, n: int):
@@ -71,10 +72,14 @@ def physics(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, l
     ctrl = params.ctrl
     rows = jnp.arange(N)
 
+    mc = jax.vmap(lambda v: veh.model_constants(v, params.tyre, mode=cfg.mode, beyond_peak=cfg.beyond_peak))(vp)
+
+    # the state is carried as its 7 columns (split_state): an (N, 7) carry made XLA:CPU fuse the whole RK4 step
+    # into the interleaving select/stack, evaluated element by element (a quarter of the step's time)
     def step(carry, _):
         x, acc = carry
-        s, d, th = rd.global_to_frenet(road, x[:, veh.X], x[:, veh.Y])
-        vx = x[:, veh.VX]
+        s, d, th = rd.global_to_frenet(road, x[veh.X], x[veh.Y])
+        vx = x[veh.VX]
         # lateral reference: lane centre or the lane-change path (in (s, d))
         u = jnp.clip((s - state.lc_s0) / lc_len, 0.0, 1.0) * (M - 1)
         i0 = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, M - 2)
@@ -85,13 +90,13 @@ def physics(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, l
         k_p = jnp.where(changing, side * row[:, 2], 0.0)
         rho = rd.curvature_at(road, s) + k_p
         # preview errors (31) against the reference, ORT steering (32)
-        psi_rel = ctl.wrap_angle(x[:, veh.PSI] - th)
+        psi_rel = ctl.wrap_angle(x[veh.PSI] - th)
         dpsi = th_p - psi_rel
         e = d - d_ref
-        dy = -(e - vp.preview * jnp.sin(dpsi))
-        beta = tire.atan(x[:, veh.VY] / jnp.maximum(vx, tire.SPEED_EPS))
+        dy = -(e - vp.preview * trig.sin(dpsi))
+        beta = tire.atan(x[veh.VY] / jnp.maximum(vx, tire.SPEED_EPS))
         G, H = scheduled_gains(G_tab, H_tab, vx)
-        xe = jnp.stack([beta, x[:, veh.R], dy, dpsi], -1)
+        xe = jnp.stack([beta, x[veh.R], dy, dpsi], -1)
         delta = jnp.clip(jax.vmap(ctl.ort_steer)(xe, rho, G, H), -ctrl.steer_max, ctrl.steer_max)
         # longitudinal: set-point and gap keeping (22), saturation (24)/(30), torque (26)
         a_spd = ctl.speed_accel(vx, state.v_set, ctrl)
@@ -103,10 +108,10 @@ def physics(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, l
             a_cmd = scen.accel(a_cmd, vx, pick(vx), gap, has_leader, state.t, state, params)
         a_sat = ctl.saturate_accel(a_cmd, beta, vp, params.tyre, ctrl, cfg.brakes)
         torque = ctl.wheel_torque(a_sat, vp)
-        u_in = jnp.stack([delta, torque], -1)
-        xn = jax.vmap(lambda xi, ui, vpi: integrate(xi, ui, vpi, params.tyre, cfg))(x, u_in, vp)
-        xn = jnp.where(state.valid[:, None], xn, x)
+        ui = jax.vmap(lambda u_, v: veh.input_terms(u_, v))(jnp.stack([delta, torque], -1), vp)
+        xn = jax.vmap(lambda xi, uii, mci, vpi: integrate(xi, uii, mci, vpi, params.tyre, cfg))(x, ui, mc, vp)
+        xn = tuple(jnp.where(state.valid, a, b) for a, b in zip(xn, x))
         return (xn, a_sat), None
 
-    (x, acc), _ = jax.lax.scan(step, (state.x, state.acc), None, length=n_steps)
-    return x, acc
+    (x, acc), _ = jax.lax.scan(step, (veh.split_state(state.x), state.acc), None, length=n_steps)
+    return veh.stack_state(x), acc
