@@ -11,6 +11,7 @@ import errno
 import importlib
 import sys
 
+from jaxdrive.cache import enable_compilation_cache  # noqa: F401  (re-exported: cli.enable_compilation_cache)
 from jaxdrive.errors import ParameterError, UsageError
 
 COMMANDS = {
@@ -95,34 +96,6 @@ class _StdoutGuard:
 
     def __getattr__(self, name):
         return getattr(self._stream, name)
-
-
-def enable_compilation_cache():
-    """JAX's persistent compilation cache for CLI runs, so a second invocation does not compile again.
-
-    Folder: $JAXDRIVE_COMPILATION_CACHE, default ~/.cache/jaxdrive/xla; set it to "" (or "off") to disable.
-    """
-    import os
-
-    path = os.environ.get("JAXDRIVE_COMPILATION_CACHE", os.path.join(os.path.expanduser("~"), ".cache",
-                                                                     "jaxdrive", "xla"))
-    if path.strip() in ("", "off", "0"):
-        return None
-    try:
-        os.makedirs(path, exist_ok=True)
-    except OSError:  # an unwritable home: run without the cache rather than fail
-        return None
-    # through the environment, so jax is not imported here (commands set XLA_FLAGS before their import)
-    settings = {"jax_compilation_cache_dir": (path, str), "jax_persistent_cache_min_compile_time_secs": ("0.5", float),
-                "jax_persistent_cache_min_entry_size_bytes": ("0", int)}
-    for k, (v, _) in settings.items():
-        os.environ.setdefault(k.upper(), v)
-    if "jax" in sys.modules:  # already imported (an in-process call): set the live config too
-        import jax
-
-        for k, (_, conv) in settings.items():
-            jax.config.update(k, conv(os.environ[k.upper()]))
-    return os.environ["JAX_COMPILATION_CACHE_DIR"]
 
 
 def main(argv=None) -> int:

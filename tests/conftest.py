@@ -2,6 +2,7 @@ import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MPLBACKEND", "Agg")
+os.environ.setdefault("JAXDRIVE_COMPILATION_CACHE", "off")  # hermetic: the gym constructors would turn it on
 
 from hypothesis import settings  # noqa: E402
 
