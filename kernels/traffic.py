@@ -382,10 +382,13 @@ def tv_moves(occ, pending, lane, words, tv_probs, n_lanes: int):
             c3 = c2 + p[3] * lf_ok
             tot = c3 + p[4] * rt_ok
             x = (_u16(words, base + k * n + ln).astype(jnp.float32) + 0.5) * (tot * (1.0 / 65536.0))
-            m_up = up_ok & (x >= p[0]) & (x < c1)
-            m_dn = dn_ok & (x >= c1) & (x < c2)
-            m_lf = lf_ok & (x >= c2) & (x < c3)
-            m_rt = rt_ok & (x >= c3)
+            # consecutive intervals [p0, c1) [c1, c2) [c2, c3) [c3, tot): a blocked move's interval is empty
+            # (and x < tot), so no "& ok" is needed; each threshold is compared once
+            g1, g2, g3 = x >= c1, x >= c2, x >= c3
+            m_up = (x >= p[0]) & ~g1
+            m_dn = g1 & ~g2
+            m_lf = g2 & ~g3
+            m_rt = g3
             bit = one << cu
             mu = mu | jnp.where(m_up, bit, zero)
             md = md | jnp.where(m_dn, bit, zero)

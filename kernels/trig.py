@@ -8,7 +8,8 @@ so the rounding is also the same for any batch size.
 
 Domain: float32 |x| <= 8192 (error <= 1e-7 absolute), float64 |x| <= 1.07e9 (~1 ulp); beyond those bounds the
 argument has lost its fractional bits and (like Cephes) 0 is returned for both sin and cos - finite, never NaN
-for finite input (inf and NaN give NaN). Derivatives: d sin = cos dx, d cos = -sin dx (exact rules, not the polynomial's).
+for finite input (inf and NaN give NaN). Derivatives: d sin = cos dx, d cos = -sin dx (exact rules, not the
+polynomial's).
 """
 
 from __future__ import annotations

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
 from jaxdrive.kernels import trig
 
 X = np.concatenate([np.linspace(-20.0, 20.0, 40001), np.linspace(-8000.0, 8000.0, 20001),

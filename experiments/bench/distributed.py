@@ -37,9 +37,11 @@ def run(n: int, steps: int, envs: int, tmp: Path) -> dict:
     wall = time.perf_counter() - t0
     summ = json.loads(outs[0].strip().splitlines()[-1])
     steady = summ["chunk_seconds"][-1]  # process 0's second chunk (compiled)
+    first = summ["chunk_seconds"][0]  # its first chunk: compile + one chunk
     transitions = 2 * steps * envs * n  # one chunk of 2 learners on each of the n processes, concurrently
-    return {"impl": f"{n}-process", "n": n, "per_s": transitions / steady, "steady_chunk_s": steady,
-            "wall_s": wall, "peak_rss_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024}
+    return {"impl": f"{n}-process", "n": n, "per_s": transitions / steady,
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024,
+            "compile_s": round(max(first - steady, 0.0), 2), "steady_chunk_s": steady, "wall_s": wall}
 
 
 def main():

@@ -94,7 +94,13 @@ def main(argv=None):
     curv_one = lambda c: jax.vmap(lambda cc: bz.bezier_curvature(cc, tj))(c)  # (4, m)
     curv_jax = jax.jit(jax.vmap(curv_one))
 
-    # correctness in the same run: the two implementations agree
+    # compile (user time, its own column), then correctness in the same run: the two implementations agree
+    t0 = time.perf_counter()
+    jax.block_until_ready(plan_jax(Wj, kj, sj, stj))
+    cp_j = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    jax.block_until_ready(curv_jax(jnp.asarray(numpy_plan(W[:n], kb, side, start), jnp.float32)))
+    cc_j = time.perf_counter() - t0
     pj = np.asarray(plan_jax(Wj, kj, sj, stj))
     pn = numpy_plan(W, kb, side, start)
     err = float(np.max(np.abs(pj - pn)))
@@ -106,13 +112,13 @@ def main(argv=None):
     results = []
     tp_j = time_call(plan_jax, Wj, kj, sj, stj, repeats=repeats)
     tp_n = time_call(lambda: numpy_plan(W, kb, side, start), repeats=repeats)
-    results.append(result("jax", n, n / tp_j, stage="plan"))
+    results.append(result("jax", n, n / tp_j, compile_s=cp_j, stage="plan"))
     results.append(result("numpy", n, n / tp_n, stage="plan"))
     pieces_j = jnp.asarray(pn, jnp.float32)
     tc_j = time_call(curv_jax, pieces_j, repeats=repeats)
     tc_n = time_call(lambda: numpy_curvature(pn, t), repeats=repeats)
     samples = n * 4 * m
-    results.append(result("jax", n, samples / tc_j, stage="curvature", samples_per_path=4 * m))
+    results.append(result("jax", n, samples / tc_j, compile_s=cc_j, stage="curvature", samples_per_path=4 * m))
     results.append(result("numpy", n, samples / tc_n, stage="curvature", samples_per_path=4 * m))
     peer = {}
     try:

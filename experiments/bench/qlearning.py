@@ -2,7 +2,7 @@
 implementation and a plain Python single-rollout loop of the same MDP, in the same run.
 
 One transition = one rollout step: ε-greedy action, features/reward, HV move, spawning, all TV moves,
-TD target with the expected-state bootstrap, Q update. Compile time excluded (time_call warms up).
+TD target with the expected-state bootstrap, Q update. Compile time excluded from the rate, reported as compile_s.
 
 "jax-sharded" splits the N rollouts over one host device per core (``QL.sharded_train_steps``; the
 (target sum, count) pairs are all-reduced every step, one replicated Q table). XLA:CPU runs each fusion on
@@ -25,7 +25,7 @@ import time
 
 import numpy as np
 
-from jaxdrive.benchmark import emit, result, time_call
+from jaxdrive.benchmark import emit, result, time_and_compile
 
 P_TV = np.array([0.2522, 0.2126, 0.1494, 0.1936, 0.1922])
 W1 = np.array([0.075, -0.625, 0.0, -0.05, -0.05, 0.0, 0.05, 0.0, -0.15])
@@ -252,8 +252,8 @@ def _sharded_child(quick: bool):
     params = mdp.make_params(np.asarray(mdp.STYLES["overtaking"]))
     n_env, k = (1024, 50) if quick else (16384, 100)
     st = QL.init_learner(jax.random.key(0), n_env, params, 5)
-    dt = time_call(QL.sharded_train_steps(mesh, k, 5), st, params, repeats=3)
-    out = [result("jax-sharded", n_env, n_env * k / dt, steps=k, devices=len(jax.devices()))]
+    dt, comp = time_and_compile(QL.sharded_train_steps(mesh, k, 5), st, params, repeats=3)
+    out = [result("jax-sharded", n_env, n_env * k / dt, compile_s=comp, steps=k, devices=len(jax.devices()))]
     print(json.dumps(out))
 
 
@@ -303,8 +303,8 @@ def main(argv=None):
         k = steps[n_env]
         st = QL.init_learner(jax.random.key(0), n_env, params, 5)
         f = jax.jit(lambda s, p, k=k: QL.train_steps(s, p, k, 5))
-        dt = time_call(f, st, params, repeats=3)
-        out.append(result("jax", n_env, n_env * k / dt, steps=k))
+        dt, comp = time_and_compile(f, st, params, repeats=3)
+        out.append(result("jax", n_env, n_env * k / dt, compile_s=comp, steps=k))
     jax_big = out[-1]["per_s"]
     if not args.no_sharded:
         out += _run_sharded(args.quick)

@@ -92,16 +92,17 @@ def main(argv=None):
         agg = s["transitions"] / wall
         cs = s["chunk_seconds"]
         compile_sweep = max(0.0, cs[0] - float(np.median(cs[1:]))) if len(cs) > 1 else None
-        out.append(result("jax", n, n / wall, wall_seconds=round(wall, 2), cpu_seconds=round(cpu, 2),
-                          transitions=s["transitions"], transitions_per_s=agg, devices=s["devices"],
+        out.append(result("jax", n, n / wall, compile_s=compile_sweep, wall_seconds=round(wall, 2),
+                          cpu_seconds=round(cpu, 2), transitions=s["transitions"], transitions_per_s=agg,
+                          devices=s["devices"],
                           chunks=s["chunks"], includes_compile=True))
         print(f"sweep of {n} learners: {wall:.1f} s incl. compile ({cpu:.1f} CPU s), {agg:.3g} transitions/s",
               file=say)
         spec = sweep.load_spec(_spec(*n_cmp, 1, steps, envs, CHUNK[args.quick]))
         wall_j, cpu_j, s2 = _timed(lambda: sweep.run_sweep(spec, os.path.join(tmp, "cmp"), progress=False))
         m = s2["n_learners"]
-        out.append(result("jax", m, m / wall_j, wall_seconds=round(wall_j, 2), cpu_seconds=round(cpu_j, 2),
-                          devices=s2["devices"], includes_compile=False))
+        out.append(result("jax", m, m / wall_j, compile_s=compile_sweep, wall_seconds=round(wall_j, 2),
+                          cpu_seconds=round(cpu_j, 2), devices=s2["devices"], includes_compile=False))
     cfg = sweep.learner_configs(spec, np.arange(m))
 
     def one(i):
@@ -111,8 +112,8 @@ def main(argv=None):
     cold, _, _ = _timed(lambda: one(0))
     warm1, _, _ = _timed(lambda: one(0))
     wall_l, cpu_l, _ = _timed(lambda: [one(i) for i in range(m)])
-    out.append(result("train-loop", m, m / wall_l, wall_seconds=round(wall_l, 2), cpu_seconds=round(cpu_l, 2),
-                      includes_compile=False))
+    out.append(result("train-loop", m, m / wall_l, compile_s=max(cold - warm1, 0.0), wall_seconds=round(wall_l, 2),
+                      cpu_seconds=round(cpu_l, 2), includes_compile=False))
     single = _single_learner_rate(args.quick)
     ratio = wall_l / wall_j
     print(f"{m} configurations (compile-free): sweep {wall_j:.1f} s vs loop over mdp.train {wall_l:.1f} s = "

@@ -237,7 +237,7 @@ def main(argv=None):
         print(f"[{mode}, dt {cfg.dt * 1e3:g} ms, {HORIZON:g} s] jax {per_s:.1f} lane changes/s (compile {comp:.1f} s, "
               f"completed {done:.3f}); numpy {np_per_s:.2f}/s (timed over {t_np:g} s, scaled); "
               f"ratio {per_s / np_per_s:.1f}x", file=log)
-        results.append(result("jax", n, per_s, mode=mode, dt=cfg.dt, horizon_s=HORIZON, completed=done,
+        results.append(result("jax", n, per_s, compile_s=comp, mode=mode, dt=cfg.dt, horizon_s=HORIZON, completed=done,
                               parity_m=dev))
         results.append(result("numpy", n, np_per_s, mode=mode, dt=cfg.dt, horizon_s=HORIZON, timed_s=t_np))
         if n_dev > 1:
@@ -246,7 +246,8 @@ def main(argv=None):
             print(f"[{mode}] jax-sharded ({n_dev} devices) {sh_per_s:.1f} lane changes/s (compile {sh_comp:.1f} s); "
                   f"ratio {sh_per_s / np_per_s:.1f}x vs numpy, {sh_per_s / per_s:.2f}x vs jax; "
                   f"max |diff| of max lateral error vs jax {diff:.1e} m", file=log)
-            results.append(result("jax-sharded", n, sh_per_s, mode=mode, dt=cfg.dt, horizon_s=HORIZON, devices=n_dev,
+            results.append(result("jax-sharded", n, sh_per_s, compile_s=sh_comp, mode=mode, dt=cfg.dt,
+                                  horizon_s=HORIZON, devices=n_dev,
                                   completed=sh_done, max_lateral_error_diff_vs_jax=diff))
     emit("lane_changes", results, a.json, issue=4, bench="tracking")
     return 0
