@@ -267,7 +267,7 @@ class TrainResult:
 def _state_to_arrays(state) -> dict:
     import jax
 
-    st = jax.device_get(state)
+    st = _gather_state(state) if jax.process_count() > 1 else jax.device_get(state)
     return {"q": st.q, "visits": st.visits, "occ": st.env.occ, "lane": st.env.lane, "t": st.env.t,
             "phase": st.env.phase, "seeds": st.seeds, "step": st.step, "episodes": st.episodes}
 
@@ -317,15 +317,63 @@ def _arrays_to_state(d):
 _COMPILED = {}
 
 
-def _stepper(n_steps, n_lanes, bootstrap):
+def _stepper(n_steps, n_lanes, bootstrap, mesh=None):
     import jax
 
     from jaxdrive.kernels import qlearning as QL
 
-    key = (n_steps, n_lanes, bootstrap)
+    key = (n_steps, n_lanes, bootstrap, mesh)
     if key not in _COMPILED:
-        _COMPILED[key] = jax.jit(lambda st, p: QL.train_steps(st, p, n_steps, n_lanes, bootstrap))
+        _COMPILED[key] = jax.jit(lambda st, p: QL.train_steps(st, p, n_steps, n_lanes, bootstrap)) if mesh is None \
+            else QL.sharded_train_steps(mesh, n_steps, n_lanes, bootstrap)
     return _COMPILED[key]
+
+
+# Several processes (jax.distributed): the rollouts are split in contiguous blocks over the global mesh of every
+# process's devices, the Q table is replicated, and learner_step's all-gathered update keeps the run bit-identical
+# to a single process. Every process builds the same initial state and takes its blocks of it.
+
+def _global_mesh(envs):
+    import jax
+    from jax.sharding import Mesh
+
+    devs = jax.devices()
+    if envs % len(devs):
+        raise ParameterError("envs", f"a multiple of the {len(devs)} devices of the {jax.process_count()} processes",
+                             envs)
+    return Mesh(np.array(devs), ("rollouts",))
+
+
+def _state_specs():
+    from jax.sharding import PartitionSpec as P
+
+    from jaxdrive.kernels.qlearning import EnvState, LearnerState
+
+    r = P("rollouts")
+    return LearnerState(P(), P(), EnvState(r, r, r, r), r, P(), P())
+
+
+def _to_global(tree, specs, mesh):
+    import jax
+    from jax.sharding import NamedSharding
+
+    def put(x, spec):
+        host = np.asarray(x)
+        return jax.make_array_from_callback(host.shape, NamedSharding(mesh, spec), lambda idx: host[idx])
+
+    return jax.tree.map(put, tree, specs)
+
+
+def _gather_state(state):
+    """Host copy of a process-spanning learner state (every process gets all of it)."""
+    import jax
+    from jax.experimental import multihost_utils
+
+    def get(x, spec):
+        return np.asarray(x.addressable_data(0)) if spec == jax.sharding.PartitionSpec() else \
+            np.asarray(multihost_utils.process_allgather(x, tiled=True))
+
+    return jax.tree.map(get, state, _state_specs())
 
 
 def check_bootstrap(bootstrap):
@@ -373,13 +421,20 @@ def train(style="overtaking", steps=1500, envs=1024, seed=0, bootstrap="expected
             raise UsageError(f"--resume: the run in {str(out)!r} has a different configuration "
                              "(only --steps may differ)")
         state = _arrays_to_state(read_checkpoint(out / CHECKPOINT, envs))
+    mesh = _global_mesh(envs) if jax.process_count() > 1 else None
+    writer = jax.process_index() == 0
     if state is None:
         state = QL.init_learner(jax.random.key(seed), envs, params, n_lanes)
-    if out is not None:  # only now, with the run known to be possible
+    if mesh is not None:
+        from jax.sharding import PartitionSpec as P
+
+        state = _to_global(state, _state_specs(), mesh)
+        params = _to_global(params, jax.tree.map(lambda _: P(), params), mesh)
+    if out is not None and writer:  # only now, with the run known to be possible
         io.write_json(out / "config.json", config)
     done_steps = int(state.step)
     bar = None
-    if progress:
+    if progress and writer:
         from tqdm import tqdm
 
         bar = tqdm(total=steps * envs, initial=min(done_steps, steps) * envs, unit="tr",
@@ -387,25 +442,31 @@ def train(style="overtaking", steps=1500, envs=1024, seed=0, bootstrap="expected
     n_chunks = 0
     while done_steps < steps and (max_chunks is None or n_chunks < max_chunks):
         k = min(chunk, steps - done_steps)
-        state = _stepper(k, n_lanes, bootstrap)(state, params)
+        state = _stepper(k, n_lanes, bootstrap, mesh)(state, params)
         jax.block_until_ready(state)
         done_steps += k
         n_chunks += 1
         if bar is not None:
             bar.update(k * envs)
         if out is not None:
-            io.write_npz(out / CHECKPOINT, **_state_to_arrays(state))
+            arrays = _state_to_arrays(state)  # a collective with several processes: every process calls it
+            if writer:
+                io.write_npz(out / CHECKPOINT, **arrays)
     if bar is not None:
         bar.close()
     wall = time.perf_counter() - t0
+    if mesh is not None:
+        state = jax.tree.map(jax.numpy.asarray, _gather_state(state))
+        params = make_params(w, **hyper)
     q, visits = np.asarray(state.q), np.asarray(state.visits)
     metrics = {"transitions": int(state.step) * envs, "episodes": int(state.episodes),
-               "wall_seconds": wall, "steps_done": int(state.step)}
+               "wall_seconds": wall, "steps_done": int(state.step), "processes": jax.process_count(),
+               "devices": 1 if mesh is None else int(mesh.devices.size)}
     if evaluate_policy:
         ev = evaluate(q, visits, style, weights=w, n_lanes=n_lanes, gamma=float(params.gamma))
         metrics.update(ev)
         metrics["policy"] = ev["policy"].tolist()
-    if out is not None:
+    if out is not None and writer:
         io.write_npz(out / "q.npz", q=q, visits=visits)
         io.write_json(out / "metrics.json", io.to_jsonable(metrics))
     return TrainResult(q, visits, metrics["transitions"], metrics["episodes"], wall, config, metrics)

@@ -135,18 +135,19 @@ def learner_step(state: LearnerState, params, n_lanes: int, bootstrap: str = "ex
                  axis_name: str | None = None) -> LearnerState:
     """One synchronous step of all N rollouts and the combined Q update.
 
-    With ``axis_name`` (inside ``shard_map`` with the rollouts split over that axis and Q replicated) the
-    per-shard (target sum, count) pairs are all-reduced before the update: the same combine rule, exactly.
+    With ``axis_name`` (inside ``shard_map`` with the rollouts split in contiguous blocks over that axis and Q
+    replicated) the shards' (index, target) pairs are all-gathered in rollout order and every shard applies the
+    same scatter: the update, and so the whole run, is bit-identical to the unsplit one for any split.
     """
     qf = state.q.reshape(-1, T.N_ACTIONS)
     tables = (jnp.max(qf, axis=-1), greedy_mask(qf))
     sa, target, env, done = jax.vmap(rollout_step, in_axes=(None, 0, 0, None, None, None, None))(
         tables, state.env, state.seeds, state.step, params, n_lanes, bootstrap)
-    sums = _target_sums(sa, target)
     n_done = jnp.sum(done.astype(jnp.int32))
     if axis_name is not None:
-        sums, n_done = jax.lax.psum((sums, n_done), axis_name)
-    q, cnt = _apply_sums(state.q, sums, params.alpha)
+        sa, target = (jax.lax.all_gather(v, axis_name, tiled=True) for v in (sa, target))
+        n_done = jax.lax.psum(n_done, axis_name)
+    q, cnt = _apply_sums(state.q, _target_sums(sa, target), params.alpha)
     return LearnerState(q, state.visits + cnt, env, state.seeds, state.step + 1, state.episodes + n_done)
 
 
@@ -192,9 +193,8 @@ def train_steps_batched(state: LearnerState, params, n_steps: int, n_lanes: int,
 def sharded_train_steps(mesh, n_steps: int, n_lanes: int, bootstrap: str = "expected"):
     """jit(shard_map(train_steps)): rollouts split over the 1-D ``mesh`` axis, Q / counters replicated.
 
-    XLA:CPU runs one fusion on one thread, so on a multi-core host split the host into devices first
-    (``XLA_FLAGS=--xla_force_host_platform_device_count=<cores>``). N must divide by the mesh size.
-    Results equal ``train_steps`` up to float rounding of the target sums (summation order).
+    The mesh may span processes (jax.distributed; ``mdp.train`` builds the global arrays). N must divide by the
+    mesh size. Results equal ``train_steps`` bit for bit (learner_step's axis_name rule).
     """
     from jax.sharding import PartitionSpec as P
 
@@ -205,7 +205,8 @@ def sharded_train_steps(mesh, n_steps: int, n_lanes: int, bootstrap: str = "expe
     def run(state, params):
         return train_steps(state, params, n_steps, n_lanes, bootstrap, axis_name=ax)
 
-    return jax.jit(jax.shard_map(run, mesh=mesh, in_specs=(spec, P()), out_specs=spec))
+    # check_vma off: all_gather's result is typed as varying although every shard holds the same values
+    return jax.jit(jax.shard_map(run, mesh=mesh, in_specs=(spec, P()), out_specs=spec, check_vma=False))
 
 
 def greedy_policy(q, visits=None):

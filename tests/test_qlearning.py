@@ -184,7 +184,7 @@ def test_qlearning_defaults_reach_exact_behaviours(style):
 
 
 def test_sharded_train_steps_on_one_device_equals_train_steps():
-    """shard_map + all-reduce of (target sum, count) pairs: with one device it is exactly train_steps."""
+    """shard_map + all-gather of the (index, target) pairs: with one device it is exactly train_steps."""
     from jax.sharding import Mesh
 
     n, envs, steps = 5, 64, 20
@@ -196,3 +196,26 @@ def test_sharded_train_steps_on_one_device_equals_train_steps():
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert int(got.visits.sum()) == envs * steps and int(got.episodes) > 0
+
+
+def test_sharded_train_steps_on_two_devices_equals_train_steps_bit_for_bit():
+    """Rollouts split over 2 host devices (a child process: the device count is fixed at JAX start-up)."""
+    import subprocess
+    import sys
+
+    code = """
+import jax, numpy as np
+from jax.sharding import Mesh
+from jaxdrive import mdp
+from jaxdrive.kernels import qlearning as QL
+p = mdp.make_params(np.asarray(mdp.STYLES["tailgating"]))
+st = QL.init_learner(jax.random.key(3), 96, p, 4)
+want = jax.jit(lambda s, q: QL.train_steps(s, q, 40, 4))(st, p)
+got = QL.sharded_train_steps(Mesh(np.array(jax.devices()[:2]), ("rollouts",)), 40, 4)(st, p)
+assert len(jax.devices()) == 2
+print(all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want))))
+"""
+    env = {"PATH": "/usr/bin:/bin", "JAX_PLATFORMS": "cpu", "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split()[-1] == "True"

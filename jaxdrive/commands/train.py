@@ -57,12 +57,13 @@ def run(args) -> int:
 
     distributed.check_args(args)
     distributed.initialize(args)
-    if not distributed.is_writer():  # one learner, replicated: process 0 trains and writes (see docs/scaling.md)
-        return 0
+    # several processes: the rollouts are split over them, process 0 writes and prints (docs/scaling.md)
     res = mdp.train(args.style, steps=args.steps, envs=args.envs, seed=args.seed, bootstrap=args.bootstrap,
                     weights=args.weights, n_lanes=args.lanes, out=args.out, resume=args.resume,
                     chunk=args.chunk, progress=sys.stderr.isatty() or not args.json, **hyper_from_args(args))
     m = res.metrics
+    if not distributed.is_writer():
+        return 0
     if args.json:
         print(json.dumps(io.to_jsonable({k: v for k, v in m.items() if k != "failing_states"})))
     else:
