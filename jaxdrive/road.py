@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxdrive.errors import ParameterError
-from jaxdrive.kernels import control, tire, trig
+from jaxdrive.kernels import control, tire
 from jaxdrive.params import pytree_dataclass, static
 
 LEFT, STRAIGHT, RIGHT = 0, 1, 2  # curvature modes of the MDP (SPEC.md §1)
@@ -41,7 +41,7 @@ class Road:
 
 def _sinc(z):
     zs = jnp.where(jnp.abs(z) < 1e-4, 1.0, z)
-    return jnp.where(jnp.abs(z) < 1e-4, 1.0 - z * z / 6.0, trig.sin(zs) / zs)
+    return jnp.where(jnp.abs(z) < 1e-4, 1.0 - z * z / 6.0, jnp.sin(zs) / zs)
 
 
 def make_road(segments=((2000.0, 0.0),), n_lanes=5, lane_width=4.0, x0=0.0, y0=0.0, heading0=0.0) -> Road:
@@ -91,13 +91,11 @@ def centreline(road: Road, s):
     u_in = jnp.clip(u, 0.0, L)
     th0 = road.seg_th0[k]
     ht = 0.5 * kap * u_in
-    c_m, s_m = trig.sincos(th0 + ht)
-    x = road.seg_x0[k] + u_in * c_m * _sinc(ht)
-    y = road.seg_y0[k] + u_in * s_m * _sinc(ht)
+    x = road.seg_x0[k] + u_in * jnp.cos(th0 + ht) * _sinc(ht)
+    y = road.seg_y0[k] + u_in * jnp.sin(th0 + ht) * _sinc(ht)
     th = th0 + kap * u_in
     extra = u - u_in  # beyond the segment (only at the two road ends): straight tangent continuation
-    c, s_ = trig.sincos(th)
-    return x + extra * c, y + extra * s_, th
+    return x + extra * jnp.cos(th), y + extra * jnp.sin(th), th
 
 
 def curvature_at(road: Road, s):
@@ -109,8 +107,7 @@ def curvature_at(road: Road, s):
 def frenet_to_global(road: Road, s, d):
     """(s, d) -> (X, Y, psi_road): the point offset d to the left of the centreline at s."""
     x, y, th = centreline(road, s)
-    c, s_ = trig.sincos(th)
-    return x - d * s_, y + d * c, th
+    return x - d * jnp.sin(th), y + d * jnp.cos(th), th
 
 
 def atan2(y, x):
@@ -131,7 +128,7 @@ def global_to_frenet(road: Road, X, Y):
     px, py = X[..., None], Y[..., None]
     x0, y0, th0 = road.seg_x0, road.seg_y0, road.seg_th0
     L, kap = road.seg_len, road.seg_kappa
-    c0, s0_ = trig.sincos(th0)
+    c0, s0_ = jnp.cos(th0), jnp.sin(th0)
     # straight candidate
     dx, dy = px - x0, py - y0
     u_st = dx * c0 + dy * s0_
@@ -154,7 +151,7 @@ def global_to_frenet(road: Road, X, Y):
     ok = ((u >= -1e-3) | first) & ((u <= L + 1e-3) | last)
     # beyond the ends: straight continuation of first/last segment
     xe, ye, the = centreline(road, road.length)
-    ce, se = trig.sincos(the)
+    ce, se = jnp.cos(the), jnp.sin(the)
     ue = (X - xe) * ce + (Y - ye) * se
     de = -(X - xe) * se + (Y - ye) * ce
     ub = (X - x0[0]) * c0[0] + (Y - y0[0]) * s0_[0]

@@ -600,7 +600,7 @@ def rollout_cost(x0, packed, end, v_ref, gains, vehicle, tyre, ctrl, w: Objectiv
     import jax
     import jax.numpy as jnp
 
-    from jaxdrive.kernels import control, tire, trig
+    from jaxdrive.kernels import control, tire
     from jaxdrive.kernels import vehicle as veh
 
     kw = dict(mode=cfg.mode, beyond_peak="literal")
@@ -614,7 +614,7 @@ def rollout_cost(x0, packed, end, v_ref, gains, vehicle, tyre, ctrl, w: Objectiv
         st, idx, d_prev, ay_prev, acc = carry
         s, e, h_t, rho, j = control.project_packed(packed, (st[veh.X], st[veh.Y]), idx, cfg.window)
         dpsi = control.wrap_pi(h_t - st[veh.PSI])
-        dy = -(e - ls * trig.sin(dpsi))  # (31)
+        dy = -(e - ls * jnp.sin(dpsi))  # (31)
         tan_beta = st[veh.VY] / jnp.maximum(st[veh.VX], tire.SPEED_EPS)
         G, H = control.gains_at(gains, st[veh.VX])
         xe = jnp.stack([tire.atan(tan_beta), st[veh.R], dy, dpsi])

@@ -23,7 +23,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import tire, trig
+from . import tire
 from . import vehicle as veh
 
 # ----------------------------------------------------------------------------------------------- speed
@@ -243,7 +243,7 @@ def preview_errors(x, table, index, preview, window: int = 16):
     Domain: the vehicle-state domain (V_x >= 0: beta uses max(V_x, 0.1)), finite pose."""
     s, e, h_t, rho, j = project_near(table, x[jnp.array([veh.X, veh.Y])], index, window)
     dpsi = wrap_angle(h_t - x[veh.PSI])
-    dy = -(e - preview * trig.sin(dpsi))
+    dy = -(e - preview * jnp.sin(dpsi))
     beta = tire.atan(x[veh.VY] / jnp.maximum(x[veh.VX], tire.SPEED_EPS))
     return jnp.stack([beta, x[veh.R], dy, dpsi]), rho, e, s, j
 
@@ -252,7 +252,7 @@ def _preview_errors_soa(st, tab, index, preview, window):
     """preview_errors on the split state and a packed table; tan(beta) = V_y / V_x also returned (eq. 30)."""
     s, e, h_t, rho, j = project_packed(tab, (st[veh.X], st[veh.Y]), index, window)
     dpsi = wrap_pi(h_t - st[veh.PSI])
-    dy = -(e - preview * trig.sin(dpsi))
+    dy = -(e - preview * jnp.sin(dpsi))
     tan_beta = st[veh.VY] / jnp.maximum(st[veh.VX], tire.SPEED_EPS)
     return (tire.atan(tan_beta), st[veh.R], dy, dpsi), tan_beta, rho, e, s, j
 

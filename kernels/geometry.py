@@ -7,12 +7,10 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from . import trig
-
 
 def box_corners(X, Y, psi, length, width):
     """Corners (..., 4, 2) of oriented boxes centred at (X, Y) with heading psi."""
-    c, s = trig.sincos(psi)
+    c, s = jnp.cos(psi), jnp.sin(psi)
     hl, hw = 0.5 * length, 0.5 * width
     lx = jnp.array([1.0, 1.0, -1.0, -1.0])
     ly = jnp.array([1.0, -1.0, -1.0, 1.0])
@@ -24,8 +22,8 @@ def box_corners(X, Y, psi, length, width):
 def sat_overlap(X, Y, psi, length, width):
     """(N, N) bool: boxes i and j overlap (separating-axis test on the 2 + 2 box axes of each pair)."""
     corners = box_corners(X, Y, psi, length, width)  # (N, 4, 2)
-    c, s = trig.sincos(psi)
-    axes = jnp.stack([jnp.stack([c, s], -1), jnp.stack([-s, c], -1)], axis=1)  # (N, 2, 2)
+    axes = jnp.stack([jnp.stack([jnp.cos(psi), jnp.sin(psi)], -1), jnp.stack([-jnp.sin(psi), jnp.cos(psi)], -1)],
+                     axis=1)  # (N, 2, 2)
     proj = jnp.einsum("jcx,iax->ijac", corners, axes)  # corners of j on the axes of i: (i, j, 2, 4)
     centre = jnp.einsum("ix,iax->ia", jnp.stack([X, Y], -1), axes)  # (i, 2)
     half = jnp.stack([0.5 * length, 0.5 * width], -1)  # (i, 2)

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 
 from jaxdrive import road as rd
 from jaxdrive.kernels import control as ctl
-from jaxdrive.kernels import tire, trig
+from jaxdrive.kernels import tire
 from jaxdrive.kernels import vehicle as veh
 from jaxdrive.sim import scenario as scen
 from jaxdrive.sim.config import HV, SimConfig, SimParams
@@ -93,7 +93,7 @@ def physics(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, l
         psi_rel = ctl.wrap_angle(x[veh.PSI] - th)
         dpsi = th_p - psi_rel
         e = d - d_ref
-        dy = -(e - vp.preview * trig.sin(dpsi))
+        dy = -(e - vp.preview * jnp.sin(dpsi))
         beta = tire.atan(x[veh.VY] / jnp.maximum(vx, tire.SPEED_EPS))
         G, H = scheduled_gains(G_tab, H_tab, vx)
         xe = jnp.stack([beta, x[veh.R], dy, dpsi], -1)
