@@ -188,7 +188,7 @@ class RunConfig:
     beyond_peak: str = "literal"
     window: int = 16
     record: bool = True
-    chunk: int = 512  # lax.map over vmapped chunks: keeps the working set in cache (2x faster at 4096 on CPU)
+    chunk: int = 4096  # lax.map over vmapped chunks of this size (bounds memory; 4096: 1.2x faster than 512 on CPU)
 
     def __post_init__(self):
         """Every field checked (ParameterError naming it): dt in [DT_MIN, 1] s, sizes in RUN_SIZE_RANGES."""

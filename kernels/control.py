@@ -135,8 +135,12 @@ def gains_at(gains, v_x):
 
 
 def ort_steer(x_err, rho, G, H):
-    """ORT steering law (32): delta = G x + H rho_ref, x = [beta, r, dy, dpsi]."""
-    return G @ x_err + H * rho
+    """ORT steering law (32): delta = G x + H rho_ref, x = [beta, r, dy, dpsi] (leading axes broadcast).
+
+    Written as four products rather than G @ x: under vmap a batch of 4-vector dots becomes a dot_general
+    that XLA:CPU hands to a library call per batch (a fifth of the simulator's physics step)."""
+    return (G[..., 0] * x_err[..., 0] + G[..., 1] * x_err[..., 1] + G[..., 2] * x_err[..., 2]
+            + G[..., 3] * x_err[..., 3] + H * rho)
 
 
 # ----------------------------------------------------------------------------------------- path table
@@ -313,7 +317,7 @@ def lane_change_closed_loop(x0, table, gains, v_ref, vehicle, tyre, ctrl, *, dt,
     def control(st, idx):
         err, tan_beta, rho, e, s, j = _preview_errors_soa(st, packed, idx, ls, window)
         G, H = gains_at(gains, st[veh.VX])
-        steer = G[0] * err[0] + G[1] * err[1] + G[2] * err[2] + G[3] * err[3] + H * rho  # (32)
+        steer = ort_steer(jnp.stack(err), rho, G, H)  # (32)
         delta = jnp.clip(steer, -ctrl.steer_max, ctrl.steer_max)
         f_up, f_lo = tire.rear_force_bounds_tan(tan_beta, vehicle, tyre, s_star)  # (30)
         a_lo = -tire.peak_mu(tyre) * vehicle.gravity if brakes == "both" else f_lo / vehicle.mass
@@ -329,7 +333,9 @@ def lane_change_closed_loop(x0, table, gains, v_ref, vehicle, tyre, ctrl, *, dt,
         k1 = veh.derivatives(st, ui, mc, vehicle, tyre, **vkw)  # also the lateral acceleration sample
         a_y = k1[veh.VY] + st[veh.VX] * st[veh.R]
         st1 = veh.rk4_soa(st, ui, mc, dt, vehicle, tyre, k1=k1, **vkw)
-        if sub_steps > 1:
+        if sub_steps == 2:  # no one-trip loop (each loop level costs an executor run per step on XLA:CPU)
+            st1 = veh.rk4_soa(st1, ui, mc, dt, vehicle, tyre, **vkw)
+        elif sub_steps > 2:
             st1 = jax.lax.scan(lambda ss, _: (veh.rk4_soa(ss, ui, mc, dt, vehicle, tyre, **vkw), None), st1, None,
                                length=sub_steps - 1, unroll=unroll)[0]
         mx_e, se2, mx_dy, mx_d, mx_ay = acc
@@ -339,6 +345,8 @@ def lane_change_closed_loop(x0, table, gains, v_ref, vehicle, tyre, ctrl, *, dt,
         return (st1, j.astype(idx.dtype), acc), rec
 
     def rec_step(carry, k):
+        if record_every == 1:
+            return ctrl_step(carry, None)
         carry, recs = jax.lax.scan(ctrl_step, carry, None, length=record_every)
         return carry, (jax.tree.map(lambda r: r[0], recs) if record else None)
 

@@ -64,8 +64,11 @@ def test_atan_and_wrap_in_range_for_any_number(x):
     fin = np.isfinite(x)
     w = np.asarray(jax.jit(ctl.wrap_angle)(x))[fin]
     assert np.all(np.abs(w) <= np.pi + 1e-6)
-    small = np.abs(x[fin]) <= 3.0  # exact inside [-pi, pi]
-    np.testing.assert_array_equal(w[small & (np.abs(x[fin]) <= np.pi)], x[fin][small & (np.abs(x[fin]) <= np.pi)])
+    xf = x[fin]
+    inside = np.abs(xf) <= 3.0  # exact inside [-pi, pi] ...
+    sub = np.abs(xf) < np.finfo(np.float32).tiny  # ... except that XLA:CPU flushes subnormals to zero
+    np.testing.assert_array_equal(w[inside & ~sub], xf[inside & ~sub])
+    assert np.all((w[sub] == xf[sub]) | (w[sub] == 0.0))
 
 
 # ---------------------------------------------------------------------------------------------- vehicle

@@ -34,19 +34,22 @@ def headways(params: SimParams, n: int):
     return jnp.where(jnp.arange(n) == HV, params.hv_headway, params.tv_headway)
 
 
-def scheduled_gains(G_tab, H_tab, vx):
+def scheduled_gains(G_all, H_all, vtype, vx):
     """ORT gains at speed vx per vehicle: linear interpolation on the uniform grid GAIN_SPEEDS (clamped).
 
-    G_tab (N, n_v, 4), H_tab (N, n_v), vx (N,) -> G (N, 4), H (N,). The uniform-grid form of
+    G_all (n_types, n_v, 4), H_all (n_types, n_v), vtype, vx (N,) -> G (N, 4), H (N,). The uniform-grid form of
     kernels.control.gains_at (an O(1) index instead of jnp.interp's search); the two agree to float32
-    rounding but not bit for bit, and the simulator's published numbers are kept bit-identical."""
+    rounding but not bit for bit, and the simulator's published numbers are kept bit-identical. Rows are
+    gathered from the flattened tables by one index each (a (row, column) pair index costs an index build)."""
     gi = jnp.asarray(GAIN_SPEEDS, jnp.float32)
-    rows = jnp.arange(vx.shape[0])
+    n_v = G_all.shape[1]
     gv = jnp.clip((vx - gi[0]) / (gi[1] - gi[0]), 0.0, gi.shape[0] - 1.001)
     g0 = jnp.floor(gv).astype(jnp.int32)
     gw = gv - g0
-    G = G_tab[rows, g0] * (1.0 - gw[:, None]) + G_tab[rows, g0 + 1] * gw[:, None]
-    H = H_tab[rows, g0] * (1.0 - gw) + H_tab[rows, g0 + 1] * gw
+    k = vtype * n_v + g0
+    G_flat, H_flat = G_all.reshape(-1, G_all.shape[-1]), H_all.reshape(-1)
+    G = G_flat[k] * (1.0 - gw[:, None]) + G_flat[k + 1] * gw[:, None]
+    H = H_flat[k] * (1.0 - gw) + H_flat[k + 1] * gw
     return G, H
 
 
@@ -59,18 +62,16 @@ def physics(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, l
     changing = state.target != state.lane
     side = jnp.sign(state.target - state.lane) * -1.0  # lane index grows to the right: left change = +1
     d_lane = rd.lane_center(road, state.lane)
-    lc_tab = params.lc_table[state.lc_k]  # (N, M, 3)
-    lc_len = params.lc_len[state.lc_k]
     M = params.lc_table.shape[1]
-    G_tab = params.gains_G[state.vtype]  # (N, n_v, 4)
-    H_tab = params.gains_H[state.vtype]
+    lc_flat = params.lc_table.reshape(-1, params.lc_table.shape[-1])  # (n_k M, 3): rows by one index each
+    lc_base = state.lc_k * M
+    lc_len = params.lc_len[state.lc_k]
     has_leader = leader >= 0
     lj = jnp.maximum(leader, 0)
     len_pair = 0.5 * (length + length[lj])
     lead_1h = lj[:, None] == jnp.arange(N)[None, :]
     pick = lambda a: jnp.sum(jnp.where(lead_1h, a[None, :], 0.0), -1)  # leader's value (gather-free)
     ctrl = params.ctrl
-    rows = jnp.arange(N)
 
     mc = jax.vmap(lambda v: veh.model_constants(v, params.tyre, mode=cfg.mode, beyond_peak=cfg.beyond_peak))(vp)
 
@@ -84,7 +85,7 @@ def physics(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, l
         u = jnp.clip((s - state.lc_s0) / lc_len, 0.0, 1.0) * (M - 1)
         i0 = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, M - 2)
         w = (u - i0)[:, None]
-        row = lc_tab[rows, i0] * (1.0 - w) + lc_tab[rows, i0 + 1] * w  # (N, 3)
+        row = lc_flat[lc_base + i0] * (1.0 - w) + lc_flat[lc_base + i0 + 1] * w  # (N, 3)
         d_ref = jnp.where(changing, state.lc_d0 + side * row[:, 0], d_lane)
         th_p = jnp.where(changing, side * row[:, 1], 0.0)
         k_p = jnp.where(changing, side * row[:, 2], 0.0)
@@ -95,9 +96,9 @@ def physics(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, l
         e = d - d_ref
         dy = -(e - vp.preview * jnp.sin(dpsi))
         beta = tire.atan(x[veh.VY] / jnp.maximum(vx, tire.SPEED_EPS))
-        G, H = scheduled_gains(G_tab, H_tab, vx)
+        G, H = scheduled_gains(params.gains_G, params.gains_H, state.vtype, vx)
         xe = jnp.stack([beta, x[veh.R], dy, dpsi], -1)
-        delta = jnp.clip(jax.vmap(ctl.ort_steer)(xe, rho, G, H), -ctrl.steer_max, ctrl.steer_max)
+        delta = jnp.clip(ctl.ort_steer(xe, rho, G, H), -ctrl.steer_max, ctrl.steer_max)
         # longitudinal: set-point and gap keeping (22), saturation (24)/(30), torque (26)
         a_spd = ctl.speed_accel(vx, state.v_set, ctrl)
         gap = pick(s) - s - len_pair
