@@ -38,7 +38,7 @@ def bench_jax(batch, seconds, mode="rolling", dt=None, integrator="rk4", n_vehic
     t0 = time.perf_counter()
     c = f.lower(keys, scenes, sc.params, sc.road, q).compile()
     compile_s = time.perf_counter() - t0
-    best = benchmark.time_call(c, keys, scenes, sc.params, sc.road, q, repeats=1, warmup=0)
+    best = benchmark.time_call(c, keys, scenes, sc.params, sc.road, q, repeats=3, warmup=0)  # best of 3
     st, _ = c(keys, scenes, sc.params, sc.road, q)
     n_valid = float(np.asarray(st.valid).sum())
     return n_valid * seconds / best, {"compile_s": round(compile_s, 1), "wall_s": round(best, 3), "mode": mode,
@@ -66,7 +66,7 @@ def bench_scenario(batch, seconds, mode="rolling", n_vehicles=16):
     t0 = time.perf_counter()
     c = f.lower(keys, scenes, values, sc.params, sc.road, q).compile()
     compile_s = time.perf_counter() - t0
-    best = benchmark.time_call(c, keys, scenes, values, sc.params, sc.road, q, repeats=1, warmup=0)
+    best = benchmark.time_call(c, keys, scenes, values, sc.params, sc.road, q, repeats=3, warmup=0)
     st, _ = c(keys, scenes, values, sc.params, sc.road, q)
     n_valid = float(np.asarray(st.valid).sum())
     return n_valid * seconds / best, {"compile_s": round(compile_s, 1), "wall_s": round(best, 3), "mode": mode,
