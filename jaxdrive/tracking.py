@@ -48,15 +48,26 @@ def _defaults(vehicle, tyre, ctrl):
     return vehicle or VehicleParams(), tyre or TyreParams(), ctrl or ControllerParams()
 
 
+@functools.lru_cache(maxsize=8)
+def _jitted(fn):
+    """jit of a host-side design kernel (gain design calls them a few hundred times: one compiled call each
+    instead of ~20 eager ops)."""
+    import jax
+
+    return jax.jit(fn)
+
+
 def lateral_matrices(v, vehicle=None, tyre=None, cf=None, cr=None):
     """NumPy (A, B, E, C) of eq. (31) at speed v (float64)."""
     import jax
+    import jax.numpy as jnp
 
     from jaxdrive.kernels import control
 
     vehicle, tyre, _ = _defaults(vehicle, tyre, None)
     with jax.enable_x64(True):
-        return tuple(np.asarray(m, dtype=float) for m in control.lateral_model(float(v), vehicle, tyre, cf, cr))
+        mats = _jitted(control.lateral_model)(jnp.float64(v), vehicle, tyre, cf, cr)
+        return tuple(np.asarray(m, dtype=float) for m in mats)
 
 
 def lqr_gain(A, B, Q, R):
@@ -97,8 +108,8 @@ def feedforward(G, v, vehicle=None, tyre=None, cf=None, cr=None):
 
     A, B, E, C = lateral_matrices(v, vehicle, tyre, cf, cr)
     with jax.enable_x64(True):
-        H, Pi, Gam = control.ort_feedforward(jnp.asarray(A), jnp.asarray(B), jnp.asarray(E), jnp.asarray(C),
-                                             jnp.asarray(np.asarray(G, float)))
+        H, Pi, Gam = _jitted(control.ort_feedforward)(jnp.asarray(A), jnp.asarray(B), jnp.asarray(E), jnp.asarray(C),
+                                                      jnp.asarray(np.asarray(G, float)))
         return float(H), np.asarray(Pi), float(Gam)
 
 
