@@ -10,8 +10,9 @@ from __future__ import annotations
 import os
 import sys
 
-_SETTINGS = {"jax_compilation_cache_dir": str, "jax_persistent_cache_min_compile_time_secs": float,
-             "jax_persistent_cache_min_entry_size_bytes": int}
+# JAX option -> (type, value; None = the folder): cache every compile over 0.5 s, whatever its size
+_SETTINGS = {"jax_compilation_cache_dir": (str, None), "jax_persistent_cache_min_compile_time_secs": (float, "0.5"),
+             "jax_persistent_cache_min_entry_size_bytes": (int, "0")}
 
 
 def enable_compilation_cache() -> str | None:
@@ -29,14 +30,12 @@ def enable_compilation_cache() -> str | None:
     except OSError:  # an unwritable home: run without the cache rather than fail
         return None
     # through the environment, so jax need not be imported here (commands set XLA_FLAGS before their import)
-    values = {"jax_compilation_cache_dir": path, "jax_persistent_cache_min_compile_time_secs": "0.5",
-              "jax_persistent_cache_min_entry_size_bytes": "0"}
-    for k, v in values.items():
-        os.environ.setdefault(k.upper(), v)
+    for k, (_, v) in _SETTINGS.items():
+        os.environ.setdefault(k.upper(), path if v is None else v)
     if live is not None:  # already imported: set the live config, and let the cache re-read it
         from jax.experimental.compilation_cache import compilation_cache
 
-        for k, conv in _SETTINGS.items():
+        for k, (conv, _) in _SETTINGS.items():
             live.config.update(k, conv(os.environ[k.upper()]))
         compilation_cache.reset_cache()
     return os.environ["JAX_COMPILATION_CACHE_DIR"]

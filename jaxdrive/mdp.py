@@ -429,7 +429,9 @@ def train(style="overtaking", steps=1500, envs=1024, seed=0, bootstrap="expected
         from jax.sharding import PartitionSpec as P
 
         state = _to_global(state, _state_specs(), mesh)
-        params = _to_global(params, jax.tree.map(lambda _: P(), params), mesh)
+        step_params = _to_global(params, jax.tree.map(lambda _: P(), params), mesh)
+    else:
+        step_params = params
     if out is not None and writer:  # only now, with the run known to be possible
         io.write_json(out / "config.json", config)
     done_steps = int(state.step)
@@ -442,7 +444,7 @@ def train(style="overtaking", steps=1500, envs=1024, seed=0, bootstrap="expected
     n_chunks = 0
     while done_steps < steps and (max_chunks is None or n_chunks < max_chunks):
         k = min(chunk, steps - done_steps)
-        state = _stepper(k, n_lanes, bootstrap, mesh)(state, params)
+        state = _stepper(k, n_lanes, bootstrap, mesh)(state, step_params)
         jax.block_until_ready(state)
         done_steps += k
         n_chunks += 1
@@ -457,7 +459,6 @@ def train(style="overtaking", steps=1500, envs=1024, seed=0, bootstrap="expected
     wall = time.perf_counter() - t0
     if mesh is not None:
         state = jax.tree.map(jax.numpy.asarray, _gather_state(state))
-        params = make_params(w, **hyper)
     q, visits = np.asarray(state.q), np.asarray(state.visits)
     metrics = {"transitions": int(state.step) * envs, "episodes": int(state.episodes),
                "wall_seconds": wall, "steps_done": int(state.step), "processes": jax.process_count(),

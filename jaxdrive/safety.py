@@ -616,7 +616,7 @@ def run_campaign(dist, out_dir, runner=None, policy=None, scenes: int | None = N
     if man_path.exists():
         if not resume:
             raise UsageError(f"--out {out} already holds a campaign: pass --resume to continue it or a new --out")
-        old = json.loads(man_path.read_text())
+        old = io.read_json_object(man_path, "--resume")
         diff = [k for k in (*_MANIFEST_KEYS, "policy") if io.to_jsonable(old.get(k)) != io.to_jsonable(cfg.get(k))]
         if diff:
             raise UsageError(f"--resume: {out} holds a different campaign (differs in {', '.join(diff)})")
@@ -895,6 +895,7 @@ def write_campaign_report(out: Path, res: dict, acc: Accumulator, dist, proposal
 # --------------------------------------------------------------------------------------------- replay
 
 def _find_scene(out_dir, seed: int):
+    from jaxdrive import io
     from jaxdrive import scenario_dist as sd
     from jaxdrive.errors import UsageError
 
@@ -902,7 +903,7 @@ def _find_scene(out_dir, seed: int):
     man = out / "manifest.json"
     if not man.is_file():
         raise UsageError(f"--replay: {out} holds no safety campaign (no manifest.json)")
-    m = json.loads(man.read_text())
+    m = io.read_json_object(man, "--replay")
     dist = sd.from_dict(m["dist"])
     _, stream, index = sd.split_scene_seed(seed)
     phase = "main" if stream == 0 else f"ce{stream}"

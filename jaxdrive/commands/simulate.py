@@ -59,7 +59,6 @@ REPLAY_FIXED = ("scenario", "scenario_dist", "policy", "controller", "seconds", 
 
 def validate_replay(args):
     """--replay DIR --scene SEED [--gif F]: the folder, the seed and the gif path checked before work."""
-    import json
     from pathlib import Path
 
     from jaxdrive import io
@@ -83,12 +82,8 @@ def validate_replay(args):
     man = out / "manifest.json"
     if not man.is_file():
         raise UsageError(f"--replay: {str(out)!r} holds no safety campaign (no manifest.json)")
-    try:
-        m = json.loads(man.read_text())
-    except (OSError, ValueError, UnicodeDecodeError) as e:
-        raise UsageError(f"--replay: {str(man)!r} is damaged ({type(e).__name__}: {e})") from None
-    if not isinstance(m, dict) or not all(k in m for k in REPLAY_MANIFEST_KEYS) or not isinstance(
-            m.get("runner"), dict):
+    m = io.read_json_object(man, "--replay")
+    if not all(k in m for k in REPLAY_MANIFEST_KEYS) or not isinstance(m.get("runner"), dict):
         raise UsageError(f"--replay: {str(man)!r} is damaged or not a safety campaign manifest (needs the keys "
                          f"{', '.join(REPLAY_MANIFEST_KEYS)})")
 

@@ -291,6 +291,7 @@ def grid_env(config=None, **kwargs):
     from jaxdrive.env import GridEnv
 
     ek, pk = _split_config(config, kwargs, GRID_ENV_KEYS, GRID_PARAM_KEYS)
+    enable_compilation_cache()  # see the constructors below
     env = GridEnv(**ek)
     return env, env.make_params(**pk)
 
@@ -300,31 +301,29 @@ def highway_env(config=None, **kwargs):
     from jaxdrive.env import SimEnv
 
     ek, pk = _split_config(config, kwargs, HIGHWAY_ENV_KEYS, HIGHWAY_PARAM_KEYS)
+    enable_compilation_cache()  # see the constructors below
     env = SimEnv(**ek)
     return env, env.make_params(**pk)
 
 
-# The constructors behind gymnasium.make / make_vec turn on JAX's persistent compilation cache (jaxdrive.cache:
-# off with JAXDRIVE_COMPILATION_CACHE=off; a cache the user configured is kept), so that only the first process
-# ever compiles an env's reset and step: Highway-v0's first step goes from ~8 s to ~2 s on a 2-core CPU.
+# The constructors behind gymnasium.make / make_vec (through grid_env / highway_env) turn on JAX's persistent
+# compilation cache (jaxdrive.cache: off with JAXDRIVE_COMPILATION_CACHE=off; a cache the user configured is
+# kept), so that only the first process ever compiles an env's reset and step: Highway-v0's first step goes from
+# ~7 s to ~2 s on a 2-core CPU.
 
 def make_grid(render_mode=None, config=None, **kwargs):
-    enable_compilation_cache()
     return JaxdriveEnv(*grid_env(config, **kwargs), render_mode=render_mode)
 
 
 def make_grid_vec(num_envs=1, render_mode=None, config=None, **kwargs):
-    enable_compilation_cache()
     return JaxdriveVectorEnv(*grid_env(config, **kwargs), num_envs=num_envs, render_mode=render_mode)
 
 
 def make_highway(render_mode=None, config=None, **kwargs):
-    enable_compilation_cache()
     return JaxdriveEnv(*highway_env(config, **kwargs), render_mode=render_mode)
 
 
 def make_highway_vec(num_envs=1, render_mode=None, config=None, **kwargs):
-    enable_compilation_cache()
     return JaxdriveVectorEnv(*highway_env(config, **kwargs), num_envs=num_envs, render_mode=render_mode)
 
 

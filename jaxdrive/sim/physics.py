@@ -109,7 +109,7 @@ def physics(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, l
             a_cmd = scen.accel(a_cmd, vx, pick(vx), gap, has_leader, state.t, state, params)
         a_sat = ctl.saturate_accel(a_cmd, beta, vp, params.tyre, ctrl, cfg.brakes)
         torque = ctl.wheel_torque(a_sat, vp)
-        ui = jax.vmap(lambda u_, v: veh.input_terms(u_, v))(jnp.stack([delta, torque], -1), vp)
+        ui = jax.vmap(veh.input_terms)(jnp.stack([delta, torque], -1), vp)
         xn = jax.vmap(lambda xi, uii, mci, vpi: integrate(xi, uii, mci, vpi, params.tyre, cfg))(x, ui, mc, vp)
         xn = tuple(jnp.where(state.valid, a, b) for a, b in zip(xn, x))
         return (xn, a_sat), None
