@@ -11,6 +11,7 @@ Implementation: :mod:`jaxdrive.env.gym`.
 from jaxdrive.env.gym import (
                               JaxdriveEnv,
                               JaxdriveVectorEnv,
+                              StagedStep,
                               check_action,
                               compiled,
                               grid_env,
@@ -26,5 +27,5 @@ JaxdriveGymEnv = JaxdriveEnv  # earlier name
 
 register()
 
-__all__ = ["JaxdriveEnv", "JaxdriveGymEnv", "JaxdriveVectorEnv", "check_action", "compiled", "grid_env",
+__all__ = ["JaxdriveEnv", "JaxdriveGymEnv", "JaxdriveVectorEnv", "StagedStep", "check_action", "compiled", "grid_env",
            "highway_env", "make_grid", "make_grid_vec", "make_highway", "make_highway_vec", "register"]

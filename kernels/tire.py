@@ -39,8 +39,7 @@ _APF = (8.05374449538e-2, -1.38776856032e-1, 1.99777106478e-1, -3.33329491539e-1
 
 
 @jax.custom_jvp
-def atan(x):
-    """arctan(x) with batch-size-independent rounding (Cephes atan / atanf), derivative 1/(1+x^2)."""
+def _atan(x):
     x = jnp.asarray(x)
     if not jnp.issubdtype(x.dtype, jnp.floating):
         x = x.astype(jnp.result_type(float))
@@ -65,10 +64,16 @@ def atan(x):
     return jnp.where(x < 0, -r, r)
 
 
-@atan.defjvp
+@_atan.defjvp
 def _atan_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
-    return atan(x), dx / (1.0 + x * x)
+    return _atan(x), dx / (1.0 + x * x)
+
+
+@jax.jit  # traced once per argument type, not at every call site (a custom_jvp is re-traced at each one)
+def atan(x):
+    """arctan(x) with batch-size-independent rounding (Cephes atan / atanf), derivative 1/(1+x^2)."""
+    return _atan(x)
 
 
 def slips(v_x, v_y, omega_r, speed_eps=SPEED_EPS):

@@ -69,16 +69,21 @@ def _sincos(x):
 
 
 @jax.custom_jvp
-def sincos(x):
-    """(cos x, sin x) with one shared range reduction."""
+def _sincos_d(x):
     return _sincos(x)
 
 
-@sincos.defjvp
+@_sincos_d.defjvp
 def _sincos_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
-    c, s = sincos(x)
+    c, s = _sincos_d(x)
     return (c, s), (-s * dx, c * dx)
+
+
+@jax.jit  # traced once per argument type, not at every call site (as kernels.tire.atan)
+def sincos(x):
+    """(cos x, sin x) with one shared range reduction."""
+    return _sincos_d(x)
 
 
 def sin(x):
@@ -116,14 +121,19 @@ def _sincos_near(x):
 
 
 @jax.custom_jvp
-def sin_near(x):
-    """sin x for float32 |x| <= NEAR_MAX (absolute error <= 2e-7 there; finite, slowly less accurate beyond, NaN
-    for inf / NaN); other dtypes use sin. Derivative cos x dx."""
+def _sin_near_d(x):
     return _sincos_near(x)[1]
 
 
-@sin_near.defjvp
+@_sin_near_d.defjvp
 def _sin_near_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
     c, s = _sincos_near(x)
     return s, c * dx
+
+
+@jax.jit
+def sin_near(x):
+    """sin x for float32 |x| <= NEAR_MAX (absolute error <= 2e-7 there; finite, slowly less accurate beyond, NaN
+    for inf / NaN); other dtypes use sin. Derivative cos x dx."""
+    return _sin_near_d(x)

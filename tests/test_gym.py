@@ -197,3 +197,26 @@ def test_highway_vector_env_matches_sync():
         for x, y in zip(r1[:4], r2[:4]):  # same key => bit-identical, batched or not
             np.testing.assert_array_equal(x, y)
     assert not np.any(r1[3]) and np.all(r1[1] == 0.0)
+
+
+@pytest.mark.slow
+def test_highway_staged_step_matches_one_program():
+    import jax
+
+    from jaxdrive import xla_options
+
+    env = gymnasium.make("jaxdrive/Highway-v0", scenario="sparse", n_vehicles=4).unwrapped
+    fns = jg.compiled(env.env)
+    assert isinstance(fns.step, jg.StagedStep)
+    one = jax.jit(lambda k, st, a, p: env.env.step_env(k, st, a, p),  # decide, blocks, finish in one program
+                  **xla_options.jit_kwargs(xla_options.SINGLE_ENV))
+    env.reset(seed=2)
+    k, st = env._key, env.state
+    for a in (3, 1, 0, 4):
+        _, sub = jax.random.split(k)
+        ref = one(sub, st, np.int32(a), env.params)
+        k, obs, st, r, term, trunc, info = fns.step(k, st, np.int32(a), env.params)
+        for x, y in zip(jax.tree.leaves((obs, st, r, term, info)), jax.tree.leaves(ref)):
+            np.testing.assert_array_equal(x, y)
+        assert trunc == info["truncated"]
+    assert [f._cache_size() for f in fns.step._fns] == [1, 1, 1]  # the parallel compile was the calls' compile

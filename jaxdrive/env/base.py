@@ -89,6 +89,14 @@ class Environment(abc.ABC):
     def step_env(self, key, state, action, params):
         """(obs, state, reward, terminated, info) of one step without auto-reset."""
 
+    def step_stages(self):
+        """``step_env`` cut into programs that a host adapter may compile separately and in parallel (optional).
+
+        None (the default), or a tuple of functions ``f0(key, state, action, params) -> carry``,
+        ``f(carry, params) -> carry``, …, whose last returns what ``step_env`` returns; their composition must
+        be ``step_env`` (:func:`run_stages`)."""
+        return None
+
     @abc.abstractmethod
     def observation_space(self, params) -> Box:
         """Observation space (finite bounds)."""
@@ -114,3 +122,11 @@ class Environment(abc.ABC):
         obs = self.get_obs(st, params) if self.has_get_obs() else jax.lax.select(done, obs_re, obs_st)
         info = {**info, "discount": 1.0 - jnp.asarray(terminated, jnp.float32)}
         return obs, st, reward, done, info
+
+
+def run_stages(stages, key, state, action, params):
+    """The composition of ``Environment.step_stages()``: what ``step_env`` returns."""
+    carry = stages[0](key, state, action, params)
+    for f in stages[1:]:
+        carry = f(carry, params)
+    return carry

@@ -1,5 +1,6 @@
 """The continuous simulator (jaxdrive.sim) as a gymnax-style environment: one step = one decision period of
-the HV (``sim.step_with_action``: 1 s of ms-scale physics for the HV and every TV).
+the HV (``sim.decide`` then ``sim.blocks``, as ``sim.step_with_action``: 1 s of ms-scale physics for the HV
+and every TV).
 
 The action is an explicit argument (the HV's MDP action, 0 maintain … 4 right); the dynamic cells' safety
 veto may replace it by maintain, and a running lane change / hold keeps its maneuver: the reward is that of
@@ -20,7 +21,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxdrive.env.base import Box, Discrete, Environment
+from jaxdrive.env.base import Box, Discrete, Environment, run_stages
 from jaxdrive.env.grid import MAX_STEPS, OBS_SIZE, observation
 from jaxdrive.errors import ParameterError, check_int, check_range
 from jaxdrive.kernels import traffic as T
@@ -62,7 +63,7 @@ class SimEnv(Environment):
         if self.cfg.n_vehicles != n_vehicles:
             raise ParameterError("cfg.n_vehicles", f"equal to n_vehicles = {n_vehicles}", self.cfg.n_vehicles)
         self.n_lanes = int(self.scenario.road.n_lanes)
-        self._q0 = jnp.zeros((3, T.N_STATES, T.N_ACTIONS), jnp.float32)  # unused by step_with_action
+        self._q0 = jnp.zeros((3, T.N_STATES, T.N_ACTIONS), jnp.float32)  # unused: the HV's action is explicit
 
     def static_key(self) -> tuple:
         return ("sim", self.scenario.name, self.scenario.n_vehicles, self.n_lanes, self.cfg)
@@ -113,19 +114,38 @@ class SimEnv(Environment):
         return self._observe(st, params), SimEnvState(st, jnp.int32(0))
 
     def step_env(self, key, es: SimEnvState, action, params: SimEnvParams):
+        return run_stages(self.step_stages(), key, es, action, params)
+
+    def step_stages(self):
+        """The decision instant, the period's blocks of physics, then reward and observation: three programs
+        (the single gymnasium env compiles them in parallel, see jaxdrive.env.gym)."""
+        return (self._stage_decide, self._stage_blocks, self._stage_finish)
+
+    def _stage_decide(self, key, es: SimEnvState, action, params: SimEnvParams):
         from jaxdrive import sim
 
         a = jnp.asarray(action, jnp.int32).reshape(())
-        lane = es.sim.lane[sim.HV]
-        before = es.sim.metrics.hv_collisions
-        st, executed, _ = sim.step_with_action(es.sim, key, params.sim, params.road, self._q0, self.cfg, a)
-        b, fam = T.decode(st.hv_index % T.N_STATES)
+        st = sim.decide(es.sim, key, params.sim, params.road, self._q0, self.cfg, a)
+        # the HV's lane and collision count before the period (decide changes neither)
+        return st, es.sim.lane[sim.HV], es.sim.metrics.hv_collisions, es.step
+
+    def _stage_blocks(self, carry, params: SimEnvParams):
+        from jaxdrive import sim
+
+        st, lane, before, step = carry
+        return sim.blocks(st, params.sim, params.road, self.cfg)[0], lane, before, step
+
+    def _stage_finish(self, carry, params: SimEnvParams):
+        from jaxdrive import sim
+
+        st, lane, before, step = carry
+        executed = st.hv_action
+        _, fam = T.decode(st.hv_index % T.N_STATES)
         kappa = st.hv_index // T.N_STATES
         r, bad = T.reward_scalar(st.hv_bits, fam, executed, kappa, lane, params.weights)
-        del b
         hits = st.metrics.hv_collisions - before
         r = r - params.collision_penalty * hits
-        step = es.step + 1
+        step = step + 1
         terminated = hits > 0
         info = {"truncated": ~terminated & (step >= params.max_steps), "accident": bad, "executed_action": executed,
                 "hv_collisions": hits, "state_index": st.hv_index, "speed": st.x[sim.HV, 0]}

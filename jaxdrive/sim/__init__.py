@@ -48,7 +48,17 @@ from jaxdrive.sim.design import (  # noqa: F401
     vehicle_types,
 )
 from jaxdrive.sim.metrics import summarize  # noqa: F401
-from jaxdrive.sim.rollout import CHUNK, block, compiled, compiled_sharded, period, rollout, simulate, step_with_action  # noqa: F401
+from jaxdrive.sim.rollout import (  # noqa: F401
+    CHUNK,
+    block,
+    blocks,
+    compiled,
+    compiled_sharded,
+    period,
+    rollout,
+    simulate,
+    step_with_action,
+)
 from jaxdrive.sim.scenes import fixed_scene, random_scene, spawn_clear  # noqa: F401
 from jaxdrive.sim.state import Metrics, Record, Scene, SimState, init_state  # noqa: F401
 

@@ -56,7 +56,11 @@ def block(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig):
 
 def period(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimConfig, hv_action=None):
     """One decision period: decision instant, then blocks_per_decision blocks. Returns (state, records|None)."""
-    state = decide(state, key, params, road, q, cfg, hv_action)
+    return blocks(decide(state, key, params, road, q, cfg, hv_action), params, road, cfg)
+
+
+def blocks(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig):
+    """The blocks_per_decision blocks that follow a decision instant. Returns (state, records|None)."""
     return jax.lax.scan(lambda st, _: block(st, params, road, cfg), state, None, length=cfg.blocks_per_decision)
 
 
