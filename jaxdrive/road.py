@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import field
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -121,6 +122,7 @@ def atan2(y, x):
     return jnp.where(swap, sy * (0.5 * jnp.pi) - r, jnp.where(x < 0, r + sy * jnp.pi, r))
 
 
+@jax.jit  # traced once per argument type, not at every call site (the simulator projects 3-5 times a block)
 def global_to_frenet(road: Road, X, Y):
     """(X, Y) -> (s, d, theta_road) by closed-form projection on every segment (nearest valid one wins)."""
     X = jnp.asarray(X)

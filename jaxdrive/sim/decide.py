@@ -15,6 +15,8 @@ unsafe action by maintain, and the action starts a maneuver (SPEC.md §8):
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -30,6 +32,7 @@ from jaxdrive.sim.scenes import draw_lane, draw_type, spawn_clear
 from jaxdrive.sim.state import SimState, vehicle_state
 
 
+@functools.partial(jax.jit, static_argnames="n_lanes")  # traced once, not per view (decide takes two a vehicle)
 def occupancy(i, s, v, length, headway, lanes, acc, valid, n_lanes, lane_i, cell_dt, brake_light=-0.5):
     """Dynamic-cell occupancy (eqs. 3-4) of vehicle i's 3x3 block -> 8 neighbour bits (FL..BR, off-road 0).
 
