@@ -17,10 +17,10 @@ venv: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check jaxdrive kernels experiments tests
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n auto --dist loadfile
 
 test-all: $(STAMP)
-	JAXDRIVE_FUZZ_EXAMPLES=10000 $(BIN)/python -m pytest -m ''
+	JAXDRIVE_FUZZ_EXAMPLES=10000 $(BIN)/python -m pytest -n auto --dist loadfile -m ''
 
 lint: $(STAMP)
 	$(BIN)/ruff check jaxdrive kernels experiments tests
