@@ -11,6 +11,8 @@ force f_k = -(s_k/s) mu f_z points against the slip, so a driving wheel pushes t
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -70,7 +72,10 @@ def _atan_jvp(primals, tangents):
     return _atan(x), dx / (1.0 + x * x)
 
 
-@jax.jit  # traced once per argument type, not at every call site (a custom_jvp is re-traced at each one)
+# jit: traced once per argument type, not at every call site (a custom_jvp is re-traced at each one); inline: the
+# jaxpr is spliced into the caller's, so gradients see the same graph as without the jit (a nested call costs
+# the tuning gradient ~7%)
+@functools.partial(jax.jit, inline=True)
 def atan(x):
     """arctan(x) with batch-size-independent rounding (Cephes atan / atanf), derivative 1/(1+x^2)."""
     return _atan(x)

@@ -14,6 +14,8 @@ polynomial's).
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -80,7 +82,7 @@ def _sincos_jvp(primals, tangents):
     return (c, s), (-s * dx, c * dx)
 
 
-@jax.jit  # traced once per argument type, not at every call site (as kernels.tire.atan)
+@functools.partial(jax.jit, inline=True)  # traced once per argument type (see kernels.tire.atan)
 def sincos(x):
     """(cos x, sin x) with one shared range reduction."""
     return _sincos_d(x)
@@ -132,7 +134,7 @@ def _sin_near_jvp(primals, tangents):
     return s, c * dx
 
 
-@jax.jit
+@functools.partial(jax.jit, inline=True)
 def sin_near(x):
     """sin x for float32 |x| <= NEAR_MAX (absolute error <= 2e-7 there; finite, slowly less accurate beyond, NaN
     for inf / NaN); other dtypes use sin. Derivative cos x dx."""
