@@ -3,10 +3,10 @@
 Measured on the project's 2-core CPU (jax 0.10.2), same-process or alternating A/B runs:
 - SIMULATOR: LLVM -O2 instead of XLA:CPU's default -O3 for the batched simulator (4096 dense scenes): compile
   6.9-7.2 s -> 5.9-6.0 s, run time unchanged (LLVM's level never changes float semantics: same bits).
-- SINGLE_ENV: the classic loop emitters for a single gymnasium env's reset/step: Highway-v0's step compiles in
-  3.1 s instead of 4.9 s for a 7% slower step; batched programs keep the new emitters (40% faster there). With
-  LLVM -O1 its three step programs (jaxdrive.env.gym.StagedStep) compile in 3.09 s instead of 3.44 s (in turn,
-  alternating runs), their run time unchanged.
+- SINGLE_ENV (every program of a single gymnasium env: reset, step or its stages): the classic loop emitters:
+  Highway-v0's step compiles in 3.1 s instead of 4.9 s for a 7% slower step; batched programs keep the new
+  emitters (40% faster there). With LLVM -O1 its three step programs (jaxdrive.env.gym.StagedStep) compile in
+  3.09 s instead of 3.44 s (in turn, alternating runs), their run time unchanged.
 """
 
 from __future__ import annotations

@@ -211,7 +211,7 @@ def test_highway_staged_step_matches_one_program():
     one = jax.jit(lambda k, st, a, p: env.env.step_env(k, st, a, p),  # decide, blocks, finish in one program
                   **xla_options.jit_kwargs(xla_options.SINGLE_ENV))
     env.reset(seed=2)
-    k, st = env._key, env.state
+    k, st = jax.random.PRNGKey(5), env.state
     for a in (3, 1, 0, 4):
         _, sub = jax.random.split(k)
         ref = one(sub, st, np.int32(a), env.params)
@@ -219,4 +219,4 @@ def test_highway_staged_step_matches_one_program():
         for x, y in zip(jax.tree.leaves((obs, st, r, term, info)), jax.tree.leaves(ref)):
             np.testing.assert_array_equal(x, y)
         assert trunc == info["truncated"]
-    assert [f._cache_size() for f in fns.step._fns] == [1, 1, 1]  # the parallel compile was the calls' compile
+    assert [f._cache_size() for f in fns.step.stages] == [1, 1, 1]  # the parallel compile was the calls' compile

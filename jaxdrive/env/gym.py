@@ -44,7 +44,8 @@ def render_modes() -> list[str]:
 
 
 def compiled(env) -> SimpleNamespace:
-    """jit(reset), jit(step) and their vmapped NEXT_STEP-autoreset versions for ``env``'s static config."""
+    """jit(reset), jit(step) (a :class:`StagedStep` when the env defines ``step_stages()``) and their vmapped
+    NEXT_STEP-autoreset versions for ``env``'s static config."""
     key = env.static_key()
     if key in _COMPILED:
         return _COMPILED[key]
@@ -83,8 +84,8 @@ def compiled(env) -> SimpleNamespace:
 
 
 class StagedStep:
-    """A single env's step as the env's ``step_stages()``, one jitted program each (same signature and results
-    as the jitted ``step`` in :func:`compiled`).
+    """A single env's step as the env's ``step_stages()``, one jitted program each (called like the jitted
+    ``step`` in :func:`compiled`, with the same results; the stages' jitted functions are ``stages``).
 
     At the first step all stages are traced and lowered in turn and compiled in parallel threads (XLA releases
     the GIL), the largest first: Highway-v0 compiles its decision, physics and observation programs side by side
@@ -101,7 +102,7 @@ class StagedStep:
             obs, st, r, term, info = stages[-1](carry, params)
             return obs, st, r, term, info["truncated"], info
 
-        self._fns = [jax.jit(f, **jit_kwargs) for f in (first, *stages[1:-1], last)]
+        self.stages = [jax.jit(f, **jit_kwargs) for f in (first, *stages[1:-1], last)]
         self._done = False
 
     def precompile(self, k, st, action, params) -> None:
@@ -112,7 +113,7 @@ class StagedStep:
         from concurrent.futures import ThreadPoolExecutor
 
         traced, carry = [], None
-        for i, f in enumerate(self._fns):  # tracing (Python, under the GIL) in turn: each gives the next's input
+        for i, f in enumerate(self.stages):  # tracing (Python, under the GIL) in turn: each gives the next's input
             traced.append(f.trace(k, st, action, params) if i == 0 else f.trace(carry, params))
             carry = traced[-1].out_info[1] if i == 0 else traced[-1].out_info
         order = sorted(traced, key=lambda t: -_size(t.jaxpr))  # the largest program starts compiling first
@@ -123,10 +124,10 @@ class StagedStep:
 
     def __call__(self, k, st, action, params):
         self.precompile(k, st, action, params)
-        k, carry = self._fns[0](k, st, action, params)
-        for f in self._fns[1:-1]:
+        k, carry = self.stages[0](k, st, action, params)
+        for f in self.stages[1:-1]:
             carry = f(carry, params)
-        return (k, *self._fns[-1](carry, params))
+        return (k, *self.stages[-1](carry, params))
 
 
 def _size(jaxpr) -> int:
