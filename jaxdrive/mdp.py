@@ -12,6 +12,7 @@ Python API::
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import numbers
 import time
@@ -213,34 +214,29 @@ def solve(style="overtaking", weights=None, n_lanes=5, gamma=0.5) -> SolveResult
     return SolveResult(q, opt, ql, policy, failing_states(policy), reach)
 
 
-_KERNELS = {}
+@functools.cache
+def _jitted(fn, static_argnums=()):
+    """jit of a kernel run once on the host side of a run (one compile instead of one per operation)."""
+    import jax
 
-
-def _jitted(name: str):
-    """jit of a kernel used on the host side once per run (one compile instead of one per operation)."""
-    if name not in _KERNELS:
-        import jax
-
-        from jaxdrive.kernels import qlearning as QL
-        from jaxdrive.kernels import traffic as T
-
-        _KERNELS[name] = {"failures": lambda: jax.jit(T.behaviour_failures),
-                          "agreement": lambda: jax.jit(QL.policy_agreement),
-                          "init": lambda: jax.jit(QL.init_learner, static_argnums=(1, 3))}[name]()
-    return _KERNELS[name]
+    return jax.jit(fn, static_argnums=static_argnums)
 
 
 def failing_states(policy) -> dict:
     """Predicate name → list of failing (kappa, s) for a (3, 320) policy (-1 = unvisited, skipped)."""
-    fails = _jitted("failures")(np.asarray(policy, np.int32))
+    from jaxdrive.kernels import traffic as T
+
+    fails = _jitted(T.behaviour_failures)(np.asarray(policy, np.int32))
     return {k: [tuple(map(int, ix)) for ix in np.argwhere(np.asarray(v))] for k, v in fails.items()}
 
 
 def agreement_counts(q, visits, optimal, reachable=None) -> tuple:
     """(ok visited, visited, ok reachable, reachable) of ``kernels.qlearning.policy_agreement`` as ints."""
+    from jaxdrive.kernels import qlearning as QL
+
     reachable = np.ones(320, bool) if reachable is None else np.asarray(reachable)
-    return tuple(int(x) for x in _jitted("agreement")(np.asarray(q), np.asarray(visits), np.asarray(optimal),
-                                                      reachable))
+    counts = _jitted(QL.policy_agreement)(np.asarray(q), np.asarray(visits), np.asarray(optimal), reachable)
+    return tuple(int(x) for x in counts)
 
 
 def evaluate(q, visits, style="overtaking", weights=None, n_lanes=5, gamma=0.5, exact=None) -> dict:
@@ -435,7 +431,9 @@ def train(style="overtaking", steps=1500, envs=1024, seed=0, bootstrap="expected
     mesh = _global_mesh(envs) if jax.process_count() > 1 else None
     writer = jax.process_index() == 0
     if state is None:
-        state = _jitted("init")(jax.random.key(seed), envs, params, n_lanes)
+        from jaxdrive.kernels import qlearning as QL
+
+        state = _jitted(QL.init_learner, (1, 3))(jax.random.key(seed), envs, params, n_lanes)
     if mesh is not None:
         from jax.sharding import PartitionSpec as P
 

@@ -41,6 +41,7 @@ def _poly(z, coefs):
     return p
 
 
+@jax.custom_jvp
 def _sincos(x):
     x = jnp.asarray(x)
     if not jnp.issubdtype(x.dtype, jnp.floating):
@@ -70,22 +71,17 @@ def _sincos(x):
     return c.astype(x.dtype), s.astype(x.dtype)
 
 
-@jax.custom_jvp
-def _sincos_d(x):
-    return _sincos(x)
-
-
-@_sincos_d.defjvp
+@_sincos.defjvp
 def _sincos_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
-    c, s = _sincos_d(x)
+    c, s = _sincos(x)
     return (c, s), (-s * dx, c * dx)
 
 
 @functools.partial(jax.jit, inline=True)  # traced once per argument type (see kernels.tire.atan)
 def sincos(x):
     """(cos x, sin x) with one shared range reduction."""
-    return _sincos_d(x)
+    return _sincos(x)
 
 
 def sin(x):

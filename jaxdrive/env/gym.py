@@ -59,8 +59,7 @@ def compiled(env) -> SimpleNamespace:
 
     def step(k, st, action, params):
         k, sub = jax.random.split(k)
-        obs, st, r, term, info = env.step_env(sub, st, action, params)
-        return k, obs, st, r, term, info["truncated"], info
+        return (k, *_adapter_outputs(env.step_env(sub, st, action, params)))
 
     def vstep(keys, st, actions, params, autoreset):
         def one(k, s, a, ar):
@@ -83,6 +82,12 @@ def compiled(env) -> SimpleNamespace:
     return fns
 
 
+def _adapter_outputs(out):
+    """step_env's (obs, state, reward, terminated, info) as the adapters' (…, terminated, truncated, info)."""
+    obs, st, r, term, info = out
+    return obs, st, r, term, info["truncated"], info
+
+
 class StagedStep:
     """A single env's step as the env's ``step_stages()``, one jitted program each (called like the jitted
     ``step`` in :func:`compiled`, with the same results; the stages' jitted functions are ``stages``).
@@ -99,8 +104,7 @@ class StagedStep:
             return k, stages[0](sub, st, action, params)
 
         def last(carry, params):
-            obs, st, r, term, info = stages[-1](carry, params)
-            return obs, st, r, term, info["truncated"], info
+            return _adapter_outputs(stages[-1](carry, params))
 
         self.stages = [jax.jit(f, **jit_kwargs) for f in (first, *stages[1:-1], last)]
         self._done = False
