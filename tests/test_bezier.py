@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from jaxdrive.kernels import bezier as bz
 
@@ -435,7 +435,8 @@ TABLE = jax.jit(jax.vmap(lambda w, k, s: bz.lane_change_table(w, k, side=s, n=20
 
 
 def _in_domain_np(w, k, s, alg):
-    ok = (0.1 <= w <= 100.0) and (1e-4 <= k <= 10.0) and s in (1.0, -1.0)
+    f32 = lambda b: float(np.float32(b))  # the kernel compares float32 inputs with float32 bounds
+    ok = (f32(0.1) <= w <= f32(100.0)) and (f32(1e-4) <= k <= f32(10.0)) and s in (1.0, -1.0)
     return ok and (alg == "quartic" or w * k < 6 * math.sqrt(3) * (1 - 1e-6))
 
 
@@ -443,6 +444,7 @@ def _in_domain_np(w, k, s, alg):
 @given(w=st.one_of(st.sampled_from(EDGE), st.floats(allow_nan=True, allow_infinity=True, width=32)),
        k=st.one_of(st.sampled_from(EDGE), st.floats(allow_nan=True, allow_infinity=True, width=32)),
        s=st.sampled_from([1.0, -1.0, 0.0, float("nan"), 2.0]), alg=st.sampled_from(["quartic", "quadratic"]))
+@example(w=1.0, k=1e-4, s=1.0, alg="quartic")  # float32(1e-4) < 1e-4: on the bound in the kernel's precision
 def test_planners_finite_for_any_input_and_valid_flag_matches_domain(w, k, s, alg):
     """Every input (edges 0, ±1e±30, NaN, ±inf, negative): finite control points and parameters; valid ⇔ the
     documented domain (NumPy re-statement); inside it, the path is the one the host validation accepts."""
