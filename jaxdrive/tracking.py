@@ -284,6 +284,13 @@ def _runner(cfg: RunConfig, consts):
     return jax.jit(_batched(cfg, consts))
 
 
+@functools.lru_cache(maxsize=32)
+def _split_runner(cfg: RunConfig, consts, threads):
+    from jaxdrive.host_threads import SplitBatch
+
+    return SplitBatch(_runner(cfg, consts), n_batched=4, threads=threads)
+
+
 @functools.lru_cache(maxsize=8)
 def _sharded_runner(cfg: RunConfig, consts, n_devices):
     import jax
@@ -297,7 +304,7 @@ def _sharded_runner(cfg: RunConfig, consts, n_devices):
     return jax.jit(f)
 
 
-def compiled_runner(cfg: RunConfig, vehicle=None, tyre=None, ctrl=None, devices=1):
+def compiled_runner(cfg: RunConfig, vehicle=None, tyre=None, ctrl=None, devices=1, threads=None):
     """jit of the closed loop over a batch of (x0, table, gains, v_ref) (vmap in chunks of cfg.chunk).
 
     Called with the params objects, they are compile-time constants of the returned function (about 2x
@@ -305,7 +312,8 @@ def compiled_runner(cfg: RunConfig, vehicle=None, tyre=None, ctrl=None, devices=
     Either way the function takes (x0, table, gains, v_ref, vehicle, tyre, ctrl) and one compilation
     serves any batch of speeds, curvatures and gains. devices > 1: the batch is split over the first
     ``devices`` local devices with shard_map (host CPUs need ``XLA_FLAGS=--xla_force_host_platform_device_count``
-    set before JAX starts); the batch must divide by it.
+    set before JAX starts); the batch must divide by it. devices = 1: a host_threads.SplitBatch, the batch
+    split over ``threads`` concurrent calls on the one device (default: the usable cores on CPU, 1 elsewhere).
     """
     consts = None
     if vehicle is not None and tyre is not None and ctrl is not None:
@@ -320,7 +328,7 @@ def compiled_runner(cfg: RunConfig, vehicle=None, tyre=None, ctrl=None, devices=
         if len(jax.devices()) < devices:
             raise ParameterError("devices", f"<= the {len(jax.devices())} local device(s)", devices)
         return _sharded_runner(cfg, consts, int(devices))
-    return _runner(cfg, consts)
+    return _split_runner(cfg, consts, None if threads is None else int(threads))
 
 
 def initial_states(speeds, vehicle):

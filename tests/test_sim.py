@@ -102,7 +102,7 @@ def test_jit_and_jit_vmap_agree_and_no_retrace(setup, dense_run):
     for a, b in zip(jax.tree.leaves(st1), jax.tree.leaves(jax.tree.map(lambda a: a[i], dense_run))):
         assert np.array_equal(np.asarray(a), np.asarray(b))
     # the batched function served fig14 and dense params (value-only changes) with one trace
-    assert setup["f"]._cache_size() == 1
+    assert setup["f"].cache_size() == 1
 
 
 def test_same_seed_same_trajectory(setup, dense_run):

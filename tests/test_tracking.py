@@ -92,14 +92,14 @@ def test_one_compiled_function_serves_batches_of_speeds_kappas_gains():
     tabs = [tracking.lane_change_path(4.0, k, n=201) for k in (0.02, 0.04, 0.06)]
     tab = jax.tree.map(lambda *a: jnp.stack(a), *tabs)
     sp = np.array([7.0, 9.0, 11.0])
-    n0 = fn._cache_size()
+    n0 = fn.cache_size()
     for scale in (1.0, 1.3):
         gl = [tracking.design_gains([v]) for v in sp]
         gl = [control.Gains(g.v, g.G * scale, g.H) for g in gl]
         m, _ = fn(tracking.initial_states(sp * scale, VP), tab, tracking.stack_gains(gl),
                   jnp.asarray(sp * scale, jnp.float32), VP, TP, CP)
         assert np.all(np.isfinite(np.asarray(m.rms_lateral_error)))
-    assert fn._cache_size() - n0 == 1
+    assert fn.cache_size() - n0 == 1
 
 
 def test_gain_schedule_interpolates_linearly():

@@ -1,8 +1,9 @@
 """Benchmark: simulated vehicle-seconds per wall-second of the continuous traffic simulator
 (policy + cells + maneuvers + ORT/speed control + nonlinear single-track with Pacejka lateral tyres) at
-1, 256 and 4096 scenes x 16 vehicles: rolling mode (RK4 and Heun, dt = 10 ms), full mode (RK4, dt = 1 ms),
-scenes split over 2 host devices (impl "jax-sharded", child process with
-XLA_FLAGS=--xla_force_host_platform_device_count=2) and, when highway-env is importable, its
+1, 256 and 4096 scenes x 16 vehicles: rolling mode (RK4 and Heun, dt = 10 ms), full mode (RK4, dt = 1 ms);
+"jax" splits the scenes over concurrent calls from host threads on one device (jaxdrive.host_threads;
+"jax-one-call": the batch as a single execution); scenes split over 2 host devices (impl "jax-sharded",
+child process with XLA_FLAGS=--xla_force_host_platform_device_count=2) and, when highway-env is importable, its
 highway-fast-v0 (kinematic bicycle) in the same run, also at the kinematic level's step frequency. Fidelity
 ladder: kinematic (dt 50 ms), rolling, full; and sim.scenario's IDM/MOBIL traffic (impl "jax-idm").
 
@@ -23,7 +24,7 @@ import numpy as np
 SHARD_DEVICES = 2
 
 
-def bench_jax(batch, seconds, mode="rolling", dt=None, integrator="rk4", n_vehicles=16, sharded=False):
+def bench_jax(batch, seconds, mode="rolling", dt=None, integrator="rk4", n_vehicles=16, sharded=False, threads=None):
     import jax
     import jax.numpy as jnp
 
@@ -32,11 +33,12 @@ def bench_jax(batch, seconds, mode="rolling", dt=None, integrator="rk4", n_vehic
     sc = scenarios.get("dense", n_vehicles=n_vehicles)
     q = sim.overtaking_q(sc.road.n_lanes)
     cfg = sim.SimConfig(n_vehicles=n_vehicles, dt=dt, mode=mode, integrator=integrator)
-    f = sim.compiled_sharded(cfg, seconds) if sharded else sim.compiled(cfg, seconds, True)
+    f = sim.compiled_sharded(cfg, seconds) if sharded else sim.compiled(cfg, seconds, True, threads=threads)
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(batch))
     scenes = jax.jit(jax.vmap(sc.make_scene))(keys)
+    args = (keys, scenes, sc.params, sc.road, q)
     t0 = time.perf_counter()
-    c = f.lower(keys, scenes, sc.params, sc.road, q).compile()
+    c = f.lower(*args).compile() if sharded else f.precompile(*args)  # AOT: compile timed on its own
     compile_s = time.perf_counter() - t0
     best = benchmark.time_call(c, keys, scenes, sc.params, sc.road, q, repeats=3, warmup=0)  # best of 3
     st, _ = c(keys, scenes, sc.params, sc.road, q)
@@ -44,7 +46,8 @@ def bench_jax(batch, seconds, mode="rolling", dt=None, integrator="rk4", n_vehic
     return n_valid * seconds / best, {"compile_s": round(compile_s, 1), "wall_s": round(best, 3), "mode": mode,
                                       "dt": cfg.dt, "integrator": integrator, "seconds": seconds,
                                       "vehicles_per_scene": round(n_valid / batch, 2),
-                                      "devices": len(jax.devices()) if sharded else 1}
+                                      "devices": len(jax.devices()) if sharded else 1,
+                                      "threads": 1 if sharded else f.plan(batch)[0]}
 
 
 def bench_scenario(batch, seconds, mode="rolling", n_vehicles=16):
@@ -64,7 +67,7 @@ def bench_scenario(batch, seconds, mode="rolling", n_vehicles=16):
     q = sim.overtaking_q(sc.road.n_lanes)
     f = scen.compiled_scenarios(cfg, seconds)
     t0 = time.perf_counter()
-    c = f.lower(keys, scenes, values, sc.params, sc.road, q).compile()
+    c = f.precompile(keys, scenes, values, sc.params, sc.road, q)
     compile_s = time.perf_counter() - t0
     best = benchmark.time_call(c, keys, scenes, values, sc.params, sc.road, q, repeats=3, warmup=0)
     st, _ = c(keys, scenes, values, sc.params, sc.road, q)
@@ -137,6 +140,10 @@ def main(argv=None):
         results.append(benchmark.result("jax", batch, per_s, **extra))
         print(f"jax rolling {integ:4s} dt=10ms  scenes={batch:5d}: {per_s:10.4g} vehicle-s/s "
               f"(compile {extra['compile_s']} s)", file=out)
+    per_s, extra = bench_jax(big, 2 if a.quick else 1, threads=1)  # the batch as one execution
+    results.append(benchmark.result("jax-one-call", big, per_s, **extra))
+    print(f"jax-one-call rolling rk4 dt=10ms  scenes={big:5d}: {per_s:10.4g} vehicle-s/s "
+          f"(compile {extra['compile_s']} s)", file=out)
     sh = _sharded_child([(big, 2 if a.quick else 1, "rk4"), (big, 2 if a.quick else 1, "heun")])
     for r in sh:
         print(f"jax-sharded x{r['devices']} rolling {r['integrator']:4s} scenes={r['n']:5d}: {r['per_s']:10.4g} "

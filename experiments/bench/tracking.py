@@ -1,7 +1,8 @@
 """Benchmark: complete closed-loop lane changes per second (5 s of driving, RK4, controller at 100 Hz),
-JAX (one compiled lax.scan, vmapped in chunks) against a NumPy time loop of the same model written
-independently here (vectorised over the batch); "jax-sharded" splits the batch over 2 host-CPU devices
-(shard_map, one per core). The NumPy loop is timed on a shorter horizon and its rate
+JAX (one compiled lax.scan, vmapped in chunks; the batch split over concurrent calls from host threads on
+one device, jaxdrive.host_threads; "jax-one-call": the batch as a single execution) against a NumPy time
+loop of the same model written independently here (vectorised over the batch); "jax-sharded" splits the
+batch over 2 host-CPU devices (shard_map, one per core). The NumPy loop is timed on a shorter horizon and its rate
 scaled to 5 s of driving (its cost is linear in the horizon).
 
 Usage: python experiments/bench/tracking.py [--json] [--quick] [--mode full|rolling|both]
@@ -157,7 +158,7 @@ def setup(n, seed=0):
     return sp, tab, gains, x0, G, H
 
 
-def bench_jax(n, mode, quick, devices=1):
+def bench_jax(n, mode, quick, devices=1, threads=None):
     import jax
     import jax.numpy as jnp
 
@@ -168,11 +169,12 @@ def bench_jax(n, mode, quick, devices=1):
     sp, tab, gains, x0, _, _ = setup(n)
     cfg = tracking.make_config(HORIZON, 8.0, mode, None, record=False)
     params = (VehicleParams(), TyreParams(), ControllerParams())
-    fn = tracking.compiled_runner(cfg, *params, devices=devices)
+    fn = tracking.compiled_runner(cfg, *params, devices=devices, threads=threads)
     args = (x0, tab, gains, jnp.asarray(sp, jnp.float32), *params)
     t0 = time.perf_counter()
-    m, _ = jax.block_until_ready(fn(*args))
+    fn = fn.precompile(*args) if devices == 1 else fn.lower(*args).compile()  # AOT: compile timed on its own
     compile_s = time.perf_counter() - t0
+    m, _ = jax.block_until_ready(fn(*args))
     best = time_call(fn, *args, repeats=1 if quick else 2, warmup=0)
     return n / best, float(np.mean(np.asarray(m.completed))), compile_s, cfg, m
 
@@ -229,16 +231,26 @@ def main(argv=None):
     import jax
 
     n_dev = 2 if len(jax.devices()) >= 2 and n % 2 == 0 else 1
+    from jaxdrive import host_threads
+
+    jax_threads = host_threads.SplitBatch(None, 1).plan(n)[0]
     for mode in modes:
         per_s, done, comp, cfg, m1 = bench_jax(n, mode, a.quick)
+        one_per_s, _, one_comp, _, m0 = bench_jax(n, mode, a.quick, threads=1)
+        same = bool(np.array_equal(np.asarray(m0.max_lateral_error), np.asarray(m1.max_lateral_error)))
         np_per_s = bench_numpy(n, mode, cfg, t_np)
         dev, ymax = parity(cfg)
         print(f"[{mode}] parity: max |Y_jax - Y_numpy| after 1 s = {dev:.2e} m (|Y| up to {ymax:.2f} m)", file=log)
         print(f"[{mode}, dt {cfg.dt * 1e3:g} ms, {HORIZON:g} s] jax {per_s:.1f} lane changes/s (compile {comp:.1f} s, "
               f"completed {done:.3f}); numpy {np_per_s:.2f}/s (timed over {t_np:g} s, scaled); "
               f"ratio {per_s / np_per_s:.1f}x", file=log)
-        results.append(result("jax", n, per_s, compile_s=comp, mode=mode, dt=cfg.dt, horizon_s=HORIZON, completed=done,
-                              parity_m=dev))
+        print(f"[{mode}] jax-one-call (the batch as one execution) {one_per_s:.1f}/s (compile {one_comp:.1f} s), "
+              f"ratio {one_per_s / np_per_s:.1f}x; jax ({jax_threads} threads) / one call {per_s / one_per_s:.2f}x, "
+              f"same bits {same}", file=log)
+        results.append(result("jax", n, per_s, compile_s=comp, threads=jax_threads, mode=mode, dt=cfg.dt,
+                              horizon_s=HORIZON, completed=done, parity_m=dev))
+        results.append(result("jax-one-call", n, one_per_s, compile_s=one_comp, mode=mode, dt=cfg.dt,
+                              horizon_s=HORIZON, threads=1, same_bits_as_jax=same))
         results.append(result("numpy", n, np_per_s, mode=mode, dt=cfg.dt, horizon_s=HORIZON, timed_s=t_np))
         if n_dev > 1:
             sh_per_s, sh_done, sh_comp, _, m2 = bench_jax(n, mode, a.quick, devices=n_dev)

@@ -10,8 +10,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxdrive import host_threads, xla_options
 from jaxdrive import road as rd
-from jaxdrive import xla_options
 from jaxdrive.kernels import geometry
 from jaxdrive.kernels import vehicle as veh
 from jaxdrive.sim import scenario as scen
@@ -112,14 +112,18 @@ def _batched(cfg: SimConfig, n_decisions: int, chunk: int, batched_params: bool 
 
 
 @functools.lru_cache(maxsize=16)
-def compiled(cfg: SimConfig, n_decisions: int, batched: bool, chunk: int = CHUNK, batched_params: bool = False):
-    """jit(simulate) or jit(vmap(simulate)) over (key, scene) with shared params/road/q (chunked, see CHUNK);
-    ``batched_params=True``: params carry a leading scene axis too (config.stack_params)."""
+def compiled(cfg: SimConfig, n_decisions: int, batched: bool, chunk: int = CHUNK, batched_params: bool = False,
+             threads: int | None = None):
+    """jit(simulate), or over (keys, scenes) with shared params/road/q a host_threads.SplitBatch of
+    jit(vmap(simulate)) (chunked, see CHUNK): the scenes split over ``threads`` concurrent calls on one device
+    (default: the usable cores on CPU, 1 elsewhere). ``batched_params=True``: params carry a leading scene
+    axis too (config.stack_params)."""
     kw = xla_options.jit_kwargs(xla_options.SIMULATOR)
     if not batched:
         return jax.jit(lambda key, scene, params, road, q: simulate(key, scene, params, road, q, cfg, n_decisions),
                        **kw)
-    return jax.jit(_batched(cfg, n_decisions, chunk, batched_params), **kw)
+    return host_threads.SplitBatch(jax.jit(_batched(cfg, n_decisions, chunk, batched_params), **kw),
+                                   n_batched=3 if batched_params else 2, threads=threads)
 
 
 @functools.lru_cache(maxsize=8)

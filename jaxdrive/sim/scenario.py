@@ -26,8 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxdrive import host_threads, xla_options
 from jaxdrive import road as rd
-from jaxdrive import xla_options
 from jaxdrive.errors import ParameterError
 from jaxdrive.kernels import idm, tire
 from jaxdrive.kernels import vehicle as veh
@@ -341,9 +341,10 @@ def simulate_scenario(key, scene, values: ScenarioValues, params: SimParams, roa
 
 
 @functools.lru_cache(maxsize=16)
-def compiled_scenarios(cfg, n_decisions: int, chunk: int = 512):
+def compiled_scenarios(cfg, n_decisions: int, chunk: int = 512, threads: int | None = None):
     """jit(vmap(simulate_scenario)) over (keys, scenes, values) with shared params / road / q; batches larger
-    than ``chunk`` run as lax.map over chunks. One compile per (cfg, n_decisions, batch shape)."""
+    than ``chunk`` run as lax.map over chunks. One compile per (cfg, n_decisions, batch shape). A
+    host_threads.SplitBatch: the scenes split over ``threads`` concurrent calls on one device (sim.compiled)."""
     one = lambda k, sc, vals, params, road, q: simulate_scenario(k, sc, vals, params, road, q, cfg, n_decisions)
     vm = jax.vmap(one, in_axes=(0, 0, 0, None, None, None))
 
@@ -353,7 +354,8 @@ def compiled_scenarios(cfg, n_decisions: int, chunk: int = 512):
         return jax.lax.map(lambda a: one(a[0], a[1], a[2], params, road, q), (keys, scenes, values),
                            batch_size=chunk)
 
-    return jax.jit(f, **xla_options.jit_kwargs(xla_options.SIMULATOR))
+    return host_threads.SplitBatch(jax.jit(f, **xla_options.jit_kwargs(xla_options.SIMULATOR)), n_batched=3,
+                                   threads=threads)
 
 
 def summarize_events(log: EventLog) -> dict:
