@@ -349,7 +349,11 @@ def _train_fn(n_lanes, envs, bootstrap, segments, n_eval_steps, mesh):
 
             block = jax.shard_map(block, mesh=mesh, in_specs=(P("learners"), P("learners"), P("learners"), P(), P()),
                                   out_specs=P("learners"), check_vma=False)
-        _FNS[key] = jax.jit(block)
+            _FNS[key] = jax.jit(block)
+        else:  # one device: the learners split over concurrent calls from host threads
+            from jaxdrive.host_threads import SplitBatch
+
+            _FNS[key] = SplitBatch(jax.jit(block), n_batched=3, min_slice=1)
     return _FNS[key]
 
 
