@@ -67,8 +67,9 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--json", action="store_true")
-    ap.add_argument("--host-devices", type=int, default=os.cpu_count() or 1,
-                    help="split the host into K XLA devices as `jaxdrive sweep` does (default: one per core; "
+    ap.add_argument("--host-devices", type=int, default=1,
+                    help="split the host into K XLA devices (default 1, as `jaxdrive sweep`: one device whose "
+                         "chunks split over host threads; K > 1 shards each chunk over K host devices; "
                          "re-runs itself with XLA_FLAGS set)")
     args = ap.parse_args(argv)
     if args.host_devices > 1 and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):

@@ -28,19 +28,8 @@ def add_arguments(p):
     distributed.add_arguments(p)
 
 
-def use_host_cores():
-    """Expose every CPU core as an XLA host device (XLA:CPU runs one fusion on one thread) so that the sweep
-    splits its learners over them; only possible before JAX starts, and only when the user set no count."""
-    import os
-
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "jax" not in sys.modules and "xla_force_host_platform_device_count" not in flags and (os.cpu_count() or 1) > 1:
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count()}".strip()
-
-
 def run(args) -> int:
     distributed.check_args(args)
-    use_host_cores()
     from jaxdrive import io, sweep
 
     spec = sweep.load_spec(args.spec)
