@@ -6,10 +6,11 @@ Splitting the batch into k equal slices and executing the same compiled program 
 own host thread keeps them busy (the executions release the GIL). Every scene or lane change of a vmapped
 batch is computed independently, so the slices give the same bits as one call.
 
-Measured on the project's 2-core CPU (jax 0.10.2), one device, alternating in one process: closed-loop
-tracking of 4096 lane changes 2.0x (rolling) and 3.2x (full mode) one call's rate; the batched simulator
-(4096 dense scenes) 2.0x. Pinned to one core, two threads still run 1.75x one call (full-mode tracking).
-Other backends run one call per device (their streams already overlap work): ``threads`` resolves to 1.
+Measured on the project's 2-core CPU (jax 0.10.2), one device, 4096 rows: closed-loop tracking 1.2-1.75x
+(rolling) and 2.6-2.7x (full mode) one call's rate, the batched simulator 2.0-2.3x (benchmark runs and
+alternating runs in one process). Not measured past 2 cores: the default is capped at MAX_THREADS.
+Other backends run one call per device: ``threads`` resolves to 1 there. Inputs that are tracers (inside
+jit, vmap or grad) go to the jitted function unchanged.
 """
 
 from __future__ import annotations
@@ -21,26 +22,29 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 MIN_SLICE = 64  # smallest slice worth a thread (smaller batches run as one call)
+MAX_THREADS = 8  # default cap (each execution still uses XLA's intra-op threads)
 
 
 def default_threads() -> int:
-    """Host threads for one device's batch calls: the usable cores on the CPU backend, else 1."""
+    """Host threads for one device's batch calls: the usable cores on the CPU backend (at most MAX_THREADS),
+    else 1."""
     import jax
 
     if jax.default_backend() != "cpu":
         return 1
     try:
-        return max(1, len(os.sched_getaffinity(0)))
+        n = len(os.sched_getaffinity(0))
     except AttributeError:  # no sched_getaffinity (macOS)
-        return max(1, os.cpu_count() or 1)
+        n = os.cpu_count() or 1
+    return max(1, min(n, MAX_THREADS))
 
 
 def _signature(args):
     import jax
 
     leaves, tree = jax.tree.flatten(args)
-    return tree, tuple((np.shape(x), str(getattr(x, "dtype", type(x).__name__)), bool(getattr(x, "weak_type", False)))
-                       for x in leaves)
+    return tree, tuple((np.shape(x), str(getattr(x, "dtype", type(x).__name__)), bool(getattr(x, "weak_type", False)),
+                        getattr(x, "sharding", None)) for x in leaves)
 
 
 def _take(x, idx):
@@ -57,7 +61,8 @@ class SplitBatch:
     into ``threads`` equal slices executed concurrently on one device; outputs (every leaf batched along
     axis 0, as vmap returns them) are joined in order. A batch that does not divide is padded with copies
     of its last row, which are dropped from the outputs. Compiled ahead of time once per argument signature
-    (shapes, dtypes, tree), so the slices share one executable; ``cache_size()`` counts them."""
+    (shapes, dtypes, weak types, shardings, tree), so the slices share one executable; ``cache_size()`` counts
+    them. Split outputs are joined on the host, so a call holds one extra copy of its outputs there."""
 
     def __init__(self, jitted, n_batched: int, threads: int | None = None, min_slice: int = MIN_SLICE):
         self.jitted = jitted
@@ -110,19 +115,26 @@ class SplitBatch:
     def __call__(self, *args):
         import jax
 
+        if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(args)):
+            return self.jitted(*args)  # under a transformation: no concrete rows to split
         n, parts = self._slices(args)
         exe = self._executable(parts[0])
         if len(parts) == 1:
             return exe(*parts[0])
         with ThreadPoolExecutor(max_workers=len(parts)) as pool:
             outs = list(pool.map(lambda p: jax.block_until_ready(exe(*p)), parts))
-        return jax.tree.map(lambda *z: _join(z, n), *outs)
+        m = self.plan(n)[1]
+        return jax.tree.map(lambda *z: _join(z, n, m), *outs)
 
 
-def _join(parts, n):
+def _join(parts, n, m):
+    """Slice outputs joined along axis 0 (each must have m rows: an unbatched output cannot be split)."""
     import jax
     import jax.numpy as jnp
 
+    if any(np.ndim(x) == 0 or np.shape(x)[0] != m for x in parts):
+        raise ValueError(f"SplitBatch: every output must be batched along axis 0 ({m} rows per slice), "
+                         f"got shape {np.shape(parts[0])}")
     if jax.dtypes.issubdtype(parts[0].dtype, jax.dtypes.prng_key):
         return jnp.concatenate(parts)[:n]
     return jax.device_put(np.concatenate([np.asarray(x) for x in parts])[:n])

@@ -32,14 +32,15 @@ def _runner(n_lanes: int, cl: dict):
     import jax.numpy as jnp
 
     from jaxdrive import road as rd
-    from jaxdrive import sim
+    from jaxdrive import sim, xla_options
 
     road = rd.highway(4000.0, pattern="straight", n_lanes=n_lanes)
     params = sim.make_params(road.lane_width)
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(cl["scenes"]) + cl["seed"])
     scenes = jax.jit(jax.vmap(lambda k: sim.random_scene(k, N_VEHICLES, params, road)))(keys)
-    f = sim.compiled(sim.SimConfig(n_vehicles=N_VEHICLES), int(round(cl["duration"])), True)
-    return jax.jit(jax.vmap(lambda q: f(keys, scenes, params, road, q)[0].metrics))
+    f = sim.simulate_batch(sim.SimConfig(n_vehicles=N_VEHICLES), int(round(cl["duration"])))
+    return jax.jit(jax.vmap(lambda q: f(keys, scenes, params, road, q)[0].metrics),
+                   **xla_options.jit_kwargs(xla_options.SIMULATOR))
 
 
 def closed_loop_columns(policy, cfg: dict, cl: dict) -> dict:

@@ -41,6 +41,18 @@ def test_small_batches_and_one_thread_run_as_one_call():
     assert host_threads.default_threads() >= 1
 
 
+def test_tracers_go_to_the_jitted_function_and_unbatched_outputs_are_refused():
+    f = jax.jit(_loop)
+    sb = host_threads.SplitBatch(f, n_batched=1, threads=2, min_slice=1)
+    x = jnp.linspace(0.0, 1.0, 12).reshape(4, 3)
+    got = jax.jit(lambda y: sb(y, 0.5))(x)  # inside jit: one traced call, not a split
+    assert np.array_equal(np.asarray(got[0]), np.asarray(f(x, 0.5)[0]))
+    assert jax.vmap(lambda y: sb(y, 0.5)[0])(x[None]).shape == (1, 4, 3)
+    bad = host_threads.SplitBatch(jax.jit(lambda y: (y * 2, y.sum(0))), n_batched=1, threads=2, min_slice=1)
+    with pytest.raises(ValueError, match="batched along axis 0"):
+        bad(x)
+
+
 def test_prng_key_arrays_split_and_join():
     f = jax.jit(jax.vmap(lambda k: (jax.random.normal(k, (4,)), jax.random.split(k, 2)[0])))
     keys = jax.random.split(jax.random.key(3), 9)

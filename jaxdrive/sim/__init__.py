@@ -57,6 +57,7 @@ from jaxdrive.sim.rollout import (  # noqa: F401
     period,
     rollout,
     simulate,
+    simulate_batch,
     step_with_action,
 )
 from jaxdrive.sim.scenes import fixed_scene, random_scene, spawn_clear  # noqa: F401

@@ -95,8 +95,9 @@ def simulate(key, scene: Scene, params: SimParams, road: rd.Road, q, cfg: SimCon
     return rollout(key, init_state(scene, params, road), params, road, q, cfg, n_decisions)
 
 
-def _batched(cfg: SimConfig, n_decisions: int, chunk: int, batched_params: bool = False):
-    """vmap(simulate) over (key, scene[, params]); batches larger than ``chunk`` run as lax.map over chunks."""
+def simulate_batch(cfg: SimConfig, n_decisions: int, chunk: int = CHUNK, batched_params: bool = False):
+    """vmap(simulate) over (key, scene[, params]); batches larger than ``chunk`` run as lax.map over chunks.
+    Not jitted: for use inside another transformation (``compiled`` is its jitted form for concrete inputs)."""
     one = lambda key, scene, params, road, q: simulate(key, scene, params, road, q, cfg, n_decisions)
     p_ax = 0 if batched_params else None
     vm = jax.vmap(one, in_axes=(0, 0, p_ax, None, None))
@@ -122,7 +123,7 @@ def compiled(cfg: SimConfig, n_decisions: int, batched: bool, chunk: int = CHUNK
     if not batched:
         return jax.jit(lambda key, scene, params, road, q: simulate(key, scene, params, road, q, cfg, n_decisions),
                        **kw)
-    return host_threads.SplitBatch(jax.jit(_batched(cfg, n_decisions, chunk, batched_params), **kw),
+    return host_threads.SplitBatch(jax.jit(simulate_batch(cfg, n_decisions, chunk, batched_params), **kw),
                                    n_batched=3 if batched_params else 2, threads=threads)
 
 
@@ -134,6 +135,6 @@ def compiled_sharded(cfg: SimConfig, n_decisions: int, chunk: int = CHUNK):
     from jax.sharding import PartitionSpec as P
 
     mesh = Mesh(np.asarray(jax.devices()), ("scenes",))
-    f = jax.shard_map(_batched(cfg, n_decisions, chunk), mesh=mesh, in_specs=(P("scenes"), P("scenes"), P(), P(), P()),
-                      out_specs=P("scenes"), check_vma=False)
+    f = jax.shard_map(simulate_batch(cfg, n_decisions, chunk), mesh=mesh,
+                      in_specs=(P("scenes"), P("scenes"), P(), P(), P()), out_specs=P("scenes"), check_vma=False)
     return jax.jit(f, **xla_options.jit_kwargs(xla_options.SIMULATOR))
