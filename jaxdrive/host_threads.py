@@ -96,17 +96,17 @@ class SplitBatch:
         n = self._batch_size(args)
         k, m = self.plan(n)
         if k == 1:
-            return n, [args]
+            return n, m, [args]
         out = []
         for i in range(k):
             idx = np.minimum(np.arange(i * m, (i + 1) * m), n - 1)  # the last slice repeats row n - 1
             part = tuple(jax.tree.map(lambda x, idx=idx: _take(x, idx), a) for a in args[:self.n_batched])
             out.append(part + tuple(args[self.n_batched:]))
-        return n, out
+        return n, m, out
 
     def precompile(self, *args):
         """Compile the executable these arguments' calls use (the benchmarks time it on its own); returns self."""
-        self._executable(self._slices(args)[1][0])
+        self._executable(self._slices(args)[2][0])
         return self
 
     def cache_size(self) -> int:
@@ -117,13 +117,12 @@ class SplitBatch:
 
         if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(args)):
             return self.jitted(*args)  # under a transformation: no concrete rows to split
-        n, parts = self._slices(args)
+        n, m, parts = self._slices(args)
         exe = self._executable(parts[0])
         if len(parts) == 1:
             return exe(*parts[0])
         with ThreadPoolExecutor(max_workers=len(parts)) as pool:
             outs = list(pool.map(lambda p: jax.block_until_ready(exe(*p)), parts))
-        m = self.plan(n)[1]
         return jax.tree.map(lambda *z: _join(z, n, m), *outs)
 
 

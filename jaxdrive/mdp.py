@@ -12,7 +12,6 @@ Python API::
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import numbers
 import time
@@ -20,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxdrive import io
+from jaxdrive import io, xla_options
 from jaxdrive.errors import ParameterError, UsageError, check_int, check_range
 from jaxdrive.kernels import traffic as _traffic
 
@@ -214,19 +213,11 @@ def solve(style="overtaking", weights=None, n_lanes=5, gamma=0.5) -> SolveResult
     return SolveResult(q, opt, ql, policy, failing_states(policy), reach)
 
 
-@functools.cache
-def _jitted(fn, static_argnums=()):
-    """jit of a kernel run once on the host side of a run (one compile instead of one per operation)."""
-    import jax
-
-    return jax.jit(fn, static_argnums=static_argnums)
-
-
 def failing_states(policy) -> dict:
     """Predicate name → list of failing (kappa, s) for a (3, 320) policy (-1 = unvisited, skipped)."""
     from jaxdrive.kernels import traffic as T
 
-    fails = _jitted(T.behaviour_failures)(np.asarray(policy, np.int32))
+    fails = xla_options.host_jit(T.behaviour_failures)(np.asarray(policy, np.int32))
     return {k: [tuple(map(int, ix)) for ix in np.argwhere(np.asarray(v))] for k, v in fails.items()}
 
 
@@ -235,7 +226,8 @@ def agreement_counts(q, visits, optimal, reachable=None) -> tuple:
     from jaxdrive.kernels import qlearning as QL
 
     reachable = np.ones(320, bool) if reachable is None else np.asarray(reachable)
-    counts = _jitted(QL.policy_agreement)(np.asarray(q), np.asarray(visits), np.asarray(optimal), reachable)
+    agree = xla_options.host_jit(QL.policy_agreement)
+    counts = agree(np.asarray(q), np.asarray(visits), np.asarray(optimal), reachable)
     return tuple(int(x) for x in counts)
 
 
@@ -433,7 +425,7 @@ def train(style="overtaking", steps=1500, envs=1024, seed=0, bootstrap="expected
     if state is None:
         from jaxdrive.kernels import qlearning as QL
 
-        state = _jitted(QL.init_learner, (1, 3))(jax.random.key(seed), envs, params, n_lanes)
+        state = xla_options.host_jit(QL.init_learner, (1, 3))(jax.random.key(seed), envs, params, n_lanes)
     if mesh is not None:
         from jax.sharding import PartitionSpec as P
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from jaxdrive import xla_options
 from jaxdrive.errors import ParameterError, check_finite, check_int, check_range
 from jaxdrive.params import ControllerParams, TyreParams, VehicleParams
 
@@ -48,15 +49,6 @@ def _defaults(vehicle, tyre, ctrl):
     return vehicle or VehicleParams(), tyre or TyreParams(), ctrl or ControllerParams()
 
 
-@functools.lru_cache(maxsize=8)
-def _jitted(fn):
-    """jit of a host-side design kernel (gain design calls them a few hundred times: one compiled call each
-    instead of ~20 eager ops)."""
-    import jax
-
-    return jax.jit(fn)
-
-
 def lateral_matrices(v, vehicle=None, tyre=None, cf=None, cr=None):
     """NumPy (A, B, E, C) of eq. (31) at speed v (float64)."""
     import jax
@@ -66,7 +58,7 @@ def lateral_matrices(v, vehicle=None, tyre=None, cf=None, cr=None):
 
     vehicle, tyre, _ = _defaults(vehicle, tyre, None)
     with jax.enable_x64(True):
-        mats = _jitted(control.lateral_model)(jnp.float64(v), vehicle, tyre, cf, cr)
+        mats = xla_options.host_jit(control.lateral_model)(jnp.float64(v), vehicle, tyre, cf, cr)
         return tuple(np.asarray(m, dtype=float) for m in mats)
 
 
@@ -108,8 +100,8 @@ def feedforward(G, v, vehicle=None, tyre=None, cf=None, cr=None):
 
     A, B, E, C = lateral_matrices(v, vehicle, tyre, cf, cr)
     with jax.enable_x64(True):
-        H, Pi, Gam = _jitted(control.ort_feedforward)(jnp.asarray(A), jnp.asarray(B), jnp.asarray(E), jnp.asarray(C),
-                                                      jnp.asarray(np.asarray(G, float)))
+        ff = xla_options.host_jit(control.ort_feedforward)
+        H, Pi, Gam = ff(*(jnp.asarray(m) for m in (A, B, E, C)), jnp.asarray(np.asarray(G, float)))
         return float(H), np.asarray(Pi), float(Gam)
 
 
@@ -278,17 +270,12 @@ def _batched(cfg: RunConfig, consts):
 
 
 @functools.lru_cache(maxsize=32)
-def _runner(cfg: RunConfig, consts):
+def _split_runner(cfg: RunConfig, consts, threads):
     import jax
 
-    return jax.jit(_batched(cfg, consts))
-
-
-@functools.lru_cache(maxsize=32)
-def _split_runner(cfg: RunConfig, consts, threads):
     from jaxdrive.host_threads import SplitBatch
 
-    return SplitBatch(_runner(cfg, consts), n_batched=4, threads=threads)
+    return SplitBatch(jax.jit(_batched(cfg, consts)), n_batched=4, threads=threads)
 
 
 @functools.lru_cache(maxsize=8)

@@ -11,6 +11,8 @@ Measured on the project's 2-core CPU (jax 0.10.2), same-process or alternating A
 
 from __future__ import annotations
 
+import functools
+
 SIMULATOR = {"xla_backend_optimization_level": 2}
 SINGLE_ENV = {"xla_cpu_use_fusion_emitters": False, "xla_backend_optimization_level": 1}
 
@@ -20,3 +22,12 @@ def jit_kwargs(options: dict) -> dict:
     import jax
 
     return {"compiler_options": dict(options)} if jax.default_backend() == "cpu" else {}
+
+
+@functools.cache
+def host_jit(fn, static_argnums=()):
+    """One jit per kernel called eagerly from host code (gain design, certification, learner init): a single
+    compiled call instead of one dispatch per operation, compiled once per argument type in a process."""
+    import jax
+
+    return jax.jit(fn, static_argnums=static_argnums)
