@@ -12,7 +12,7 @@ import argparse
 import json
 import sys
 
-from jaxdrive import io
+from jaxdrive import files
 from jaxdrive.rl import example
 
 
@@ -23,7 +23,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--sim", action="store_true", help="also run PPO on SimEnv (sparse, 4 vehicles)")
     args = ap.parse_args(argv)
-    out = io.check_output_path("--out", args.out, kind="dir")
+    out = files.check_output_path("--out", args.out, kind="dir")
     res = example.learning_curve(out, args.quick)
     if args.sim:
         sim = example.train_sim()
@@ -32,7 +32,7 @@ def main(argv=None) -> int:
           f"({100 * res['ratio_to_exact']:.1f}%), {res['timesteps']} steps in {res['train_seconds']:.1f} s",
           file=sys.stderr if args.json else sys.stdout)
     if args.json:
-        print(json.dumps(io.to_jsonable(res)))
+        print(json.dumps(files.to_jsonable(res)))
     return 0
 
 

@@ -37,9 +37,9 @@ def compose(out_dir, dest, width=1600):
     canvas = canvas.resize((width // 2 * 2 * 3 // 4, round(canvas.height * 3 / 4)), Image.LANCZOS)
     buf = _io.BytesIO()
     canvas.save(buf, format="PNG", optimize=True)
-    from jaxdrive import io
+    from jaxdrive import files
 
-    return io.write_bytes(dest, buf.getvalue())
+    return files.write_bytes(dest, buf.getvalue())
 
 
 if __name__ == "__main__":

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxdrive.kernels import vehicle as V
 
-from jaxdrive.io import write_json
+from jaxdrive.files import write_json
 from jaxdrive.params import TyreParams, VehicleParams
 
 SPEEDS = (5.0, 10.0, 20.0)

@@ -1,4 +1,4 @@
-"""Multi-process runs on JAX's runtime (issue 15): flags, ``jax.distributed`` start-up, barrier.
+"""Multi-process runs on JAX's runtime: flags, ``jax.distributed`` start-up, barrier.
 
 Work split used by ``jaxdrive sweep`` / ``safety``: process i of N computes the chunks c with c % N == i and
 writes only their chunk files (atomic, one writer per file; a shared folder); after a barrier every process

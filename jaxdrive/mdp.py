@@ -1,4 +1,4 @@
-"""Host layer of the traffic MDP (SPEC §1): validated params, Table III styles, training with progress,
+"""Host layer of the traffic MDP (docs/model.md §1): validated params, Table III styles, training with progress,
 checkpoint/resume, the exact solution, behaviour predicates and policy I/O.
 
 Python API::
@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxdrive import io, xla_options
+from jaxdrive import files, xla_options
 from jaxdrive.errors import ParameterError, UsageError, check_int, check_range
 from jaxdrive.kernels import traffic as _traffic
 
@@ -198,7 +198,7 @@ def _solve_batched(n_lanes):
 
 
 def solve(style="overtaking", weights=None, n_lanes=5, gamma=0.5) -> SolveResult:
-    """Exact optimal Q of the expected-state model by value iteration in float64 to ``VI_TOL`` (SPEC §1)."""
+    """Exact optimal Q of the expected-state model by value iteration in float64 to ``VI_TOL`` (docs/model.md §1)."""
     import jax
     import jax.numpy as jnp
 
@@ -302,7 +302,7 @@ def read_checkpoint(path, envs) -> dict:
 
 def read_run_config(path) -> dict:
     """config.json of a run folder (a dict), or a UsageError naming the file."""
-    return io.read_json_object(path, "--resume")
+    return files.read_json_object(path, "--resume")
 
 
 def _arrays_to_state(d):
@@ -406,7 +406,7 @@ def train(style="overtaking", steps=1500, envs=1024, seed=0, bootstrap="expected
               "bootstrap": bootstrap, "n_lanes": n_lanes, "hyper": {k: np.asarray(v).tolist()
                                                                     for k, v in hyper.items()}}
     state = None
-    out = io.check_output_path("--out", out, kind="dir") if out is not None else None
+    out = files.check_output_path("--out", out, kind="dir") if out is not None else None
     if resume:
         if out is None or not (out / CHECKPOINT).exists():
             raise UsageError(f"--resume: no {CHECKPOINT} in {out}")
@@ -434,7 +434,7 @@ def train(style="overtaking", steps=1500, envs=1024, seed=0, bootstrap="expected
     else:
         step_params = params
     if out is not None and writer:  # only now, with the run known to be possible
-        io.write_json(out / "config.json", config)
+        files.write_json(out / "config.json", config)
     done_steps = int(state.step)
     bar = None
     if progress and writer:
@@ -454,7 +454,7 @@ def train(style="overtaking", steps=1500, envs=1024, seed=0, bootstrap="expected
         if out is not None:
             arrays = _state_to_arrays(state)  # a collective with several processes: every process calls it
             if writer:
-                io.write_npz(out / CHECKPOINT, **arrays)
+                files.write_npz(out / CHECKPOINT, **arrays)
     if bar is not None:
         bar.close()
     wall = time.perf_counter() - t0
@@ -469,8 +469,8 @@ def train(style="overtaking", steps=1500, envs=1024, seed=0, bootstrap="expected
         metrics.update(ev)
         metrics["policy"] = ev["policy"].tolist()
     if out is not None and writer:
-        io.write_npz(out / "q.npz", q=q, visits=visits)
-        io.write_json(out / "metrics.json", io.to_jsonable(metrics))
+        files.write_npz(out / "q.npz", q=q, visits=visits)
+        files.write_json(out / "metrics.json", files.to_jsonable(metrics))
     return TrainResult(q, visits, metrics["transitions"], metrics["episodes"], wall, config, metrics)
 
 

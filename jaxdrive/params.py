@@ -242,7 +242,7 @@ def road_tyre(mu, tyre: TyreParams | None = None) -> TyreParams:
                         float(a) / float(tyre.D))
 
 
-# ORT gains of the authors' code for C_f = 42000, C_r = 81000, V_x = 15 m/s (SPEC.md §6).
+# ORT gains of the authors' code for C_f = 42000, C_r = 81000, V_x = 15 m/s (docs/model.md §6).
 AUTHORS_G = (-3.46476, -0.742157, 1.13262, 4.63213)
 
 
@@ -252,11 +252,11 @@ class ControllerParams(_Validated):
 
     gap_gain: float = 0.5  # k1 = -lambda1 of eq. (22) [1/s^2]
     speed_gain: float = 1.2  # k2 = -lambda2 of eq. (22) [1/s]
-    accel_max: float = 5.0  # [m/s^2], SPEC.md §8
+    accel_max: float = 5.0  # [m/s^2], docs/model.md §8
     accel_min: float = -12.0  # [m/s^2]
     control_period: float = 0.01  # controller zero-order hold [s]
     accel_increment: float = 2.0  # "accelerate" raises the target speed by this much [m/s]
-    brake_factor: float = 0.8  # "brake" lowers the target speed to this fraction, SPEC.md §8
+    brake_factor: float = 0.8  # "brake" lowers the target speed to this fraction, docs/model.md §8
     # LQR weights of the ORT feedback G (32): J = int x'Qx + r delta^2, x = [beta, r, dy, dpsi]
     lqr_q_beta: float = 0.0
     lqr_q_r: float = 0.0

@@ -1,4 +1,4 @@
-"""Lane-change paths for tracking controllers: validated planning, path tables and projection (SPEC.md §4).
+"""Lane-change paths for tracking controllers: validated planning, path tables and projection (docs/model.md §4).
 
 Frame (global): ψ = 0 drives along +X, +Y is to the left, curvature κ = dψ/ds > 0 when turning left.
 ``side = +1`` is a left lane change, ``side = −1`` a right one. A manoeuvre from ``start = (X0, Y0, ψ0)`` ends

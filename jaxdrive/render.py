@@ -188,12 +188,12 @@ def save_png(path, rec, k, road, params, cells=True, size=None, dpi=100):
     """Write block k as a PNG (atomic); returns the image shape."""
     from PIL import Image
 
-    from jaxdrive import io
+    from jaxdrive import files
 
     img = frame_rgb(rec, k, road, params, cells=cells, size=size, dpi=dpi)
     buf = _io.BytesIO()
     Image.fromarray(img).save(buf, format="PNG")
-    io.write_bytes(path, buf.getvalue())
+    files.write_bytes(path, buf.getvalue())
     return img.shape
 
 
@@ -201,14 +201,14 @@ def save_gif(path, rec, road, params, every=5, cells=True, size=None, dpi=80, fp
     """Animated GIF of every ``every``-th block; returns the number of frames."""
     from PIL import Image
 
-    from jaxdrive import io
+    from jaxdrive import files
 
     rec = _np(rec)
     frames = [Image.fromarray(frame_rgb(rec, k, road, params, cells=cells, size=size, dpi=dpi))
               for k in range(0, rec.t.shape[0], every)]
     buf = _io.BytesIO()
     frames[0].save(buf, format="GIF", save_all=True, append_images=frames[1:], duration=int(1000 / fps), loop=0)
-    io.write_bytes(path, buf.getvalue())
+    files.write_bytes(path, buf.getvalue())
     return len(frames)
 
 
@@ -216,7 +216,7 @@ def strip_png(path, rec, road, params, blocks, cells=True, dpi=110, title=None, 
     """Several blocks stacked vertically in one PNG (a Fig. 14 row), each cropped to the road."""
     import matplotlib.pyplot as plt
 
-    from jaxdrive import io
+    from jaxdrive import files
 
     rec = _np(rec)
     figsize, rects = _layout(road, view, len(blocks), suptitle=bool(title))
@@ -226,5 +226,5 @@ def strip_png(path, rec, road, params, blocks, cells=True, dpi=110, title=None, 
     _legend(fig, 0.5 * LEGEND_IN)
     if title:
         fig.suptitle(title, fontsize=10, y=1.0 - 0.5 * SUPTITLE_IN / figsize[1], va="center")
-    io.save_figure(fig, path, dpi=dpi)
+    files.save_figure(fig, path, dpi=dpi)
     plt.close(fig)

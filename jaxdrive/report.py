@@ -5,7 +5,7 @@ from __future__ import annotations
 import datetime
 from pathlib import Path
 
-from jaxdrive import io
+from jaxdrive import files
 
 
 def _fmt(v, digits=4):
@@ -188,4 +188,4 @@ def write_report(out_dir, results: dict, timings: dict, total_s: float, quick=Fa
                 lines += [f"(numbers not tabulated: {e!r}; see {key}/result.json)", ""]
         lines += _figures(out_dir, key)
         lines += [f"All numbers: [{key}/result.json]({key}/result.json)", ""]
-    return io.write_text(out_dir / "REPORT.md", "\n".join(lines) + "\n")
+    return files.write_text(out_dir / "REPORT.md", "\n".join(lines) + "\n")

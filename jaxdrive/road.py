@@ -1,4 +1,4 @@
-"""Multi-lane road: a centreline of piecewise-constant-curvature segments and its Frenet frame (SPEC.md §8).
+"""Multi-lane road: a centreline of piecewise-constant-curvature segments and its Frenet frame (docs/model.md §8).
 
 s is arc length along the centreline, d the lateral offset, positive to the LEFT (curvature positive to
 the left). Lanes 0..n-1 run from left to right; lane i has centre d_i = ((n-1)/2 - i) W. Beyond both ends
@@ -19,7 +19,7 @@ from jaxdrive.errors import ParameterError
 from jaxdrive.kernels import control, tire
 from jaxdrive.params import pytree_dataclass, static
 
-LEFT, STRAIGHT, RIGHT = 0, 1, 2  # curvature modes of the MDP (SPEC.md §1)
+LEFT, STRAIGHT, RIGHT = 0, 1, 2  # curvature modes of the MDP (docs/model.md §1)
 
 
 @pytree_dataclass

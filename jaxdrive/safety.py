@@ -524,7 +524,7 @@ class _Store:
         self.ready.update((phase, b) for b in block)
 
     def _run(self, phase: str, stream: int, proposal, c: int, size: int):
-        from jaxdrive import io
+        from jaxdrive import files
 
         t0 = time.perf_counter()
         res = run_chunk(self.dist, proposal, self.runner, self.seed, stream, c * self.chunk, size)
@@ -538,7 +538,7 @@ class _Store:
         cols = {"scene_seed": seeds, "stream": np.full(size, stream), "index": seeds & ((1 << 28) - 1),
                 "log_w": log_w, **{f"p_{k}": v for k, v in params.items()},
                 **{f"o_{k}": v for k, v in out.items()}}
-        io.write_bytes(self._path(phase, c), _table_bytes(cols))
+        files.write_bytes(self._path(phase, c), _table_bytes(cols))
         return res
 
     def throughput(self, seconds: int):
@@ -583,7 +583,7 @@ def run_campaign(dist, out_dir, runner=None, policy=None, scenes: int | None = N
     """
     from tqdm import tqdm
 
-    from jaxdrive import io
+    from jaxdrive import files
     from jaxdrive.errors import ParameterError, UsageError, check_int, check_range
 
     if method not in METHODS:
@@ -602,7 +602,7 @@ def run_campaign(dist, out_dir, runner=None, policy=None, scenes: int | None = N
     ce_scenes = check_int("ce_scenes", ce_scenes if ce_scenes is not None else max(chunk, 1000), 2, 1 << 24)
     ce_rho = check_range("ce_rho", ce_rho, 0, 0.5, lo_open=True)
     min_collisions = check_int("min_collisions", min_collisions, 1, 10**6)
-    out = io.check_output_path("--out", out_dir, kind="dir")
+    out = files.check_output_path("--out", out_dir, kind="dir")
     if method == "importance" and not dist.sampled:
         raise UsageError("--method importance needs at least one sampled (not fixed) scenario parameter")
     if runner is None:
@@ -616,8 +616,9 @@ def run_campaign(dist, out_dir, runner=None, policy=None, scenes: int | None = N
     if man_path.exists():
         if not resume:
             raise UsageError(f"--out {out} already holds a campaign: pass --resume to continue it or a new --out")
-        old = io.read_json_object(man_path, "--resume")
-        diff = [k for k in (*_MANIFEST_KEYS, "policy") if io.to_jsonable(old.get(k)) != io.to_jsonable(cfg.get(k))]
+        old = files.read_json_object(man_path, "--resume")
+        diff = [k for k in (*_MANIFEST_KEYS, "policy")
+                if files.to_jsonable(old.get(k)) != files.to_jsonable(cfg.get(k))]
         if diff:
             raise UsageError(f"--resume: {out} holds a different campaign (differs in {', '.join(diff)})")
     from jaxdrive import distributed
@@ -625,7 +626,7 @@ def run_campaign(dist, out_dir, runner=None, policy=None, scenes: int | None = N
     distributed.barrier("safety-checked")  # every process checked --out before process 0 writes
     out.mkdir(parents=True, exist_ok=True)
     if distributed.is_writer():
-        io.write_json(man_path, {**cfg, "version": 1, "status": "running"})
+        files.write_json(man_path, {**cfg, "version": 1, "status": "running"})
     t0 = time.perf_counter()
     total = (scenes if scenes is not None else None)
     bar = tqdm(total=total, unit="scene", desc=f"safety {dist.name}", disable=not progress, leave=False)
@@ -659,8 +660,8 @@ def run_campaign(dist, out_dir, runner=None, policy=None, scenes: int | None = N
     res["processes"] = distributed.process()[1]
     if not distributed.is_writer():  # the same result on every process; process 0 writes it
         return res
-    io.write_json(out / "result.json", res)
-    io.write_json(man_path, {**cfg, "version": 1, "status": "done", "proposal": proposal.to_json(),
+    files.write_json(out / "result.json", res)
+    files.write_json(man_path, {**cfg, "version": 1, "status": "done", "proposal": proposal.to_json(),
                              "ce_rounds": ce_log})
     if report:
         gifs = crash_gifs(out, gifs) if gifs and res["collisions"] and isinstance(runner, SimRunner) else []
@@ -781,7 +782,7 @@ def write_campaign_report(out: Path, res: dict, acc: Accumulator, dist, proposal
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from jaxdrive import io
+    from jaxdrive import files
 
     figs = []
     # convergence
@@ -793,7 +794,7 @@ def write_campaign_report(out: Path, res: dict, acc: Accumulator, dist, proposal
                     ms=3, label="estimate (per chunk)")
         ax.set(xscale="log", xlabel="scenes", ylabel="collision probability per scene", title=res["method"])
         ax.legend(fontsize=8)
-        io.save_figure(fig, out / "convergence.png")
+        files.save_figure(fig, out / "convergence.png")
         plt.close(fig)
         figs.append(("Convergence of the estimate", "convergence.png"))
     # histograms
@@ -802,7 +803,7 @@ def write_campaign_report(out: Path, res: dict, acc: Accumulator, dist, proposal
         e, w = HIST[k], acc.hist[k]
         a.bar(e[:-1], w[:len(e) - 1], width=np.diff(e), align="edge", color="#ee6677")
         a.set(xlabel=f"{lab} (beyond the last edge / never: {_fmt(float(w[-2:].sum()))})", ylabel="weighted scenes")
-    io.save_figure(fig, out / "distributions.png")
+    files.save_figure(fig, out / "distributions.png")
     plt.close(fig)
     figs.append(("Minimum TTC and gap (weighted to the nominal distribution)", "distributions.png"))
     # strata
@@ -817,7 +818,7 @@ def write_campaign_report(out: Path, res: dict, acc: Accumulator, dist, proposal
             a.set_xticks(range(len(rows)), [r["stratum"] for r in rows], rotation=30, fontsize=7)
             a.set(title=name, ylabel="collision probability")
         fig.tight_layout()
-        io.save_figure(fig, out / "strata.png")
+        files.save_figure(fig, out / "strata.png")
         plt.close(fig)
         figs.append(("Collision probability per stratum (95%)", "strata.png"))
     # proposal vs nominal
@@ -838,7 +839,7 @@ def write_campaign_report(out: Path, res: dict, acc: Accumulator, dist, proposal
             a.set(title=name)
             a.legend(fontsize=7)
         fig.tight_layout()
-        io.save_figure(fig, out / "proposal.png")
+        files.save_figure(fig, out / "proposal.png")
         plt.close(fig)
         figs.append(("Cross-entropy proposal against the nominal distribution", "proposal.png"))
     p = res["collision_probability"]
@@ -889,13 +890,13 @@ def write_campaign_report(out: Path, res: dict, acc: Accumulator, dist, proposal
         figs.append((f"Replay of scene {Path(g).stem.split('_')[-1]}", Path(g).name))
     for title, f in figs:
         lines += [f"### {title}", "", f"![{title}]({f})", ""]
-    return io.write_text(out / "REPORT.md", "\n".join(lines))
+    return files.write_text(out / "REPORT.md", "\n".join(lines))
 
 
 # --------------------------------------------------------------------------------------------- replay
 
 def _find_scene(out_dir, seed: int):
-    from jaxdrive import io
+    from jaxdrive import files
     from jaxdrive import scenario_dist as sd
     from jaxdrive.errors import UsageError
 
@@ -903,7 +904,7 @@ def _find_scene(out_dir, seed: int):
     man = out / "manifest.json"
     if not man.is_file():
         raise UsageError(f"--replay: {out} holds no safety campaign (no manifest.json)")
-    m = io.read_json_object(man, "--replay")
+    m = files.read_json_object(man, "--replay")
     dist = sd.from_dict(m["dist"])
     _, stream, index = sd.split_scene_seed(seed)
     phase = "main" if stream == 0 else f"ce{stream}"
@@ -950,10 +951,10 @@ def safety_demo(out_dir: Path, quick: bool) -> dict:
     """The demo's short safety campaign: the trained pi*_1 (trained into out_dir/policy unless present) on the
     random-traffic preset, naive sampling with exact intervals; REPORT.md in out_dir/campaign. Returns the
     campaign result plus the summary keys the demo report tabulates and a one-line summary."""
-    from jaxdrive import io, mdp
+    from jaxdrive import files, mdp
     from jaxdrive import scenario_dist as sd
 
-    out = io.check_output_path("out", out_dir, kind="dir")
+    out = files.check_output_path("out", out_dir, kind="dir")
     pol = out / "policy"
     if not (pol / "q.npz").exists():
         mdp.train("overtaking", out=pol, progress=True)
@@ -982,9 +983,9 @@ def safety_demo(out_dir: Path, quick: bool) -> dict:
 def replay_gif(out_dir, seed: int, path, check: bool = True) -> dict:
     """Re-run listed scene ``seed`` of a campaign and write its animated GIF to ``path``; returns the stored
     parameters and outcomes and (``check``) whether the re-run reproduced them bit for bit."""
-    from jaxdrive import io, render, scenarios
+    from jaxdrive import files, render, scenarios
 
-    path = io.check_output_path("--gif", path, kind="file", suffixes=(".gif",))
+    path = files.check_output_path("--gif", path, kind="file", suffixes=(".gif",))
     _, params, rec = replay_scene(out_dir, int(seed), record=True, check=check)
     dist = _find_scene(out_dir, int(seed))[1]
     sc = scenarios.get(dist.road, n_vehicles=dist.n_vehicles)

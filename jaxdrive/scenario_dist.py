@@ -74,7 +74,7 @@ SCHEMA: dict[str, Param] = {p.name: p for p in (
 
 # What the simulator honours per scene today: True, or the single value it implements (a parameter fixed
 # at that value is accepted, anything else refused). Flip entries as the simulator gains them.
-SIM_SUPPORT: dict[str, object] = {k: True for k in SCHEMA}  # jaxdrive.sim.scenario (issue 11)
+SIM_SUPPORT: dict[str, object] = {k: True for k in SCHEMA}  # jaxdrive.sim.scenario
 SIM_SUPPORT["curvature"] = False  # the road's curvature profile is fixed per run (jaxdrive.scenarios)
 
 DISTS = ("fixed", "uniform", "loguniform", "categorical", "beta")
@@ -409,7 +409,7 @@ def _upper(m: Marginal) -> float:
 
 def load(path) -> ScenarioDist:
     """Read a .json or .toml scenario distribution."""
-    from jaxdrive.io import read_spec_object
+    from jaxdrive.files import read_spec_object
 
     d = read_spec_object(path, "--scenario-dist", "scenario distribution")
     try:

@@ -1,4 +1,4 @@
-"""Policy sweeps (issue 12): many Q-learners trained in one compiled, vmapped call per chunk and each certified.
+"""Policy sweeps: many Q-learners trained in one compiled, vmapped call per chunk and each certified.
 
 Python API::
 
@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxdrive import distributed, io, mdp
+from jaxdrive import distributed, files, mdp
 from jaxdrive.errors import ParameterError, UsageError, check_int, check_range
 
 HYPER = tuple(mdp.HYPER_RANGES)  # epsilon, alpha, gamma, episode_len, init_density, kappa_period
@@ -207,7 +207,7 @@ def _check_config(cfg: dict, prefix: str) -> dict:
 
 def load_spec(spec) -> Spec:
     """Parse and validate a sweep spec (path to .json/.toml, or a dict) before any work starts."""
-    raw = io.read_spec_object(spec, "SPEC", "sweep spec") if isinstance(spec, str | Path) else spec
+    raw = files.read_spec_object(spec, "SPEC", "sweep spec") if isinstance(spec, str | Path) else spec
     if not isinstance(raw, dict):
         raise UsageError("sweep spec: the top level must be an object / table")
     unknown = set(raw) - TOP_KEYS
@@ -401,7 +401,7 @@ class SweepWriter:
     """Every file of a sweep folder: spec.json, atomic per-chunk checkpoints, the final tables and policies."""
 
     def __init__(self, out_dir, spec: Spec, resume: bool):
-        self.out = io.check_output_path("--out", out_dir, kind="dir")
+        self.out = files.check_output_path("--out", out_dir, kind="dir")
         self.spec = spec
         self.chunks = self.out / "chunks"
         doc = {"spec": spec.raw, "n_learners": spec.n_learners}
@@ -409,7 +409,7 @@ class SweepWriter:
         if resume:
             if not spec_file.exists():
                 raise UsageError(f"--resume: no spec.json in {str(self.out)!r} (nothing to resume)")
-            old = io.read_json_object(spec_file, "--resume")
+            old = files.read_json_object(spec_file, "--resume")
             if old != json.loads(json.dumps(doc)):
                 raise UsageError(f"--resume: {str(spec_file)!r} holds a different sweep spec")
         elif spec_file.exists() or self.chunks.exists():
@@ -421,7 +421,7 @@ class SweepWriter:
         if distributed.is_writer():
             self.chunks.mkdir(parents=True, exist_ok=True)
             if not (self.out / "spec.json").exists():
-                io.write_json(self.out / "spec.json", self._doc)
+                files.write_json(self.out / "spec.json", self._doc)
         distributed.barrier("sweep-started")
 
     def chunk_path(self, group: int, chunk: int) -> Path:
@@ -442,7 +442,7 @@ class SweepWriter:
         return res
 
     def save_chunk(self, path: Path, res: dict):
-        io.write_npz(path, **{k: res[k] for k in RESULT_KEYS})
+        files.write_npz(path, **{k: res[k] for k in RESULT_KEYS})
 
     def write_tables(self, spec: Spec, res: dict, closed=None) -> dict:
         """results.parquet/.csv (one row per learner), curves.parquet/.csv (long), policies.npy → summary."""
@@ -523,10 +523,10 @@ class SweepWriter:
 
         sink = _io.BytesIO()
         pq.write_table(table, sink)
-        io.write_bytes(self.out / f"{name}.parquet", sink.getvalue())
+        files.write_bytes(self.out / f"{name}.parquet", sink.getvalue())
         sink = _io.BytesIO()
         pacsv.write_csv(table, sink)
-        io.write_bytes(self.out / f"{name}.csv", sink.getvalue())
+        files.write_bytes(self.out / f"{name}.csv", sink.getvalue())
 
 
 def _agreements(counts):
@@ -639,7 +639,7 @@ def run_sweep(spec, out_dir, resume: bool = False, progress: bool = True, max_ch
                    processes=distributed.process()[1],
                    chunk_seconds=[round(t, 3) for t in chunk_seconds],
                    wall_seconds=time.perf_counter() - t0, out=str(writer.out))
-    io.write_json(writer.out / "summary.json", summary)
+    files.write_json(writer.out / "summary.json", summary)
     return summary
 
 

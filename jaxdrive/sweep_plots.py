@@ -1,4 +1,4 @@
-"""Figures of a finished sweep folder (issue 12): behaviour maps over two swept axes, learning-curve bands
+"""Figures of a finished sweep folder: behaviour maps over two swept axes, learning-curve bands
 over seeds, a sensitivity chart; and the small sweep that `jaxdrive demo` runs."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxdrive import io, sweep
+from jaxdrive import files, sweep
 
 METRICS = tuple(f"fail_{p}" for p in sweep.PREDICATES) + ("agreement_with_exact", "mean_return")
 
@@ -70,7 +70,7 @@ def behaviour_map(spec, res, path, axes=None):
     if len(cols) > 1:
         fig.supylabel(cols[1])
     fig.suptitle(f"behaviour map ({len(res['learner'])} learners; other axes and seeds averaged)")
-    io.save_figure(fig, path)
+    files.save_figure(fig, path)
     plt.close(fig)
     return str(path)
 
@@ -105,7 +105,7 @@ def learning_curves(spec, res, cur, path, max_configs=8):
         axp.set_xlabel("transitions per learner")
     axs[0].legend(fontsize=7)
     fig.suptitle("learning curves: mean and min–max over seeds")
-    io.save_figure(fig, path)
+    files.save_figure(fig, path)
     plt.close(fig)
     return str(path)
 
@@ -132,7 +132,7 @@ def sensitivity(spec, res, path):
     axp.set_xticks(range(len(METRICS)), [m.replace("fail_", "") for m in METRICS], rotation=45, fontsize=8)
     fig.colorbar(im, label="spread of the mean / spread over all learners")
     axp.set_title("sensitivity: which axes change which behaviours (failures per predicate, agreement, return)")
-    io.save_figure(fig, path)
+    files.save_figure(fig, path)
     plt.close(fig)
     return str(path)
 

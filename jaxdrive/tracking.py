@@ -1,4 +1,4 @@
-"""Closed-loop lane-change tracking (SPEC.md §5-§6): ORT gain design with validation, path tables,
+"""Closed-loop lane-change tracking (docs/model.md §5-§6): ORT gain design with validation, path tables,
 one compiled batched runner and its metrics. Host layer over kernels/control.py.
 
 Gains: G is designed by LQR (scipy Riccati solve, weights in ControllerParams) at each run's own speed
@@ -212,7 +212,7 @@ class RunConfig:
 
 
 def max_stable_dt(v, vehicle=None, tyre=None, mode="full"):
-    """RK4 step bound: wheel mode |lambda| ~ R_w^2 B C D f_z / (I_w V) (SPEC.md §3), |lambda dt| <= 1.4."""
+    """RK4 step bound: wheel mode |lambda| ~ R_w^2 B C D f_z / (I_w V) (docs/model.md §3), |lambda dt| <= 1.4."""
     if mode == "rolling":
         return 0.01
     vehicle, tyre, _ = _defaults(vehicle, tyre, None)

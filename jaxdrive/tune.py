@@ -292,13 +292,13 @@ def spec_from_dict(d: dict) -> TuneSpec:
 
 def load_spec(path) -> TuneSpec:
     """TuneSpec from a .json or .toml file (clear UsageError for a missing or malformed file)."""
-    from jaxdrive.io import read_spec_object
+    from jaxdrive.files import read_spec_object
 
     return spec_from_dict(read_spec_object(path, "SPEC", "spec file"))
 
 
 def spec_dict_roundtrip(spec: TuneSpec) -> dict:
-    from jaxdrive.io import to_jsonable
+    from jaxdrive.files import to_jsonable
 
     return to_jsonable(spec.to_dict())
 
@@ -839,7 +839,7 @@ def load_controller(path) -> ControllerFile:
 def _save_checkpoint(path, step, theta, opt_state, history, wall):
     import jax
 
-    from jaxdrive.io import write_npz
+    from jaxdrive.files import write_npz
 
     th = {f"theta_{i}": np.asarray(a) for i, a in enumerate(jax.tree.leaves(theta))}
     op = {f"opt_{i}": np.asarray(a) for i, a in enumerate(jax.tree.leaves(opt_state))}
@@ -945,19 +945,19 @@ def tune(spec: TuneSpec | None = None, out=None, *, resume=False, steps=None, pr
     """
     import jax
 
-    from jaxdrive import io
+    from jaxdrive import files
 
     spec = spec or TuneSpec()
     if steps is not None:
         spec = dataclasses.replace(spec, steps=check_int("steps", steps, 0, 100_000))
-    out = io.check_output_path("--out", out, kind="dir")
+    out = files.check_output_path("--out", out, kind="dir")
     say = log or (lambda m: print(m, file=sys.stderr))
     cfg_path, ck_path = out / "config.json", out / "checkpoint.npz"
     spec_d = spec_dict_roundtrip(spec)
     if resume:
         if not cfg_path.is_file():
             raise UsageError(f"--resume: {str(cfg_path)!r} not found (nothing to resume)")
-        old = io.read_json_object(cfg_path, "--resume")
+        old = files.read_json_object(cfg_path, "--resume")
         if {k: v for k, v in old.items() if k != "steps"} != \
                 {k: v for k, v in spec_d.items() if k != "steps"}:
             raise UsageError(f"--resume: {str(cfg_path)!r} holds a different spec than the one given")
@@ -976,7 +976,7 @@ def tune(spec: TuneSpec | None = None, out=None, *, resume=False, steps=None, pr
     if resume and ck_path.exists():
         start, theta, opt_state, history, wall = _load_checkpoint(ck_path, theta0, opt_state)
         say(f"resuming at step {start} from {ck_path}")
-    io.write_json(cfg_path, spec_d)
+    files.write_json(cfg_path, spec_d)
 
     def evaluate(th, b):
         c, info = fn.value(th, b)
@@ -1043,7 +1043,7 @@ def _eig_table(theta, spec, speeds, nominal=None):
 
 
 def _finish(spec, out, fn, theta0, theta, train, held, held_cases, history, wall, t_first, figures, say):
-    from jaxdrive import io
+    from jaxdrive import files
 
     res_before_tr = fn.value(theta0, train)[1]
     res_after_tr = fn.value(theta, train)[1]
@@ -1055,7 +1055,7 @@ def _finish(spec, out, fn, theta0, theta, train, held, held_cases, history, wall
     ctrl_path = out / "controller.json"
     ctrl_doc = gains_to_json(theta, spec)
     ctrl_doc["stability_margin"] = {"speeds": speeds.tolist(), "margin": margin.tolist()}
-    io.write_json(ctrl_path, ctrl_doc)
+    files.write_json(ctrl_path, ctrl_doc)
     cma = None
     if spec.cma and spec.steps > 0:
         cma_path = out / "cma.json"
@@ -1071,7 +1071,7 @@ def _finish(spec, out, fn, theta0, theta, train, held, held_cases, history, wall
             cma = {"wall": r["wall"], "best": r["best"], "generations": r["generations"], "budget_s": budget,
                    "lane_changes": r["generations"] * spec.cma_popsize * spec.train.n,
                    "popsize": spec.cma_popsize, "heldout_cost": mean(fn.value(r["theta"], held)[1])}
-            io.write_json(cma_path, cma)
+            files.write_json(cma_path, cma)
     # gradient wall time to reach the CMA-ES final cost (None: never within the run)
     t_reach = None
     if cma is not None:
@@ -1101,11 +1101,11 @@ def _finish(spec, out, fn, theta0, theta, train, held, held_cases, history, wall
         t_reach / cma["wall"][-1],
         "grad_traces": fn.traces["grad"],
     }
-    io.write_json(out / "history.json", history)
+    files.write_json(out / "history.json", history)
     if figures:
         result["figures"] = make_figures(out, spec, theta0, theta, history, cma, res_before_ho, res_after_ho,
                                          held_cases)
-    io.write_json(out / "result.json", result)
+    files.write_json(out / "result.json", result)
     return result
 
 
@@ -1116,7 +1116,7 @@ def make_figures(out, spec, theta0, theta, history, cma, before_ho, after_ho, he
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from jaxdrive.io import save_figure
+    from jaxdrive.files import save_figure
 
     vehicle, tyre, _ = nominal_params()
     files = {}

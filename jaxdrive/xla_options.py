@@ -5,7 +5,7 @@ Measured on the project's 2-core CPU (jax 0.10.2), same-process or alternating A
   6.9-7.2 s -> 5.9-6.0 s, run time unchanged (LLVM's level never changes float semantics: same bits).
 - SINGLE_ENV (every program of a single gymnasium env: reset, step or its stages): the classic loop emitters:
   Highway-v0's step compiles in 3.1 s instead of 4.9 s for a 7% slower step; batched programs keep the new
-  emitters (40% faster there). With LLVM -O1 its three step programs (jaxdrive.env.gym.StagedStep) compile in
+  emitters (40% faster there). With LLVM -O1 its three step programs (jaxdrive.gym.StagedStep) compile in
   3.09 s instead of 3.44 s (in turn, alternating runs), their run time unchanged.
 """
 

@@ -1,4 +1,4 @@
-"""Bézier lane-change planning (Section IV, SPEC.md §4): evaluation, curvature, Algorithms 1 and 2, Thms 4.1-4.3.
+"""Bézier lane-change planning (Section IV, docs/model.md §4): evaluation, curvature, Algorithms 1 and 2, Thms 4.1-4.3.
 
 Pure JAX: every function is jit/vmap-able; sizes (sample counts, Bézier order) and flags (algorithm,
 variant) are static Python values, everything else may be traced.
@@ -20,7 +20,7 @@ piece parameterised on t ∈ [0, 1]. Algorithm 1 gives 2 quadratic pieces, Algor
 
 Corrections of the printed paper used here (each checked by brute force in tests/test_bezier.py):
 Theorem 4.1 ``tan ψ* = (√(8T²+9) − 3)/(4T)``; Algorithm 1 ``|P0M| = W/(4 sin φ)``, ``L = W/(2 tan φ)``;
-eq. (17) and eq. (21) as in SPEC.md; Algorithm 2 ``variant="corrected"`` uses the true tangent at t = ½.
+eq. (17) and eq. (21) as in docs/model.md; Algorithm 2 ``variant="corrected"`` uses the true tangent at t = ½.
 """
 
 from __future__ import annotations
@@ -343,7 +343,7 @@ class Alg2Plan(NamedTuple):
 
 
 def algorithm2_params(width, kappa_max, variant: str = "corrected"):
-    """Algorithm 2 steps 1-3: (K, L, d, ℓ, θ) for lane width W and max curvature κ̄_max (SPEC §4).
+    """Algorithm 2 steps 1-3: (K, L, d, ℓ, θ) for lane width W and max curvature κ̄_max (docs/model.md §4).
 
     Domain: W > 0, κ̄_max > 0 with (W·κ̄_max)² and 1/(W·κ̄_max)² finite (algorithm2 clips to WIDTH_RANGE,
     KAPPA_RANGE first); this raw step does not clip.

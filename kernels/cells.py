@@ -1,4 +1,4 @@
-"""Dynamic cells (Section II-D, SPEC §2): continuous vehicle states → the HV's 3×3 occupancy and MDP state.
+"""Dynamic cells (Section II-D, docs/model.md §2): continuous vehicle states → the HV's 3×3 occupancy and MDP state.
 
 Conventions (single scene; batch scenes with ``vmap``):
 
@@ -77,7 +77,7 @@ def tv_interval(tvs: Vehicles, hv_v, params):
 
 
 def tv_footprint(tvs: Vehicles, hv_v, lane_width, n_lanes: int, params, lanes=None):
-    """TV dynamic cell (SPEC §2) → (s_lo, s_hi, lane_lo, lane_hi) with lanes inclusive.
+    """TV dynamic cell (docs/model.md §2) → (s_lo, s_hi, lane_lo, lane_hi) with lanes inclusive.
 
     ``lanes`` = (lane_lo, lane_hi) overrides the lateral extent (e.g. a simulator's origin / target / measured
     lanes of a lane-changing vehicle); otherwise it is derived from d, width and signal.
@@ -105,7 +105,7 @@ def hv_grid(hv: Vehicles, lane_width, n_lanes: int, params):
 
 def occupancy(hv: Vehicles, tvs: Vehicles, mask, lane_width, n_lanes: int, params, lanes=None,
               fold_own_lane=False):
-    """Occupancy of the HV's 3×3 block by TV dynamic cells and the MDP state index (SPEC §1–§2).
+    """Occupancy of the HV's 3×3 block by TV dynamic cells and the MDP state index (docs/model.md §1–§2).
 
     occ[r, c]: r = 0 front, 1 beside, 2 back; c = 0 left, 1 HV lane, 2 right; cells beyond the road are
     False; occ[1, 1] flags a TV cell overlapping the HV's own cell (the state index ignores it).

@@ -7,7 +7,7 @@ i.e. lambda1, lambda2 < 0. ControllerParams stores positive gains gap_gain = k1 
 speed_gain = k2 = -lambda2, so dV_B/dt = dV_A/dt + k1 e1 + k2 e2 and the error dynamics
 de2/dt = -k1 e1 - k2 e2 are stable for k1, k2 > 0.
 
-Lateral errors (SPEC.md §6, Fig. 9): M is the CG's projection on the path (heading psi_t, curvature
+Lateral errors (docs/model.md §6, Fig. 9): M is the CG's projection on the path (heading psi_t, curvature
 rho_ref), dpsi = psi_t - psi, and dy is minus the signed left offset of the preview point A = CG +
 l_s (cos psi, sin psi) from the path tangent at M: dy = -(e_cg + l_s sin(psi - psi_t)). Differentiating
 it gives eq. (31) at first order. dy > 0 means the path is to the left of A.

@@ -1,4 +1,4 @@
-"""Batched tabular Q-learning on the traffic MDP (SPEC §1) and exact value iteration on the expected-state model.
+"""Batched tabular Q-learning (docs/model.md §1) and exact value iteration on the expected-state model.
 
 One learner = one Q table (3, 320, 5) fed by N parallel rollouts. Simultaneous updates of the same (s, a)
 are combined by averaging: all N transitions of a step read the same Q, the TD targets of the k visitors
@@ -238,7 +238,7 @@ def expected_model(n_lanes: int):
 
 
 def value_iteration(weights, gamma, n_lanes: int, iters: int = 200, tol=None):
-    """Exact optimal Q(κ, lane, b, a) of the expected-state model (SPEC §1 "Exact solution").
+    """Exact optimal Q(κ, lane, b, a) of the expected-state model (docs/model.md §1 "Exact solution").
 
     The dtype follows ``weights`` (pass float64 under ``jax.enable_x64`` for 1e-9 accuracy). Without ``tol``:
     exactly ``iters`` Bellman sweeps. With ``tol``: sweeps until the error bound γ/(1-γ)·max|ΔQ| (contraction)

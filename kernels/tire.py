@@ -5,7 +5,7 @@ Road friction: the peak factor is scaled by TyreParams.mu_scale (Pacejka's lambd
 coefficient is mu* = D mu_scale (peak_mu) in eq. (7), eq. (30) and the cornering stiffness; mu_scale = 1 is
 the paper's tyre. Domain: slips finite (any sign), loads f_z >= 0, tyre fields as TyreParams validates.
 
-Sign conventions (SPEC.md §3): s_x = (V_x - wR)/(wR) is negative when the wheel drives, and the friction
+Sign conventions (docs/model.md §3): s_x = (V_x - wR)/(wR) is negative when the wheel drives, and the friction
 force f_k = -(s_k/s) mu f_z points against the slip, so a driving wheel pushes the car forward.
 """
 

@@ -1,4 +1,4 @@
-"""Traffic MDP of Section II (SPEC §1): HV-centred 5 × n window, 960-state index, features Φ, reward wᵀΦ.
+"""Traffic MDP of Section II (docs/model.md §1): HV-centred 5 × n window, 960-state index, features Φ, reward wᵀΦ.
 
 Representation (all pure JAX, single environment; batch with ``vmap``):
 
@@ -42,7 +42,7 @@ W_TAILGATING = (0.05, -0.5, 0.0, -0.025, -0.025, 0.0, 0.025, 0.225, -0.15)  # Ta
 STYLES = {"overtaking": W_OVERTAKING, "tailgating": W_TAILGATING}  # the one table of named styles
 STYLE_PREDICATE_PREFIX = {"overtaking": "O", "tailgating": "T"}  # Section VI-C: O1..O7 / T1..T7
 ACTION_NAMES = ("maintain", "accelerate", "brake", "left", "right")
-# SPEC §1 default hyper-parameters (the fields of MDPParams besides tv_probs / weights)
+# docs/model.md §1 default hyper-parameters (the fields of MDPParams besides tv_probs / weights)
 DEFAULT_HYPER = {"epsilon": 0.08, "alpha": 0.75, "gamma": 0.5, "episode_len": 200, "init_density": 0.3,
                  "kappa_period": 5}
 
@@ -61,7 +61,7 @@ class MDPParams(NamedTuple):
 
 
 def default_params(weights=W_OVERTAKING) -> MDPParams:
-    """SPEC §1 defaults (``DEFAULT_HYPER``: γ = 0.5, α = 0.75, ε = 0.08, 200-step episodes, density 0.3, period 5)."""
+    """docs/model.md §1 defaults (``DEFAULT_HYPER``: γ = 0.5, α = 0.75, ε = 0.08, 200 steps, density 0.3, period 5)."""
     h = DEFAULT_HYPER
     return MDPParams(jnp.asarray(TV_PROBS, jnp.float32), jnp.asarray(weights, jnp.float32),
                      jnp.float32(h["epsilon"]), jnp.float32(h["alpha"]), jnp.float32(h["gamma"]),
@@ -137,7 +137,7 @@ def hv_bit(lane, n_lanes: int):
 # ------------------------------------------------------------------------------------------ state index
 
 def neighbour_bits(occ, lane, n_lanes: int):
-    """The 8 neighbour bits b = FL·128+FC·64+FR·32+L·16+R·8+BL·4+BC·2+BR (off-road cells 0) [SPEC §1]."""
+    """The 8 neighbour bits b = FL·128+FC·64+FR·32+L·16+R·8+BL·4+BC·2+BR (off-road cells 0) [docs/model.md §1]."""
     lane = jnp.asarray(lane, jnp.int32)
     b = jnp.int32(0)
     k = 7
@@ -181,7 +181,7 @@ def family(lane, n_lanes: int):
 
 
 def state_index(occ, lane, n_lanes: int):
-    """HV state index 0..319 of the window (SPEC §1 "State")."""
+    """HV state index 0..319 of the window (docs/model.md §1 "State")."""
     return encode(neighbour_bits(occ, lane, n_lanes), family(lane, n_lanes))
 
 
@@ -213,7 +213,7 @@ def inner_action(kappa):
 
 
 def features(b, fam, a, kappa, lane=None):
-    """Binary features Φ(s, a, κ) in Table III order (SPEC §1 definitions); HV position uses lane 0 ⇔ fam 0."""
+    """Binary features Φ(s, a, κ) in Table III order (docs/model.md §1 definitions); HV position uses lane 0 ⇔ fam 0."""
     a = jnp.asarray(a, jnp.int32)
     bad = unsafe(b, fam, a)
     safe = ~bad
@@ -412,7 +412,7 @@ def tv_moves(occ, pending, lane, words, tv_probs, n_lanes: int):
 
 
 def env_step(occ, lane, a, words, tv_probs, n_lanes: int):
-    """Steps 2–4 of SPEC §1 for a (safe) HV action → (occ', lane'); ``words`` from ``rand_words``."""
+    """Steps 2–4 of docs/model.md §1 for a (safe) HV action → (occ', lane'); ``words`` from ``rand_words``."""
     occ2, occ3, lane2 = hv_move_and_spawn(occ, lane, a, words, n_lanes)
     occ4, _, _ = tv_moves(occ3, occ2, lane2, words, tv_probs, n_lanes)
     return occ4, lane2

@@ -6,7 +6,7 @@ State x = [V_x, V_y, r, omega, X, Y, psi] (body velocities at the CG [m/s], yaw 
 speed [rad/s], global pose). Input u = [delta, T_R] (front steer [rad], wheel torque [N m]; T_R < 0 brakes).
 Domain: |delta| < pi/2, finite T_R, V_x >= 0 (standstill included), |V_y|, |r| finite.
 
-Fidelity ladder (static ``mode``), SPEC.md §3:
+Fidelity ladder (static ``mode``), docs/model.md §3:
 - "full": omega is a state, eq. (25). Stiff: |lambda| ~ R_w^2 B C D f_z/(I_w V) ~ 1.2e3 1/s at 10 m/s,
   so RK4 needs dt <~ 2 ms at 10 m/s (less at low speed).
 - "rolling": zero-slip rolling V_x = omega R_w (Section V-A); the rear longitudinal force is the torque

@@ -1,4 +1,4 @@
-"""Fuzz harness for the `jaxdrive` CLI and the params classes (issue 10): generated bad values must give a clear
+"""Fuzz harness for the `jaxdrive` CLI and the params classes: generated bad values must give a clear
 error (exit 2 / ParameterError) naming the parameter, no traceback and no non-finite number in any output.
 
 Everything runs in-process through ``jaxdrive.cli.main(argv)`` (argparse's SystemExit(2) counts as exit 2), in a

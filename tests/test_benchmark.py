@@ -1,9 +1,13 @@
-"""jaxdrive.benchmark: every results row has its compile column."""
+"""experiments/bench/harness.py: every results row has its compile column."""
+
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 
-from jaxdrive import benchmark
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments" / "bench"))
+import harness as benchmark  # noqa: E402
 
 
 def test_result_rows_carry_compile_seconds():

@@ -1,4 +1,4 @@
-"""Bézier lane-change planning (SPEC §4) against brute force and independent NumPy re-implementations."""
+"""Bézier lane-change planning (docs/model.md §4) against brute force and independent NumPy re-implementations."""
 
 import math
 
@@ -128,7 +128,7 @@ def test_theorem41_max_curvature_decreases_then_increases_along_P0D():
 
 
 def test_printed_algorithm1_reaches_only_about_a_quarter():
-    """SPEC: the literal printed Algorithm 1 (2T, W/(2 sin φ), L = W/tan φ) gives ~¼ of κ̄_max."""
+    """docs/model.md §4: the literal printed Algorithm 1 (2T, W/(2 sin φ), L = W/tan φ) gives ~¼ of κ̄_max."""
     from scipy.optimize import brentq
 
     W, kb = 4.0, 0.1
@@ -294,7 +294,7 @@ def test_paper_variant_kappa_offset_and_heading_error(kb, expected):
     assert m["maxk"] == pytest.approx(kb, rel=1e-4)
     assert m["lat"] == pytest.approx(W, rel=1e-5) and m["lon"] == pytest.approx(K * W, rel=1e-5)
     assert abs(m["h0"]) == pytest.approx(err, abs=1e-3) and abs(m["h1"]) == pytest.approx(err, abs=1e-3)
-    if expected is not None:  # SPEC.md: 2.6° at κ̄ = 0.05, 5.4° at κ̄ = 0.25 (hand computation: 2.57°, 5.35°)
+    if expected is not None:  # docs/model.md: 2.6° at κ̄ = 0.05, 5.4° at κ̄ = 0.25 (hand computation: 2.57°, 5.35°)
         assert abs(m["h0"]) == pytest.approx(expected, abs=0.01)
     assert 2.6 - 0.05 <= abs(m["h0"]) <= 5.4
 

@@ -1,4 +1,4 @@
-"""Dynamic cells (SPEC §2) against hand-computed intervals and a brute-force overlap check."""
+"""Dynamic cells (docs/model.md §2) against hand-computed intervals and a brute-force overlap check."""
 
 import jax
 import jax.numpy as jnp

@@ -177,7 +177,7 @@ def test_project_near_matches_brute_force_and_bezier_project():
 
 
 def np_force_bounds(beta, p=VP, t=TP):
-    """Eq. (30) as printed (SPEC §5), numpy."""
+    """Eq. (30) as printed (docs/model.md §5), numpy."""
     s_star = np.tan(np.pi / (2 * t.C)) / t.B
     mu = t.D
     tb2, sec2 = np.tan(beta) ** 2, 1 / np.cos(beta) ** 2

@@ -1,4 +1,4 @@
-"""`jaxdrive demo --resume` on a damaged step result (issue 10): by design the step is run again (exit 0), with a
+"""`jaxdrive demo --resume` on a damaged step result: by design the step is run again (exit 0), with a
 message on stderr naming the file, and the rewritten result.json is a complete JSON object again. (The CLI fuzz
 suite expects exit 2 from damaged run folders, so demo's run_dir family is left out there; this is its test.)"""
 

@@ -1,4 +1,4 @@
-"""Multi-process runs (issue 15): 2 processes over 127.0.0.1 (gloo CPU collectives) vs one process."""
+"""Multi-process runs: 2 processes over 127.0.0.1 (gloo CPU collectives) vs one process."""
 
 import argparse
 import json

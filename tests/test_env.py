@@ -39,7 +39,7 @@ def test_grid_reset_step_match_reference_and_table3():
     step_env = jax.jit(jax.vmap(env.step_env, in_axes=(0, 0, None, None)))
     obs2, st2, r, term, info = step_env(keys, st, jnp.int32(1), p)  # accelerate
     fc = np.asarray(obs[:, 1]) == 1
-    # accelerate: w_accelerate, plus the accident weight when FC is occupied (Table III, SPEC §1)
+    # accelerate: w_accelerate, plus the accident weight when FC is occupied (Table III, docs/model.md §1)
     np.testing.assert_allclose(np.asarray(r), np.where(fc, W1["accelerate"] + W1["accident"], W1["accelerate"]),
                                atol=1e-7)
     assert np.array_equal(np.asarray(term), fc) and not np.any(np.asarray(info["truncated"]))

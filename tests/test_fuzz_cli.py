@@ -1,4 +1,4 @@
-"""Fuzz suite over every subcommand's parser (issue 10): generated bad values → exit 2 naming the parameter,
+"""Fuzz suite over every subcommand's parser: generated bad values → exit 2 naming the parameter,
 no traceback, no non-finite output, no work started. Harness and command table: tests/fuzz_helpers.py.
 
 Budget: JAXDRIVE_FUZZ_EXAMPLES inputs in total over the CLI and params fuzz tests (default 420; 10000 for

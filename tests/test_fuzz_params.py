@@ -1,4 +1,4 @@
-"""Fuzz suite over every params class / constructor (issue 10): generated bad values of each numeric field
+"""Fuzz suite over every params class / constructor: generated bad values of each numeric field
 (non-finite, huge, wrong type, bad arrays, bad tuple elements) → ParameterError naming the field.
 Targets: fuzz_helpers.PARAM_TARGETS; budget: JAXDRIVE_FUZZ_EXAMPLES in total (see test_fuzz_cli.py)."""
 

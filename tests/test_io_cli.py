@@ -8,20 +8,20 @@ import textwrap
 import numpy as np
 import pytest
 
-from jaxdrive import cli, io
+from jaxdrive import cli, files
 from jaxdrive.errors import ParameterError, UsageError, check_int, check_range
 
 
 def test_write_json_atomic_roundtrip(tmp_path):
-    p = io.write_json(tmp_path / "a" / "r.json", {"x": np.float32(1.5), "a": np.arange(3)})
+    p = files.write_json(tmp_path / "a" / "r.json", {"x": np.float32(1.5), "a": np.arange(3)})
     assert json.loads(p.read_text()) == {"x": 1.5, "a": [0, 1, 2]}
     assert [q.name for q in p.parent.iterdir()] == ["r.json"]  # no temp files left
 
 
 def test_failed_write_keeps_previous_file(tmp_path):
-    p = io.write_json(tmp_path / "r.json", {"v": 1})
+    p = files.write_json(tmp_path / "r.json", {"v": 1})
     with pytest.raises(TypeError):
-        io.write_json(p, {"v": object()})
+        files.write_json(p, {"v": object()})
     assert json.loads(p.read_text()) == {"v": 1}
     assert sorted(q.name for q in tmp_path.iterdir()) == ["r.json"]
 
@@ -29,17 +29,17 @@ def test_failed_write_keeps_previous_file(tmp_path):
 def test_interrupted_writer_never_leaves_partial_file(tmp_path):
     """A process killed while writing a large result leaves either the old file or the new one, whole."""
     target = tmp_path / "big.json"
-    io.write_json(target, {"old": True})
+    files.write_json(target, {"old": True})
     code = textwrap.dedent(f"""
         import sys, time
-        from jaxdrive import io
+        from jaxdrive import files
         def slow_write(f):
             f.write('{{"new": [')
             f.flush()
             print('writing', flush=True)
             time.sleep(30)
             f.write('1]}}')
-        io._atomic({str(target)!r}, slow_write, 'w')
+        files._atomic({str(target)!r}, slow_write, 'w')
     """)
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     assert proc.stdout.readline().strip() == "writing"
@@ -69,7 +69,7 @@ def test_cli_without_command_prints_help(capsys):
     assert "usage" in capsys.readouterr().out
 
 
-# ---------------------------------------------------------------- output paths (every family of issue 10)
+# ---------------------------------------------------------------- output paths (every family)
 @pytest.mark.parametrize("make,kind,suffixes,needle", [
     (lambda d: d, "file", None, "is a directory"),
     (lambda d: "", "file", None, "empty path"),
@@ -86,14 +86,14 @@ def test_cli_without_command_prints_help(capsys):
 def test_check_output_path_refuses_with_flag_name(tmp_path, make, kind, suffixes, needle):
     (tmp_path / "f.txt").write_text("x")
     with pytest.raises(UsageError) as e:
-        io.check_output_path("--plot", make(tmp_path), kind, suffixes)
+        files.check_output_path("--plot", make(tmp_path), kind, suffixes)
     assert str(e.value).startswith("--plot:") and needle in str(e.value)
     assert sorted(q.name for q in tmp_path.iterdir()) == ["f.txt"]  # nothing created, no probe left behind
 
 
 def test_check_output_path_accepts_creatable_paths(tmp_path):
-    assert io.check_output_path("--out", tmp_path / "a" / "b", "dir") == tmp_path / "a" / "b"
-    assert io.check_output_path("--plot", tmp_path / "n" / "X.PNG", "file", (".png",)).name == "X.PNG"
+    assert files.check_output_path("--out", tmp_path / "a" / "b", "dir") == tmp_path / "a" / "b"
+    assert files.check_output_path("--plot", tmp_path / "n" / "X.PNG", "file", (".png",)).name == "X.PNG"
     assert not (tmp_path / "a").exists() and not (tmp_path / "n").exists()  # validation creates nothing
 
 
@@ -188,7 +188,7 @@ def test_real_closed_pipe_and_dev_full_no_traceback():
 
 
 def test_read_spec_object_json_toml_and_every_failure(tmp_path):
-    from jaxdrive.io import read_spec_object
+    from jaxdrive.files import read_spec_object
 
     (tmp_path / "a.json").write_text('{"x": 1, "y": [2, 3]}')
     (tmp_path / "a.toml").write_text('x = 1\ny = [2, 3]\n')

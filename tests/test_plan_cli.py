@@ -18,7 +18,7 @@ def test_plan_quartic_json(capsys):
     assert out["max_curvature"] == pytest.approx(0.15, rel=1e-4)
     assert out["lateral_offset"] == pytest.approx(-4.0, abs=1e-4)
     assert abs(out["start_heading_error_deg"]) < 1e-2 and abs(out["end_heading_error_deg"]) < 1e-2
-    K = math.sqrt((math.sqrt(1 + 256 / (4 * 0.15) ** 2) - 1) / 2)  # SPEC §4 corrected Algorithm 2
+    K = math.sqrt((math.sqrt(1 + 256 / (4 * 0.15) ** 2) - 1) / 2)  # docs/model.md §4 corrected Algorithm 2
     p = out["parameters"]
     assert p["K"] == pytest.approx(K, rel=1e-5) and out["longitudinal_length"] == pytest.approx(4 * K, rel=1e-4)
     for key in ("L", "d", "ell", "theta"):

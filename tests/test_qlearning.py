@@ -1,4 +1,4 @@
-"""Batched Q-learning and value iteration (SPEC §1) against numpy / brute-force references."""
+"""Batched Q-learning and value iteration (docs/model.md §1) against numpy / brute-force references."""
 
 import jax
 import jax.numpy as jnp

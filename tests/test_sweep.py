@@ -1,4 +1,4 @@
-"""`jaxdrive sweep` (issue 12): spec parsing, row order, bit-for-bit agreement with `jaxdrive train`,
+"""`jaxdrive sweep`: spec parsing, row order, bit-for-bit agreement with `jaxdrive train`,
 independence from chunk/device mates, batched value iteration, no recompiles, clear errors before work."""
 
 import itertools

@@ -46,7 +46,7 @@ def test_magic_formula_matches_numpy(ty):
 
 
 def test_magic_formula_table2_turns_negative_past_01686():
-    # SPEC §3: with C = 5.4 the literal formula is negative for s > 0.1686 (C atan(B s) > pi)
+    # docs/model.md §3: with C = 5.4 the literal formula is negative for s > 0.1686 (C atan(B s) > pi)
     s_zero = np.tan(np.pi / 5.4) / 3.9
     assert abs(s_zero - 0.1686) < 5e-4
     mu = np.asarray(tire.magic_formula(jnp.array([s_zero - 0.01, s_zero + 0.01]), TYRE))

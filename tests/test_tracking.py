@@ -149,7 +149,7 @@ def test_cli_track_refuses_bad_values_before_any_work(extra, name, capsys, tmp_p
 
 def test_plot_to_unwritable_place_is_refused(tmp_path):
     from jaxdrive.errors import UsageError
-    from jaxdrive.io import check_output_path
+    from jaxdrive.files import check_output_path
 
     f = tmp_path / "file.png"
     f.write_text("x")

@@ -1,4 +1,4 @@
-"""Traffic MDP (SPEC §1) against independent pure-Python re-implementations."""
+"""Traffic MDP (docs/model.md §1) against independent pure-Python re-implementations."""
 
 import itertools
 
@@ -16,7 +16,7 @@ P_TV = np.array([0.2522, 0.2126, 0.1494, 0.1936, 0.1922])
 
 
 def py_index(window, lane):
-    """SPEC §1 index, written from the table (window: (5, n) 0/1 list, HV in row 2)."""
+    """docs/model.md §1 index, written from the table (window: (5, n) 0/1 list, HV in row 2)."""
     n = len(window[0])
     c = {}
     for k, (dr, dl) in OFFS.items():
@@ -146,7 +146,7 @@ def window(occ, n):
 
 
 def test_random_steps_invariants_and_tv_frequencies():
-    """Replay every TV move in the kernel's class order with the SPEC rules, independently, over many steps."""
+    """Replay every TV move in the kernel's class order with the rules of docs/model.md §1, independently."""
     n, n_env, n_steps = 5, 24, 30
     step2 = jax.jit(jax.vmap(lambda o, ln, a, w: T.hv_move_and_spawn(o, ln, a, w, n)))
     step4 = jax.jit(jax.vmap(lambda o, p, ln, w: T.tv_moves(o, p, ln, w, jnp.asarray(P_TV, jnp.float32), n)))

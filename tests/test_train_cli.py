@@ -1,4 +1,4 @@
-"""train/solve CLI and checkpoint/resume (SPEC §1)."""
+"""train/solve CLI and checkpoint/resume (docs/model.md §1)."""
 
 import json
 

@@ -94,7 +94,7 @@ def test_wheel_speed_eigenvalue_matches_spec_stiffness_claim():
             x = V.initial_state(vx, vehicle=VEH)
             jf = np.asarray(jac(x, jnp.zeros(2), "full")[0])
             jr = np.asarray(jac(x, jnp.zeros(2), "rolling")[0])
-        # SPEC §3: lambda ~ -R_w^2 B C D f_z / (I_w V) for the wheel-speed state of eq. (25)
+        # docs/model.md §3: lambda ~ -R_w^2 B C D f_z / (I_w V) for the wheel-speed state of eq. (25)
         claim = VEH.wheel_radius**2 * 3.9 * 5.4 * 0.7 * VEH.fz_rear / (VEH.wheel_inertia * vx)
         fastest = np.linalg.eigvals(jf[:4, :4]).real.min()
         # the claim ignores the body-mass coupling (factor 1 + I_w/(m R_w^2) = 1.0073): within 1 %
@@ -310,7 +310,7 @@ def _with(params, name, value):
     return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
-# ------------------------------------------------------- braking, road friction, kinematic level (issue 11)
+# ------------------------------------------------------- braking, road friction, kinematic level
 
 _roll = jax.jit(V.rollout, static_argnames=("mode", "beyond_peak", "load_transfer", "brakes"))
 

@@ -1,4 +1,4 @@
-"""Weak scaling of `jaxdrive sweep` under jax.distributed (issue 15): 1 vs 2 processes on 127.0.0.1, same work
+"""Weak scaling of `jaxdrive sweep` under jax.distributed: 1 vs 2 processes on 127.0.0.1, same work
 per process (2 chunks of 2 learners each; the first chunk includes the compile, the second is timed) and, by
 default, the same cores per process: process i is pinned to core i (``--cores-per-process 1``), as on hosts
 of their own; ``--cores-per-process 0`` leaves every process on all cores (they then share them).
@@ -65,7 +65,7 @@ def plot(res, path):
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from jaxdrive import io
+    from jaxdrive import files
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.6))
     ns = np.arange(1, 17)
@@ -82,7 +82,7 @@ def plot(res, path):
     b.set(xlabel="processes N", ylabel="wall s", xscale="log", title="T(N) = T0 + ceil(K/N) t_chunk")
     b.legend(fontsize=8)
     fig.tight_layout()
-    io.save_figure(fig, path)
+    files.save_figure(fig, path)
     plt.close(fig)
 
 

@@ -26,11 +26,11 @@ if "xla_force_host_platform_device_count" not in _flags:
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from harness import emit, result, time_call  # noqa: E402
 from jax.sharding import Mesh, NamedSharding  # noqa: E402
 from jax.sharding import PartitionSpec as P  # noqa: E402
 from jaxdrive.kernels import vehicle as V  # noqa: E402
 
-from jaxdrive.benchmark import emit, result, time_call  # noqa: E402
 from jaxdrive.params import TyreParams, VehicleParams  # noqa: E402
 
 MODES = {"full": 0.001, "rolling": 0.005, "kinematic": 0.05}

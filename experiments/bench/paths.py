@@ -19,7 +19,7 @@ import numpy as np
 
 
 def numpy_plan(W, kb, side, start):
-    """Vectorised NumPy Algorithm 2 (corrected), mirroring SPEC §4: returns (B, 4, 5, 2) global control points."""
+    """Vectorised NumPy Algorithm 2 (corrected), (docs/model.md §4) -> (B, 4, 5, 2) global control points."""
     a = 256.0 / (W * kb) ** 2
     K = np.sqrt(0.5 * a / (np.sqrt(1.0 + a) + 1.0))
     s = np.sqrt(1.0 + K * K)
@@ -77,9 +77,8 @@ def main(argv=None):
 
     import jax
     import jax.numpy as jnp
+    from harness import emit, result, time_call
     from jaxdrive.kernels import bezier as bz
-
-    from jaxdrive.benchmark import emit, result, time_call
 
     rng = np.random.default_rng(0)
     W = rng.uniform(3.0, 4.5, n)

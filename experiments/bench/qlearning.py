@@ -24,8 +24,7 @@ import sys
 import time
 
 import numpy as np
-
-from jaxdrive.benchmark import emit, result, time_and_compile
+from harness import emit, result, time_and_compile
 
 P_TV = np.array([0.2522, 0.2126, 0.1494, 0.1936, 0.1922])
 W1 = np.array([0.075, -0.625, 0.0, -0.05, -0.05, 0.0, 0.05, 0.0, -0.15])

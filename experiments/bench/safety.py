@@ -91,7 +91,7 @@ def bench_highway_env(scenes, seconds, budget_s):
 
 
 def main(argv=None):
-    from jaxdrive import benchmark
+    import harness as benchmark
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")

@@ -25,10 +25,11 @@ SHARD_DEVICES = 2
 
 
 def bench_jax(batch, seconds, mode="rolling", dt=None, integrator="rk4", n_vehicles=16, sharded=False, threads=None):
+    import harness as benchmark
     import jax
     import jax.numpy as jnp
 
-    from jaxdrive import benchmark, scenarios, sim
+    from jaxdrive import scenarios, sim
 
     sc = scenarios.get("dense", n_vehicles=n_vehicles)
     q = sim.overtaking_q(sc.road.n_lanes)
@@ -52,10 +53,11 @@ def bench_jax(batch, seconds, mode="rolling", dt=None, integrator="rk4", n_vehic
 
 def bench_scenario(batch, seconds, mode="rolling", n_vehicles=16):
     """sim.scenario path: the highway-idm preset (IDM/MOBIL TVs, per-scene drivers and density)."""
+    import harness as benchmark
     import jax
 
-    from jaxdrive import benchmark, scenarios, sim
     from jaxdrive import scenario_dist as sd
+    from jaxdrive import scenarios, sim
     from jaxdrive.sim import scenario as scen
 
     d = sd.preset("highway-idm")
@@ -116,7 +118,7 @@ def _sharded_child(runs):
 
 
 def main(argv=None):
-    from jaxdrive import benchmark
+    import harness as benchmark
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")

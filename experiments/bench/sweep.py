@@ -1,5 +1,5 @@
 """Learners trained and certified per second: `jaxdrive sweep` (one vmapped compiled call per chunk) vs a
-Python loop over `mdp.train` on the same configurations, in the same run (issue 12).
+Python loop over `mdp.train` on the same configurations, in the same run.
 
 * ``jax`` n = 256: 256 learners (8 style mixes × 8 α × 4 seeds) × 1500 steps × 1024 rollouts
   (3.9·10^8 transitions), wall time including compile, batched value iteration, certification, learning curves
@@ -25,8 +25,7 @@ import tempfile
 import time
 
 import numpy as np
-
-from jaxdrive.benchmark import emit, result, time_call
+from harness import emit, result, time_call
 
 CHUNK = {False: 64, True: 8}  # learners per compiled call in both sweeps (one compile), by --quick
 

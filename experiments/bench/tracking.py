@@ -161,9 +161,9 @@ def setup(n, seed=0):
 def bench_jax(n, mode, quick, devices=1, threads=None):
     import jax
     import jax.numpy as jnp
+    from harness import time_call
 
     from jaxdrive import tracking
-    from jaxdrive.benchmark import time_call
     from jaxdrive.params import ControllerParams, TyreParams, VehicleParams
 
     sp, tab, gains, x0, _, _ = setup(n)
@@ -224,7 +224,7 @@ def main(argv=None):
     n = a.n or (256 if a.quick else 4096)
     t_np = 0.05 if a.quick else 0.5
     log = sys.stderr if a.json else sys.stdout
-    from jaxdrive.benchmark import emit, result
+    from harness import emit, result
 
     results = []
     modes = ["full", "rolling"] if a.mode == "both" else [a.mode]

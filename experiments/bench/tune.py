@@ -46,9 +46,9 @@ def main(argv=None):
     log = sys.stderr if a.json else sys.stdout
 
     import jax
+    from harness import emit, peak_rss_mb, result, time_call
 
     from jaxdrive import tune
-    from jaxdrive.benchmark import emit, peak_rss_mb, result, time_call
 
     n = a.n or (8 if a.quick else 64)
     steps = a.steps or (6 if a.quick else 30)

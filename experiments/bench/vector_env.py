@@ -23,8 +23,7 @@ import tempfile
 import time
 
 import numpy as np
-
-from jaxdrive.benchmark import emit, result
+from harness import emit, result
 
 
 def steps_per_s(envs, n, n_steps, rng):

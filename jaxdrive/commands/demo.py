@@ -24,10 +24,10 @@ def run(args) -> int:
     import json
     import sys
 
-    from jaxdrive import io
+    from jaxdrive import files
     from jaxdrive.workflows import demo
 
-    io.check_output_path("--out", args.out, "dir")
+    files.check_output_path("--out", args.out, "dir")
     steps = demo.select(args.only)
     if args.resume:
         from pathlib import Path

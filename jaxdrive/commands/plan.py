@@ -30,7 +30,7 @@ def add_arguments(p):
 
 def run(args) -> int:
     from jaxdrive.errors import check_int
-    from jaxdrive.io import check_output_path, save_figure
+    from jaxdrive.files import check_output_path, save_figure
 
     # every input validated before any work (jaxdrive.path.validate states the physical ranges)
     check_int("n", args.n, 5, N_MAX)

@@ -36,13 +36,13 @@ def run(args) -> int:
     import json
     import sys
 
-    from jaxdrive import io
+    from jaxdrive import files
     from jaxdrive import scenario_dist as sd
 
     distributed.check_args(args)
 
     dist = sd.load(args.scenario_dist) if args.scenario_dist is not None else sd.preset(args.scenario)
-    io.check_output_path("--out", args.out, kind="dir")
+    files.check_output_path("--out", args.out, kind="dir")
     from jaxdrive.safety import run_campaign
 
     scenes = args.scenes if args.scenes is not None or args.rel_halfwidth is not None else 1024

@@ -61,7 +61,7 @@ def validate_replay(args):
     """--replay DIR --scene SEED [--gif F]: the folder, the seed and the gif path checked before work."""
     from pathlib import Path
 
-    from jaxdrive import io
+    from jaxdrive import files
     from jaxdrive.errors import UsageError, check_int
 
     if args.scene is None:
@@ -75,14 +75,14 @@ def validate_replay(args):
         raise UsageError("--replay: an empty path is not a campaign folder")
     args.scene = check_int("scene", args.scene, 0, SCENE_SEED_MAX)
     if args.gif is not None:
-        io.check_output_path("--gif", args.gif, "file", suffixes=(".gif",))
+        files.check_output_path("--gif", args.gif, "file", suffixes=(".gif",))
     out = Path(args.replay)
     if not out.is_dir():
         raise UsageError(f"--replay: {str(out)!r} is not a folder")
     man = out / "manifest.json"
     if not man.is_file():
         raise UsageError(f"--replay: {str(out)!r} holds no safety campaign (no manifest.json)")
-    m = io.read_json_object(man, "--replay")
+    m = files.read_json_object(man, "--replay")
     if not all(k in m for k in REPLAY_MANIFEST_KEYS) or not isinstance(m.get("runner"), dict):
         raise UsageError(f"--replay: {str(man)!r} is damaged or not a safety campaign manifest (needs the keys "
                          f"{', '.join(REPLAY_MANIFEST_KEYS)})")
@@ -90,7 +90,7 @@ def validate_replay(args):
 
 def validate(args):
     """Every flag and output path checked before any work starts (ParameterError / UsageError)."""
-    from jaxdrive import io
+    from jaxdrive import files
     from jaxdrive import scenario_dist as sd
     from jaxdrive.errors import ParameterError, UsageError, check_int, check_range
     from jaxdrive.kernels.vehicle import BRAKES, MODES
@@ -133,9 +133,9 @@ def validate(args):
     if args.policy is not None and not str(args.policy).strip():
         raise ParameterError("policy", "a policy folder or .npy/.npz file", args.policy)
     if args.gif is not None:
-        io.check_output_path("--gif", args.gif, "file", suffixes=(".gif",))
+        files.check_output_path("--gif", args.gif, "file", suffixes=(".gif",))
     if args.png is not None:
-        io.check_output_path("--png", args.png, "file", suffixes=(".png",))
+        files.check_output_path("--png", args.png, "file", suffixes=(".png",))
     if args.policy is not None:  # read and validated before any params or scenes are built
         args.q = load_q(args.policy)
     if args.controller is not None:

@@ -1,4 +1,4 @@
-"""`jaxdrive solve`: exact optimal Q of the expected-state traffic model by value iteration (SPEC §1)."""
+"""`jaxdrive solve`: exact optimal Q of the expected-state traffic model by value iteration (docs/model.md §1)."""
 
 from __future__ import annotations
 
@@ -19,9 +19,9 @@ def add_arguments(p):
 def run(args) -> int:
     import numpy as np
 
-    from jaxdrive import io, mdp
+    from jaxdrive import files, mdp
 
-    out = io.check_output_path("--out", args.out, kind="dir") if args.out is not None else None
+    out = files.check_output_path("--out", args.out, kind="dir") if args.out is not None else None
     sol = mdp.solve(args.style, args.weights, n_lanes=args.lanes, gamma=args.gamma)
     own = mdp.PREDICATE_PREFIX[args.style]
     doc = {"style": args.style, "weights": mdp.style_weights(args.style, args.weights).tolist(),
@@ -32,10 +32,10 @@ def run(args) -> int:
            "value_range": [float(np.min(sol.q.max(-1))), float(np.max(sol.q.max(-1)))],
            "policy": sol.policy.tolist()}
     if out is not None:
-        io.write_npz(out / "q.npz", q=sol.q, optimal=sol.optimal)
-        io.write_json(out / "solution.json", doc)
+        files.write_npz(out / "q.npz", q=sol.q, optimal=sol.optimal)
+        files.write_json(out / "solution.json", doc)
     if args.json:
-        print(json.dumps(io.to_jsonable(doc)))
+        print(json.dumps(files.to_jsonable(doc)))
     else:
         print(f"{args.style}: style predicate failures {doc['style_failures']}, {doc['ties']} tied states")
     return 0

@@ -1,4 +1,4 @@
-"""`jaxdrive sweep`: many Q-learners trained in one compiled call per chunk, each certified (issue 12)."""
+"""`jaxdrive sweep`: many Q-learners trained in one compiled call per chunk, each certified."""
 
 from __future__ import annotations
 
@@ -30,7 +30,7 @@ def add_arguments(p):
 
 def run(args) -> int:
     distributed.check_args(args)
-    from jaxdrive import io, sweep
+    from jaxdrive import files, sweep
 
     spec = sweep.load_spec(args.spec)
     distributed.initialize(args)
@@ -42,7 +42,7 @@ def run(args) -> int:
 
         summary["figures"] = sweep_plots.sweep_figures(args.out)
     if args.json:
-        print(json.dumps(io.to_jsonable(summary)))
+        print(json.dumps(files.to_jsonable(summary)))
     else:
         a = summary["agreement_with_exact"]
         print(f"{summary['n_learners']} learners in {summary['wall_seconds']:.1f} s; agreement with exact "

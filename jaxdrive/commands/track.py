@@ -33,7 +33,7 @@ def run(args) -> int:
     import numpy as np
 
     from jaxdrive import tracking
-    from jaxdrive.io import check_output_path
+    from jaxdrive.files import check_output_path
     from jaxdrive.params import VehicleParams
 
     tracking.check_speed(args.speed)
@@ -62,7 +62,7 @@ def run(args) -> int:
     if args.controller is not None:
         out["controller"] = args.controller
     if args.plot is not None:
-        from jaxdrive.io import save_figure
+        from jaxdrive.files import save_figure
 
         save_figure(plot_run(res, 0, out), args.plot)
         out["plot"] = args.plot

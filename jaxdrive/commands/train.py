@@ -1,4 +1,4 @@
-"""`jaxdrive train`: batched tabular Q-learning of a Table III driving style (SPEC §1)."""
+"""`jaxdrive train`: batched tabular Q-learning of a Table III driving style (docs/model.md §1)."""
 
 from __future__ import annotations
 
@@ -53,7 +53,7 @@ def hyper_from_args(args) -> dict:
 
 
 def run(args) -> int:
-    from jaxdrive import io, mdp
+    from jaxdrive import files, mdp
 
     distributed.check_args(args)
     distributed.initialize(args)
@@ -65,7 +65,7 @@ def run(args) -> int:
     if not distributed.is_writer():
         return 0
     if args.json:
-        print(json.dumps(io.to_jsonable({k: v for k, v in m.items() if k != "failing_states"})))
+        print(json.dumps(files.to_jsonable({k: v for k, v in m.items() if k != "failing_states"})))
     else:
         print(f"{m['transitions']} transitions, {m['episodes']} episodes in {m['wall_seconds']:.1f} s; "
               f"{m['visited_states']} states visited; style failures {m['style_failures']}; "

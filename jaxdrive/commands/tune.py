@@ -20,15 +20,15 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from jaxdrive import io, tune
+    from jaxdrive import files, tune
     from jaxdrive.errors import check_int
 
     steps = None if args.steps is None else check_int("--steps", args.steps, 0, 100_000)
-    io.check_output_path("--out", args.out, kind="dir")
+    files.check_output_path("--out", args.out, kind="dir")
     spec = tune.load_spec(args.spec) if args.spec is not None else tune.TuneSpec()
     res = tune.tune(spec, args.out, resume=args.resume, steps=steps, progress=True)
     if args.json:
-        print(json.dumps(io.to_jsonable({k: v for k, v in res.items() if k != "stability_margin"})))
+        print(json.dumps(files.to_jsonable({k: v for k, v in res.items() if k != "stability_margin"})))
     else:
         print(f"train cost {res['train_cost_before']:.5g} -> {res['train_cost_after']:.5g}, held-out "
               f"{res['heldout_cost_before']:.5g} -> {res['heldout_cost_after']:.5g}; min stability margin "

@@ -4,7 +4,7 @@
 - :class:`SimEnv` (highway.py): the continuous simulator, one step = one decision period of the HV.
 
 Both share the observation layout and the episode rules documented in :mod:`jaxdrive.env.grid`; the
-gymnasium adapters are in :mod:`jaxdrive.env.gym` (import point ``jaxdrive.gym``).
+gymnasium adapters are in :mod:`jaxdrive.gym`.
 """
 
 from jaxdrive.env.base import Box, Discrete, Environment

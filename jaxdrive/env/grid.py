@@ -1,4 +1,4 @@
-"""The traffic MDP of Section II (SPEC §1) as a gymnax-style environment: one step = one MDP transition.
+"""The traffic MDP of Section II (docs/model.md §1) as a gymnax-style environment: one step = one MDP transition.
 
 State and params are the MDP's own types (``kernels.qlearning.EnvState``, ``kernels.traffic.MDPParams``; the
 episode length is ``MDPParams.episode_len``), the randomness is the MDP's counter-based ``rand_words`` keyed by
@@ -10,7 +10,7 @@ Observation layout (shared with :class:`jaxdrive.env.SimEnv`, all entries in [0,
 ``[12]`` speed / v_max.
 
 Episode rules (shared with SimEnv): reward R = wᵀΦ(s, a, κ) of the executed action (Table III); an unsafe
-action (accident feature, SPEC §1) **terminates** the episode, its reward included; after ``max_steps``
+action (accident feature, docs/model.md §1) **terminates** the episode, its reward included; after ``max_steps``
 steps the episode is **truncated** (``info["truncated"]``). The observation returned by ``step_env`` is
 always the next state's, also at the end of an episode.
 """
@@ -43,7 +43,7 @@ def key_seed(key):
 
 
 class GridEnv(Environment):
-    """Traffic MDP (SPEC §1) on an HV-centred 5 × n_lanes window; ``n_lanes`` static in [2, 6]."""
+    """Traffic MDP (docs/model.md §1) on an HV-centred 5 × n_lanes window; ``n_lanes`` static in [2, 6]."""
 
     def __init__(self, n_lanes: int = 5):
         self.n_lanes = check_int("n_lanes", n_lanes, 2, 6)

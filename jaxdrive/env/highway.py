@@ -118,7 +118,7 @@ class SimEnv(Environment):
 
     def step_stages(self):
         """The decision instant, the period's blocks of physics, then reward and observation: three programs
-        (the single gymnasium env compiles them in parallel, see jaxdrive.env.gym)."""
+        (the single gymnasium env compiles them in parallel, see jaxdrive.gym)."""
         return (self._stage_decide, self._stage_blocks, self._stage_finish)
 
     def _stage_decide(self, key, es: SimEnvState, action, params: SimEnvParams):

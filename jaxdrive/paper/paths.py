@@ -16,7 +16,7 @@ def run(out_dir="out/fig10_12", quick=False) -> dict:
     import numpy as np
 
     from jaxdrive import path as jp
-    from jaxdrive.io import save_figure, write_json
+    from jaxdrive.files import save_figure, write_json
 
     n = 801 if quick else 4001
     numbers = {"W": W, "kappa_max": list(KAPPAS), "n_samples": n, "quartic": [], "quadratic": [], "paper": []}

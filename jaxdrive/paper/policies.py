@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from jaxdrive import io, mdp
+from jaxdrive import files, mdp
 from jaxdrive.kernels.traffic import ACTION_NAMES
 
 ACTIONS = list(ACTION_NAMES)
@@ -38,7 +38,7 @@ def _policy_figure(policies, path):
     handles = [plt.Rectangle((0, 0), 1, 1, color=cmap(i + 1)) for i in range(5)]
     fig.legend(handles, ACTIONS, loc="lower center", ncol=5)
     fig.suptitle("Greedy action per state index (row-major cell = state, grey = never visited)")
-    io.save_figure(fig, path)
+    files.save_figure(fig, path)
     plt.close(fig)
 
 
@@ -66,7 +66,7 @@ def run(out_dir="out/table3", quick=False) -> dict:
                  for b in ("exact", "expected", "sampled")]
         rows.append(f"| {p} | " + " | ".join(str(c) for c in cells) + " |")
     doc["table_markdown"] = "\n".join(rows)
-    io.write_text(f"{out_dir}/table3.md", doc["table_markdown"] + "\n")
+    files.write_text(f"{out_dir}/table3.md", doc["table_markdown"] + "\n")
     _policy_figure(policies, f"{out_dir}/table3_policies.png")
-    io.write_json(f"{out_dir}/table3.json", io.to_jsonable(doc))
+    files.write_json(f"{out_dir}/table3.json", files.to_jsonable(doc))
     return doc

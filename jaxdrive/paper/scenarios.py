@@ -33,7 +33,7 @@ def run(out_dir="out/fig14", quick=False) -> dict:
     """Both Figure 14 rows: frame strips, GIFs (full mode) and metrics into out_dir; returns the numbers."""
     import jax
 
-    from jaxdrive import io, render, sim
+    from jaxdrive import files, render, sim
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -53,5 +53,5 @@ def run(out_dir="out/fig14", quick=False) -> dict:
               "v": r.v[::10, 0].tolist(), "action": r.hv_action[::10].tolist()}
         results["scenarios"][name] = {"description": sc.description, "metrics": summ, "hv_trace_1s": hv,
                                       "final_speed": float(r.v[-1, 0])}
-    io.write_json(out / "result.json", results)
+    files.write_json(out / "result.json", results)
     return results

@@ -40,7 +40,7 @@ def run(out_dir="out/fig13", quick=False) -> dict:
     import matplotlib.pyplot as plt
 
     from jaxdrive import tracking
-    from jaxdrive.io import save_figure, to_jsonable, write_json
+    from jaxdrive.files import save_figure, to_jsonable, write_json
 
     t0 = time.perf_counter()
     panels = {}

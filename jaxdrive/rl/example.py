@@ -101,9 +101,9 @@ def train_sim(seed=0, scenario="sparse", n_vehicles=4, config=None):
 
 def learning_curve(out_dir: Path, quick: bool) -> dict:
     """Demo step: PPO on GridEnv vs the exact policy → ``ppo_curve.png`` + ``ppo.json`` in ``out_dir``."""
-    from jaxdrive import io
+    from jaxdrive import files
 
-    out_dir = io.check_output_path("out_dir", out_dir, kind="dir")
+    out_dir = files.check_output_path("out_dir", out_dir, kind="dir")
     res = train_grid(quick=quick)
     res.pop("net_params")
     import matplotlib
@@ -124,9 +124,9 @@ def learning_curve(out_dir: Path, quick: bool) -> dict:
     ax.set_title(f"PPO on GridEnv ({res['style']}, {res['n_lanes']} lanes, {res['eval_episodes']} eval episodes)")
     ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
-    io.save_figure(fig, out_dir / "ppo_curve.png")
+    files.save_figure(fig, out_dir / "ppo_curve.png")
     plt.close(fig)
-    io.write_json(out_dir / "ppo.json", io.to_jsonable(res))
+    files.write_json(out_dir / "ppo.json", files.to_jsonable(res))
     return {"figure": str(out_dir / "ppo_curve.png"), "json": str(out_dir / "ppo.json"),
             **{k: res[k] for k in ("eval_return_ppo", "eval_return_exact", "ratio_to_exact", "train_seconds",
                                    "timesteps")}}

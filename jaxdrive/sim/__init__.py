@@ -1,4 +1,4 @@
-"""Continuous highway traffic simulator of Section VI (SPEC.md §8): policy -> dynamic cells -> maneuver ->
+"""Continuous highway traffic simulator of Section VI (docs/model.md §8): policy -> dynamic cells -> maneuver ->
 Algorithm-2 path -> speed / ORT control -> nonlinear single-track dynamics, for the HV and every TV.
 
 A package of small modules, each composing the kernels:

@@ -2,7 +2,7 @@
 vehicle (HV first, a sequential scan so two vehicles never claim the same gap in the same instant) reads its
 dynamic cells (kernels.cells, eqs. 3-4), picks an MDP action (HV: greedy Q or an explicit action; TVs: the
 MDP's TV probabilities restricted to what their stricter cells allow), the cells' safety veto replaces an
-unsafe action by maintain, and the action starts a maneuver (SPEC.md §8):
+unsafe action by maintain, and the action starts a maneuver (docs/model.md §8):
 
 - maintain holds the current speed for ``hv_hold`` (HV) / ``tv_maintain_hold`` (TV) seconds; accelerate
   raises the set-point by ControllerParams.accel_increment up to the type's (HV: ``hv_v_max``) top speed;

@@ -1,4 +1,4 @@
-"""Per-scene scenario parameters of the continuous simulator (issue 11): road friction, the TV behaviour
+"""Per-scene scenario parameters of the continuous simulator: road friction, the TV behaviour
 model of every slot (the paper's cell policy, IDM + MOBIL, aggressive IDM + MOBIL, kernels.idm) with
 per-slot driver parameters, and one adversarial event per scene (cut-in ahead of the HV, hard braking of the
 HV's leader, a slow / stopped jam tail ahead), logged with its time and parameters in ``EventLog``.
@@ -437,9 +437,9 @@ def demo_gifs(out_dir, quick: bool) -> dict:
     """Demo step: one GIF per adversarial / traffic preset (scene 0 of a short run) and the run's counts."""
     from pathlib import Path
 
-    from jaxdrive import io, render
+    from jaxdrive import files, render
 
-    out = io.check_output_path("out", out_dir, kind="dir")
+    out = files.check_output_path("out", out_dir, kind="dir")
     out.mkdir(parents=True, exist_ok=True)
     res = {}
     for name in ("highway-idm", "cut-in", "hard-brake", "wet", "jam"):

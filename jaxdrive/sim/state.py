@@ -26,7 +26,7 @@ class Scene(NamedTuple):
 
 
 class Metrics(NamedTuple):
-    """Per-scene safety / behaviour metrics (SPEC.md §8); counts are onsets, minima are inf when unmeasured."""
+    """Per-scene safety / behaviour metrics (docs/model.md §8); counts are onsets, minima are inf when unmeasured."""
 
     collisions: jax.Array  # all colliding pairs (onsets)
     hv_collisions: jax.Array  # pairs involving the HV

@@ -96,7 +96,7 @@ def read_result(path: Path):
 
 def run_demo(out_dir, quick=False, only=None, resume=False, log=None) -> dict:
     """Run the selected steps into out_dir and write REPORT.md. Returns {report, seconds, timings, results}."""
-    from jaxdrive import io
+    from jaxdrive import files
     from jaxdrive.report import write_report
 
     log = log or sys.stderr
@@ -117,9 +117,9 @@ def run_demo(out_dir, quick=False, only=None, resume=False, log=None) -> dict:
             print(f"{tag}: {done} is empty or not a JSON object: running the step again", file=log)
         print(f"{tag} ...", file=log, flush=True)
         t0 = time.perf_counter()
-        res = io.to_jsonable(resolve(step.run)(out / step.name, quick))
+        res = files.to_jsonable(resolve(step.run)(out / step.name, quick))
         timings[step.name] = time.perf_counter() - t0
-        io.write_json(done, res)
+        files.write_json(done, res)
         results[step.name] = res
         print(f"{tag}: done in {timings[step.name]:.1f} s", file=log, flush=True)
     total = time.perf_counter() - t_all
