@@ -1,6 +1,6 @@
 """Monte Carlo safety evaluation: the Q-learned overtaking policy pi*_1 in random traffic.
 
-A thin caller of ``jaxdrive.safety.safety_demo`` (the demo's campaign); ``jaxdrive safety`` is the full tool.
+A thin caller of ``jaxdrive.workflows.safety.safety_demo`` (the demo's campaign); ``jaxdrive safety`` is the full tool.
 """
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from jaxdrive.safety import safety_demo
+from jaxdrive.workflows.safety import safety_demo
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -76,8 +76,8 @@ def per_test_budget() -> int:
     return max(5, -(-total // max(n, 1)))
 
 
-PREIMPORT = ("jaxdrive.path", "jaxdrive.mdp", "jaxdrive.sim", "jaxdrive.tracking", "jaxdrive.safety",
-             "jaxdrive.sweep", "jaxdrive.render", "jaxdrive.report", "matplotlib.pyplot")
+PREIMPORT = ("jaxdrive.path", "jaxdrive.mdp", "jaxdrive.sim", "jaxdrive.tracking", "jaxdrive.workflows.safety",
+             "jaxdrive.workflows.sweep", "jaxdrive.render", "jaxdrive.workflows.demo.report", "matplotlib.pyplot")
 
 
 # ---------------------------------------------------------------------------------------------- the table

@@ -142,7 +142,9 @@ def test_sweep_two_processes_bit_identical(tmp_path):
 SAFETY = """
 import argparse, json, sys
 from pathlib import Path
-from jaxdrive import distributed, safety, scenario_dist as sd
+from jaxdrive import distributed
+from jaxdrive.workflows import safety
+from jaxdrive.scenarios import dist as sd
 out, n, i, port = Path(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
 if n > 1:
     distributed.initialize(argparse.Namespace(coordinator="127.0.0.1:" + port, num_processes=n, process_id=i))

@@ -18,6 +18,7 @@ N = 16
 SETTINGS = settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 VEH, TYRE, CTRL = VehicleParams(), TyreParams(), ControllerParams()
 INF = float("inf")
+BIG = float(np.float32(1e30))  # float32-representable, as hypothesis requires of float32 elements
 
 
 def dom(lo, hi, *edges):
@@ -57,7 +58,7 @@ def test_tyre_kernels_finite_on_domain(s, sy, fz, ty):
 
 @SETTINGS
 @given(hnp.arrays(np.float32, N, elements=st.one_of(st.floats(width=32, allow_nan=False),
-                                                    st.sampled_from([0.0, 1e30, -1e30, INF, -INF]))))
+                                                    st.sampled_from([0.0, BIG, -BIG, INF, -INF]))))
 def test_atan_and_wrap_in_range_for_any_number(x):
     a = np.asarray(jax.jit(tire.atan)(x))
     assert np.all(np.abs(a) <= np.pi / 2 + 1e-6)

@@ -18,8 +18,8 @@ def test_every_subpackage_is_listed():
 
 
 def test_package_data_covers_presets():
-    data = _setuptools()["package-data"]["jaxdrive"]
-    presets = list((ROOT / "jaxdrive" / "scenario_presets").glob("*.json"))
+    data = _setuptools()["package-data"]["jaxdrive.scenarios"]
+    presets = list((ROOT / "jaxdrive" / "scenarios" / "presets").glob("*.json"))
     assert presets
-    assert any(Path(p.name).match(pat.split("/")[-1]) and pat.startswith("scenario_presets/") for p in presets
-               for pat in data)
+    assert all(any(Path(p.name).match(pat.split("/")[-1]) and pat.startswith("presets/") for pat in data)
+               for p in presets)

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from scipy import integrate, optimize, stats
 
-from jaxdrive import safety
-from jaxdrive import scenario_dist as sd
 from jaxdrive.errors import ParameterError, UsageError
+from jaxdrive.scenarios import dist as sd
+from jaxdrive.workflows import safety
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -208,7 +208,8 @@ def test_cli_errors_exit_2_naming_the_parameter(tmp_path, capsys):
 
 _CHILD = """
 import sys, time
-from jaxdrive import safety, scenario_dist as sd
+from jaxdrive.workflows import safety
+from jaxdrive.scenarios import dist as sd
 sys.path.insert(0, {tests!r})
 from test_safety import synthetic_dist
 class Slow(safety.SyntheticRunner):
@@ -252,7 +253,7 @@ def test_streaming_memory_is_flat(tmp_path):
     """Peak RSS grows by far less than the per-scene data when scenes grow 20x (chunked, streaming sums)."""
     code = """
 import resource, sys
-from jaxdrive import safety
+from jaxdrive.workflows import safety
 sys.path.insert(0, {tests!r})
 from test_safety import synthetic_dist
 safety.run_campaign(synthetic_dist(0.3), {out!r}, runner=safety.SyntheticRunner(0.5), scenes={n}, chunk=5000,

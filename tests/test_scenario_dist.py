@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from jaxdrive import scenario_dist as sd
 from jaxdrive.errors import ParameterError, UsageError
+from jaxdrive.scenarios import dist as sd
 
 SPEC = {"name": "t", "parameters": {
     "n_tvs": {"dist": "uniform", "low": 3, "high": 9},

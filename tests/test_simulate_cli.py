@@ -10,7 +10,7 @@ from jaxdrive import cli, sim, tracking
 from jaxdrive.errors import ParameterError
 from jaxdrive.params import ControllerParams, TyreParams, VehicleParams
 from jaxdrive.sim import design
-from jaxdrive.tune import CONTROLLER_FORMAT
+from jaxdrive.workflows.tune import CONTROLLER_FORMAT
 
 
 def _write_controller(path, G, H, speeds=design.GAIN_SPEEDS, speed_gain=None):
@@ -113,8 +113,8 @@ def test_flag_errors_exit_2_before_any_work(tmp_path, capsys, monkeypatch, argv,
 
 @pytest.mark.slow
 def test_replay_reruns_a_campaign_scene_bit_identically(tmp_path, capsys):
-    from jaxdrive import safety
-    from jaxdrive import scenario_dist as sd
+    from jaxdrive.scenarios import dist as sd
+    from jaxdrive.workflows import safety
 
     res = safety.run_campaign(sd.preset("random-traffic"), tmp_path / "c", scenes=4, seconds=3, chunk=4,
                               progress=False)
@@ -137,7 +137,7 @@ def test_replay_reruns_a_campaign_scene_bit_identically(tmp_path, capsys):
 
 
 def pq_row(out, seed):
-    """The campaign's stored row of scene ``seed``, read with pyarrow (not through jaxdrive.safety)."""
+    """The campaign's stored row of scene ``seed``, read with pyarrow (not through jaxdrive.workflows.safety)."""
     import glob
 
     import pyarrow.parquet as pq

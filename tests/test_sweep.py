@@ -11,7 +11,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from jaxdrive import cli, mdp, sweep
+from jaxdrive import cli, mdp
+from jaxdrive.workflows import sweep
 
 W1 = [0.075, -0.625, 0, -0.05, -0.05, 0, 0.05, 0, -0.15]
 W2 = [0.05, -0.5, 0, -0.025, -0.025, 0, 0.025, 0.225, -0.15]
@@ -147,7 +148,7 @@ _CHILD = """
 import json, sys
 import jax
 import numpy as np
-from jaxdrive import sweep
+from jaxdrive.workflows import sweep
 assert jax.local_device_count() == 2
 spec = json.loads(sys.argv[1])
 s = sweep.run_sweep(spec, sys.argv[2], progress=False)
@@ -174,7 +175,7 @@ def test_two_host_devices_give_the_same_rows(tmp_path):
 def test_closed_loop_column_follows_the_policy():
     from jaxdrive.kernels import traffic as T
 
-    from jaxdrive import sweep_closed_loop as CL
+    from jaxdrive.workflows.sweep import closed_loop as CL
 
     pol = np.stack([np.full((3, 320), T.MAINTAIN), np.full((3, 320), T.LEFT), np.full((3, 320), -1)])
     q = CL.policy_q(pol)

@@ -9,8 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxdrive import tracking, tune
+from jaxdrive import tracking
 from jaxdrive.errors import ParameterError, UsageError
+from jaxdrive.workflows import tune
 
 TINY = {"train": {"n": 2}, "heldout": {"n": 2}, "duration": 1.0, "segment": 10, "table_points": 201,
         "cma": False, "steps": 3, "checkpoint_every": 1, "eval_every": 2, "parametrisation": "lqr"}

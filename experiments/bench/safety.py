@@ -17,8 +17,8 @@ import numpy as np
 
 def bench_campaign(scenes, seconds, chunk):
     """Full campaign pipeline (sampling, simulator, Parquet parts, statistics), compile excluded by a warm-up."""
-    from jaxdrive import safety
-    from jaxdrive import scenario_dist as sd
+    from jaxdrive.scenarios import dist as sd
+    from jaxdrive.workflows import safety
 
     dist = sd.preset("random-traffic")
     runner = safety.SimRunner(None, dist, seconds, chunk)
@@ -42,8 +42,9 @@ def bench_sim(scenes, seconds, chunk):
     """The same scenes through one compiled sim call per chunk (no sampling, Parquet or statistics)."""
     import jax
 
-    from jaxdrive import safety, sim
-    from jaxdrive import scenario_dist as sd
+    from jaxdrive import sim
+    from jaxdrive.scenarios import dist as sd
+    from jaxdrive.workflows import safety
 
     dist = sd.preset("random-traffic")
     runner = safety.SimRunner(None, dist, seconds, chunk)

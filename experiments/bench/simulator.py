@@ -56,8 +56,8 @@ def bench_scenario(batch, seconds, mode="rolling", n_vehicles=16):
     import harness as benchmark
     import jax
 
-    from jaxdrive import scenario_dist as sd
     from jaxdrive import scenarios, sim
+    from jaxdrive.scenarios import dist as sd
     from jaxdrive.sim import scenario as scen
 
     d = sd.preset("highway-idm")

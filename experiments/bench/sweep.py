@@ -77,7 +77,8 @@ def main(argv=None):
         return subprocess.run([sys.executable, os.path.abspath(__file__), *(argv or sys.argv[1:])], env=env).returncode
     import jax
 
-    from jaxdrive import mdp, sweep
+    from jaxdrive import mdp
+    from jaxdrive.workflows import sweep
 
     say = sys.stderr if args.json else sys.stdout
     steps, envs = (300, 256) if args.quick else (1500, 1024)

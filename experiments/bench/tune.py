@@ -1,4 +1,4 @@
-"""Benchmark: differentiable gain tuning (jaxdrive.tune): compile time of the first gradient, gradient step vs
+"""Benchmark: differentiable gain tuning (jaxdrive.workflows.tune): compile time of the first gradient, gradient step vs
 forward pass of the same batch (checkpointed scans), peak memory, and gradient tuning (optax) against CMA-ES
 (evosax) on the same objective, batch and wall-clock budget.
 
@@ -48,7 +48,7 @@ def main(argv=None):
     import jax
     from harness import emit, peak_rss_mb, result, time_call
 
-    from jaxdrive import tune
+    from jaxdrive.workflows import tune
 
     n = a.n or (8 if a.quick else 64)
     steps = a.steps or (6 if a.quick else 30)

@@ -1,4 +1,4 @@
-"""`jaxdrive safety`: Monte Carlo safety campaign of a policy over a scenario distribution (jaxdrive.safety)."""
+"""`jaxdrive safety`: Monte Carlo safety campaign of a policy over a scenario distribution."""
 
 from __future__ import annotations
 
@@ -37,13 +37,13 @@ def run(args) -> int:
     import sys
 
     from jaxdrive import files
-    from jaxdrive import scenario_dist as sd
+    from jaxdrive.scenarios import dist as sd
 
     distributed.check_args(args)
 
     dist = sd.load(args.scenario_dist) if args.scenario_dist is not None else sd.preset(args.scenario)
     files.check_output_path("--out", args.out, kind="dir")
-    from jaxdrive.safety import run_campaign
+    from jaxdrive.workflows.safety import run_campaign
 
     scenes = args.scenes if args.scenes is not None or args.rel_halfwidth is not None else 1024
     distributed.initialize(args)

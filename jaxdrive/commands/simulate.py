@@ -11,7 +11,7 @@ def add_arguments(p):
                         "distribution preset: highway-idm | cut-in | hard-brake | wet | jam | random-traffic "
                         "(default: dense)")
     p.add_argument("--scenario-dist", default=None,
-                   help="scenario distribution file (.json / .toml, jaxdrive.scenario_dist): per-scene parameters")
+                   help="scenario distribution file (.json / .toml, jaxdrive.scenarios.dist): per-scene parameters")
     p.add_argument("--policy", default=None,
                    help="train --out folder (or .npy/.npz file) with a Q table (3, 320, 5); default: exact overtaking "
                         "policy by value iteration")
@@ -91,10 +91,10 @@ def validate_replay(args):
 def validate(args):
     """Every flag and output path checked before any work starts (ParameterError / UsageError)."""
     from jaxdrive import files
-    from jaxdrive import scenario_dist as sd
     from jaxdrive.errors import ParameterError, UsageError, check_int, check_range
     from jaxdrive.kernels.vehicle import BRAKES, MODES
     from jaxdrive.scenarios import NAMES
+    from jaxdrive.scenarios import dist as sd
     from jaxdrive.sim.config import check_dt
 
     args.dist = args.q = args.cf = None
@@ -139,7 +139,7 @@ def validate(args):
     if args.policy is not None:  # read and validated before any params or scenes are built
         args.q = load_q(args.policy)
     if args.controller is not None:
-        from jaxdrive import tune
+        from jaxdrive.workflows import tune
 
         args.cf = tune.load_controller(args.controller)
 
@@ -153,7 +153,7 @@ def replay(args) -> int:
 
     import numpy as np
 
-    from jaxdrive import safety
+    from jaxdrive.workflows import safety
 
     print(f"replaying scene {args.scene} of {args.replay}...", file=sys.stderr)
     if args.gif is not None:
@@ -178,7 +178,7 @@ def replay(args) -> int:
 
 
 def _with_slots(dist, n_vehicles):
-    from jaxdrive import scenario_dist as sd
+    from jaxdrive.scenarios import dist as sd
 
     return sd.ScenarioDist(dist.marginals, dist.name, dist.description, dist.road, n_vehicles)
 

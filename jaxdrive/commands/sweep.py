@@ -30,7 +30,8 @@ def add_arguments(p):
 
 def run(args) -> int:
     distributed.check_args(args)
-    from jaxdrive import files, sweep
+    from jaxdrive import files
+    from jaxdrive.workflows import sweep
 
     spec = sweep.load_spec(args.spec)
     distributed.initialize(args)
@@ -38,7 +39,7 @@ def run(args) -> int:
     if not distributed.is_writer():  # process 0 writes and prints
         return 0
     if not args.no_figures:
-        from jaxdrive import sweep_plots
+        from jaxdrive.workflows.sweep import report as sweep_plots
 
         summary["figures"] = sweep_plots.sweep_figures(args.out)
     if args.json:

@@ -20,8 +20,9 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from jaxdrive import files, tune
+    from jaxdrive import files
     from jaxdrive.errors import check_int
+    from jaxdrive.workflows import tune
 
     steps = None if args.steps is None else check_int("--steps", args.steps, 0, 100_000)
     files.check_output_path("--out", args.out, kind="dir")

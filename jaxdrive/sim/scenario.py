@@ -37,7 +37,7 @@ from jaxdrive.sim.config import HV, SimParams
 
 CELL, IDM, AGGRESSIVE = 0, 1, 2  # TV behaviour models per slot
 MODEL_NAMES = ("cell", "idm", "aggressive")
-EVENTS = ("none", "cut_in", "hard_brake", "jam_tail")  # = jaxdrive.scenario_dist.EVENTS
+EVENTS = ("none", "cut_in", "hard_brake", "jam_tail")  # = jaxdrive.scenarios.dist.EVENTS
 EV_NONE, EV_CUT_IN, EV_HARD_BRAKE, EV_JAM = range(4)
 HOLD = 1.0e6  # maneuver timer of an event vehicle [s]: busy, it takes no decision of its own
 PLACE_MARGIN = 2.0  # clearance of a placed event vehicle beyond body contact [m]
@@ -47,7 +47,7 @@ SLOT_STREAM = 0x5CE7E  # fold_in constant of the per-slot model / driver draws (
 
 
 class ScenarioValues(NamedTuple):
-    """One value per scene (leading scene axis when batched); names as jaxdrive.scenario_dist.SCHEMA."""
+    """One value per scene (leading scene axis when batched); names as jaxdrive.scenarios.dist.SCHEMA."""
 
     mu: jax.Array  # road peak friction mu* (tyre D mu_scale)
     tv_frac_idm: jax.Array  # fraction of TVs driven by IDM + MOBIL (scene's idm_* drivers)
@@ -109,8 +109,8 @@ def scenario_values(batch: dict, n: int, tyre=None) -> ScenarioValues:
     """Host: ScenarioValues for n scenes from a scenario_dist batch (``ScenarioDist.sample``: name -> (n,)
     arrays; categories as names) or scalars; missing names take DEFAULTS (mu: the tyre's peak friction).
     Values outside scenario_dist.SCHEMA's ranges are a ParameterError."""
-    from jaxdrive import scenario_dist as sd
     from jaxdrive.params import TyreParams
+    from jaxdrive.scenarios import dist as sd
 
     tyre = tyre or TyreParams()
     unknown = sorted(set(batch) - set(ScenarioValues._fields) - set(IGNORED))
@@ -371,7 +371,7 @@ def summarize_events(log: EventLog) -> dict:
 def scene_tvs(batch: dict, n: int, road_name: str, n_lanes: int, n_vehicles: int) -> np.ndarray:
     """(n,) TV counts of a scenario_dist batch: n_tvs, else from density, else the road's default (dense
     roads fill every slot, others a third)."""
-    from jaxdrive import scenario_dist as sd
+    from jaxdrive.scenarios import dist as sd
 
     if "n_tvs" in batch:
         return np.clip(np.asarray(batch["n_tvs"], np.int64), 0, n_vehicles - 1)
@@ -398,8 +398,8 @@ def preset_run(name: str, scenes: int, seconds: int, seed: int = 0, mode: str = 
                q=None, record: bool = False, n_vehicles: int | None = None):
     """Host: run ``scenes`` scenes x ``seconds`` of a scenario_dist preset (or ScenarioDist) under the exact
     overtaking policy (or Q ``q``). Returns (final states, records | None, values, dist, scenario)."""
-    from jaxdrive import scenario_dist as sd
     from jaxdrive import scenarios
+    from jaxdrive.scenarios import dist as sd
     from jaxdrive.sim import overtaking_q
     from jaxdrive.sim.config import SimConfig
 
@@ -421,7 +421,7 @@ def preset_rates(name: str, scenes: int, seconds: int, seed: int = 0, mode: str 
                  brakes: str = "both", q=None) -> dict:
     """HV collision rate of a preset with its exact Clopper-Pearson 95% interval, plus TV-only collisions,
     hard brakes and the events fired."""
-    from jaxdrive.safety import clopper_pearson
+    from jaxdrive.workflows.safety import clopper_pearson
 
     st, _, _, _, _ = preset_run(name, scenes, seconds, seed, mode, brakes, q)
     m = jax.tree.map(np.asarray, st.metrics)
@@ -458,7 +458,7 @@ def demo_gifs(out_dir, quick: bool) -> dict:
 
 def _early_event(name: str):
     """The preset with its event moved to t = 3 s (so a short GIF shows it)."""
-    from jaxdrive import scenario_dist as sd
+    from jaxdrive.scenarios import dist as sd
 
     dist = sd.preset(name)
     if "event_time" in dist.marginals:

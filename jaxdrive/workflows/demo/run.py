@@ -1,6 +1,6 @@
 """`jaxdrive demo` as a library: a registry of steps, each a name, a title, an importable package function
 ``run(out_dir: Path, quick: bool) -> dict`` and a report-section renderer ``render(result) -> list[str]``
-(markdown lines), run in order into out/<name>/ and collected into out/REPORT.md (jaxdrive.report).
+(markdown lines), run in order into out/<name>/ and collected into out/REPORT.md (jaxdrive.workflows.demo.report).
 
 Append a step with ``register(Step(...))``; functions are given as ``"module:attribute"`` strings (imported
 only when the step runs or renders) or as callables. Each step's result is written atomically to
@@ -39,23 +39,23 @@ def resolve(ref):
 
 STEPS: list[Step] = [
     Step("paths", "Lane-change paths (Section IV, Figures 10-12)", "jaxdrive.paper.paths:run",
-         "jaxdrive.report:paths_section"),
+         "jaxdrive.workflows.demo.report:paths_section"),
     Step("policies", "Driving styles by Q-learning (Section II, Table III, VI-C)", "jaxdrive.paper.policies:run",
-         "jaxdrive.report:policies_section"),
+         "jaxdrive.workflows.demo.report:policies_section"),
     Step("tracking", "Closed-loop path tracking (Section V, Figure 13)", "jaxdrive.paper.tracking:run",
-         "jaxdrive.report:tracking_section"),
+         "jaxdrive.workflows.demo.report:tracking_section"),
     Step("scenarios", "Traffic scenarios (Section VI, Figure 14)", "jaxdrive.paper.scenarios:run",
-         "jaxdrive.report:scenarios_section"),
+         "jaxdrive.workflows.demo.report:scenarios_section"),
     Step("traffic", "Dangerous traffic: IDM/MOBIL, cut-in, hard brake, wet road, jam tail",
-         "jaxdrive.sim.scenario:demo_gifs", "jaxdrive.report:traffic_section"),
+         "jaxdrive.sim.scenario:demo_gifs", "jaxdrive.workflows.demo.report:traffic_section"),
     Step("safety", "Monte Carlo safety evaluation (jaxdrive safety, random traffic, trained pi*_1)",
-         "jaxdrive.safety:safety_demo", "jaxdrive.report:safety_section"),
+         "jaxdrive.workflows.safety:safety_demo", "jaxdrive.workflows.demo.report:safety_section"),
     Step("sweep", "Policy sweep (jaxdrive sweep): style mix x alpha x seeds, certified",
-         "jaxdrive.sweep_plots:demo_step", "jaxdrive.report:sweep_section"),
+         "jaxdrive.workflows.sweep.report:demo_step", "jaxdrive.workflows.demo.report:sweep_section"),
     Step("ppo", "RL on the gymnax contract: PPO on GridEnv vs the exact policy",
-         "jaxdrive.rl.example:learning_curve", "jaxdrive.report:ppo_section"),
+         "jaxdrive.rl.example:learning_curve", "jaxdrive.workflows.demo.report:ppo_section"),
     Step("tune", "Differentiable tuning of the ORT gains (jaxdrive tune) vs CMA-ES",
-         "jaxdrive.tune:demo", "jaxdrive.report:tune_section"),
+         "jaxdrive.workflows.tune:demo", "jaxdrive.workflows.demo.report:tune_section"),
 ]
 
 
@@ -97,7 +97,7 @@ def read_result(path: Path):
 def run_demo(out_dir, quick=False, only=None, resume=False, log=None) -> dict:
     """Run the selected steps into out_dir and write REPORT.md. Returns {report, seconds, timings, results}."""
     from jaxdrive import files
-    from jaxdrive.report import write_report
+    from jaxdrive.workflows.demo.report import write_report
 
     log = log or sys.stderr
     out = Path(out_dir)

@@ -2,7 +2,7 @@
 
 Python API::
 
-    from jaxdrive import sweep
+    from jaxdrive.workflows import sweep
     spec = sweep.load_spec({"style": "overtaking", "steps": 1500, "envs": 1024,
                             "axes": {"alpha": [0.5, 0.75], "seed": [0, 1]}})
     summary = sweep.run_sweep(spec, "out/sweep")          # results.parquet/.csv, curves.*, policies.npy
@@ -566,7 +566,7 @@ def run_sweep(spec, out_dir, resume: bool = False, progress: bool = True, max_ch
     spec = spec if isinstance(spec, Spec) else load_spec(spec)
     writer = SweepWriter(out_dir, spec, resume)
     if spec.closed_loop is not None:
-        from jaxdrive import sweep_closed_loop
+        from jaxdrive.workflows.sweep import closed_loop as sweep_closed_loop
 
         sweep_closed_loop.check_available()
     mesh = local_mesh()
@@ -630,7 +630,7 @@ def run_sweep(spec, out_dir, resume: bool = False, progress: bool = True, max_ch
     pol_file = writer.write_policies(spec.n_learners, [writer.chunk_path(g, ci) for g, _, ci, _, _ in plan])
     closed = None
     if spec.closed_loop is not None:
-        from jaxdrive import sweep_closed_loop
+        from jaxdrive.workflows.sweep import closed_loop as sweep_closed_loop
 
         closed = sweep_closed_loop.closed_loop_columns(np.load(pol_file, mmap_mode="r"), learner_configs(
             spec, np.arange(spec.n_learners)), spec.closed_loop)

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxdrive import files, sweep
+from jaxdrive import files
+from jaxdrive.workflows import sweep
 
 METRICS = tuple(f"fail_{p}" for p in sweep.PREDICATES) + ("agreement_with_exact", "mean_return")
 

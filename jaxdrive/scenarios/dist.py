@@ -418,7 +418,7 @@ def load(path) -> ScenarioDist:
         raise ParameterError(e.name, f"{e.requirement} (in --scenario-dist {path})", e.value) from None
 
 
-PRESET_DIR = Path(__file__).resolve().parent / "scenario_presets"
+PRESET_DIR = Path(__file__).resolve().parent / "presets"
 
 
 def preset_names() -> list[str]:
@@ -426,7 +426,7 @@ def preset_names() -> list[str]:
 
 
 def preset(name: str) -> ScenarioDist:
-    """A named preset (highway-idm, cut-in, hard-brake, wet, jam, ...), packaged under scenario_presets/."""
+    """A named preset (highway-idm, cut-in, hard-brake, wet, jam, ...), packaged under presets/."""
     names = preset_names()
     if name not in names:
         raise ParameterError("scenario", f"one of {', '.join(names)}", name)

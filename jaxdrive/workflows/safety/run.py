@@ -1,6 +1,6 @@
 """Monte Carlo safety evaluation: streaming campaigns over scenario distributions with honest statistics.
 
-- ``run_campaign`` (``jaxdrive safety``): scenes sampled from a jaxdrive.scenario_dist distribution, run in
+- ``run_campaign`` (``jaxdrive safety``): scenes sampled from a jaxdrive.scenarios.dist distribution, run in
   compiled chunks through a scene runner (``SimRunner`` on jaxdrive.sim, or any callable with the same
   contract, e.g. ``SyntheticRunner`` with a known answer), per-scene rows streamed to Parquet parts (temp +
   rename, resumable after kill -9), constant-memory estimates: collision probability per scene (exact
@@ -25,7 +25,7 @@ Z95 = statistics.NormalDist().inv_cdf(0.975)  # two-sided 95% normal quantile
 
 # =========================================================================================== campaigns
 #
-# A campaign samples scenes from a scenario distribution (jaxdrive.scenario_dist), runs them through a scene
+# A campaign samples scenes from a scenario distribution (jaxdrive.scenarios.dist), runs them through a scene
 # runner in fixed-size chunks and streams the per-scene outcomes to Parquet parts (one file per chunk,
 # temp + rename) while accumulating constant-memory statistics. A runner is the boundary to the simulator:
 #
@@ -82,7 +82,7 @@ class SimRunner:
         import jax
 
         from jaxdrive import mdp, scenarios, sim
-        from jaxdrive import scenario_dist as sd
+        from jaxdrive.scenarios import dist as sd
 
         sd.check_supported(dist)
         if policy is None or policy == EXACT_POLICY:
@@ -108,7 +108,7 @@ class SimRunner:
                 "brakes": self.cfg.brakes}
 
     def n_tvs(self, params_batch, n):
-        from jaxdrive import scenario_dist as sd
+        from jaxdrive.scenarios import dist as sd
 
         if "n_tvs" in params_batch:
             return np.asarray(params_batch["n_tvs"], np.int64)
@@ -241,7 +241,7 @@ class Accumulator:
                          "h": (float(h.mean()), float(h.var(ddof=1) / n) if n > 1 else 0.0)}
 
     def update(self, params, out, log_w, seeds):
-        from jaxdrive import scenario_dist as sd
+        from jaxdrive.scenarios import dist as sd
 
         w = np.exp(np.asarray(log_w, np.float64))
         I = np.asarray(out["collision"], bool).astype(np.float64)
@@ -415,7 +415,7 @@ def fit_proposal(dist, current, params: dict, v: np.ndarray, smoothing: float = 
     """Weighted-MLE update of the product proposal (CE step): Beta (moments) on each continuous parameter's
     unit interval, categorical frequencies (mixed with ``floor`` of the nominal so no category is lost);
     ``smoothing`` blends with the current proposal. ``v``: elite weights (nominal / current likelihood ratio)."""
-    from jaxdrive.scenario_dist import Marginal
+    from jaxdrive.scenarios.dist import Marginal
 
     v = np.asarray(v, np.float64)
     if not v.sum() > 0:
@@ -446,7 +446,7 @@ def fit_proposal(dist, current, params: dict, v: np.ndarray, smoothing: float = 
 
 def proposal_as_nominal(dist):
     """The nominal distribution written in proposal families (uniform -> Beta(1, 1), log-uniform -> log Beta(1, 1))."""
-    from jaxdrive.scenario_dist import Marginal
+    from jaxdrive.scenarios.dist import Marginal
 
     m = {k: (Marginal("beta", low=v.low, high=v.high, log=v.dist == "loguniform" or v.log, a=v.a, b=v.b)
              if v.dist in ("uniform", "loguniform") else v) for k, v in dist.marginals.items()}
@@ -483,7 +483,7 @@ def _read_part(path, dist):
 
 def run_chunk(dist, proposal, runner, seed: int, stream: int, start: int, size: int):
     """One chunk: scenes [start, start + size) of a stream, a pure function of its arguments."""
-    from jaxdrive import scenario_dist as sd
+    from jaxdrive.scenarios import dist as sd
 
     idx = np.arange(start, start + size, dtype=np.int64)
     params = proposal.sample(seed, stream, idx)
@@ -897,8 +897,8 @@ def write_campaign_report(out: Path, res: dict, acc: Accumulator, dist, proposal
 
 def _find_scene(out_dir, seed: int):
     from jaxdrive import files
-    from jaxdrive import scenario_dist as sd
     from jaxdrive.errors import UsageError
+    from jaxdrive.scenarios import dist as sd
 
     out = Path(out_dir)
     man = out / "manifest.json"
@@ -952,7 +952,7 @@ def safety_demo(out_dir: Path, quick: bool) -> dict:
     random-traffic preset, naive sampling with exact intervals; REPORT.md in out_dir/campaign. Returns the
     campaign result plus the summary keys the demo report tabulates and a one-line summary."""
     from jaxdrive import files, mdp
-    from jaxdrive import scenario_dist as sd
+    from jaxdrive.scenarios import dist as sd
 
     out = files.check_output_path("out", out_dir, kind="dir")
     pol = out / "policy"
