@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from jaxdrive import cli, sim, tracking
+from jaxdrive.controller import CONTROLLER_FORMAT
 from jaxdrive.errors import ParameterError
 from jaxdrive.params import ControllerParams, TyreParams, VehicleParams
 from jaxdrive.sim import design
-from jaxdrive.workflows.tune import CONTROLLER_FORMAT
 
 
 def _write_controller(path, G, H, speeds=design.GAIN_SPEEDS, speed_gain=None):

@@ -139,9 +139,9 @@ def validate(args):
     if args.policy is not None:  # read and validated before any params or scenes are built
         args.q = load_q(args.policy)
     if args.controller is not None:
-        from jaxdrive.workflows import tune
+        from jaxdrive.controller import load_controller
 
-        args.cf = tune.load_controller(args.controller)
+        args.cf = load_controller(args.controller)
 
 
 def replay(args) -> int:

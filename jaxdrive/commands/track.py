@@ -47,7 +47,7 @@ def run(args) -> int:
         tracking.make_config(1.0, args.speed, args.mode, args.dt)
     gains, ctrl = None, None
     if args.controller is not None:
-        from jaxdrive.workflows.tune import load_controller
+        from jaxdrive.controller import load_controller
 
         cf = load_controller(args.controller)
         gains, ctrl = cf.gains(vehicle), cf.controller_params()

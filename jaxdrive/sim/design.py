@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxdrive.controller import ControllerFile, load_controller
 from jaxdrive.errors import ParameterError
 from jaxdrive.kernels import traffic
 from jaxdrive.params import ControllerParams, TyreParams, VehicleParams, pytree_dataclass
@@ -90,8 +91,6 @@ def _gain_tables(type_key, ctrl_key, cf_key=None):
     ctrl = ControllerParams(**dict(ctrl_key))
     Gs, Hs = [], []
     if cf_key is not None:
-        from jaxdrive.workflows.tune import ControllerFile
-
         path, speeds, G = cf_key
         cf = ControllerFile(np.asarray(speeds), np.asarray(G), np.zeros(len(speeds)), None, path)
         for k in range(len(TYPE_NAMES)):
@@ -158,12 +157,10 @@ def _probs(name, p, n):
 
 
 def _controller_key(controller):
-    """Hashable cache key (path, speeds, G) of a tuned controller (a tune.ControllerFile or a file path)."""
+    """Hashable cache key (path, speeds, G) of a tuned controller (a controller.ControllerFile or a file path)."""
     if controller is None:
         return None, None
-    from jaxdrive.workflows import tune
-
-    cf = controller if isinstance(controller, tune.ControllerFile) else tune.load_controller(controller)
+    cf = controller if isinstance(controller, ControllerFile) else load_controller(controller)
     return cf, (cf.path, tuple(float(v) for v in cf.speeds), tuple(tuple(float(x) for x in g) for g in cf.G))
 
 
@@ -172,7 +169,7 @@ def make_params(lane_width=4.0, ctrl=None, tyre=None, types=None, type_probs=TYP
     """Validated SimParams with gain schedules and lane-change paths designed for ``lane_width`` (host).
 
     ``types``: a TYPE_TABLE-like dict; ``type_probs`` / ``tv_probs``: weights (normalised here); ``controller``:
-    a tuned controller (jaxdrive.workflows.tune.load_controller result or its file path) whose G(V) replaces the LQR
+    a tuned controller (jaxdrive.controller.load_controller result or its file path) whose G(V) replaces the LQR
     design in the gain tables (H by eq. (33) per type) and whose speed gain replaces ctrl's; any other
     SimParams field by keyword."""
     from jaxdrive.errors import check_range
