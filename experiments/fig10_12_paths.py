@@ -1,4 +1,4 @@
-"""Figures 10-12 (lane-change paths): thin caller of jaxdrive.paper.paths.run.
+"""Figures 10-12 (lane-change paths): thin caller of jaxdrive.paper.paths.demo_step.
 
     .venv/bin/python experiments/fig10_12_paths.py [--out out/fig10_12] [--quick]
 """
@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import argparse
 
-from jaxdrive.paper.paths import run as main
+from jaxdrive.paper.paths import demo_step as main
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

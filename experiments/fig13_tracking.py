@@ -1,4 +1,4 @@
-"""Figure 13 (closed-loop tracking): thin caller of jaxdrive.paper.tracking.run.
+"""Figure 13 (closed-loop tracking): thin caller of jaxdrive.paper.tracking.demo_step.
 
     python experiments/fig13_tracking.py [--out out/fig13] [--quick]
 """
@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import argparse
 
-from jaxdrive.paper.tracking import run as main
+from jaxdrive.paper.tracking import demo_step as main
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -1,4 +1,4 @@
-"""Figure 14 (traffic scenarios): thin caller of jaxdrive.paper.scenarios.run.
+"""Figure 14 (traffic scenarios): thin caller of jaxdrive.paper.scenarios.demo_step.
 
     python experiments/fig14_scenarios.py [--out out/fig14] [--quick]
 """
@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from jaxdrive.paper.scenarios import run as main
+from jaxdrive.paper.scenarios import demo_step as main
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -24,7 +24,7 @@ def main(argv=None) -> int:
     ap.add_argument("--sim", action="store_true", help="also run PPO on SimEnv (sparse, 4 vehicles)")
     args = ap.parse_args(argv)
     out = files.check_output_path("--out", args.out, kind="dir")
-    res = example.learning_curve(out, args.quick)
+    res = example.demo_step(out, args.quick)
     if args.sim:
         sim = example.train_sim()
         res["sim"] = {k: sim[k] for k in ("scenario", "n_vehicles", "train_seconds", "curve_return")}

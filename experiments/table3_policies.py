@@ -1,4 +1,4 @@
-"""Table III (driving styles by Q-learning): thin caller of jaxdrive.paper.policies.run.
+"""Table III (driving styles by Q-learning): thin caller of jaxdrive.paper.policies.demo_step.
 
     python experiments/table3_policies.py [--out out/table3] [--quick]
 """
@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import argparse
 
-from jaxdrive.paper.policies import run as main
+from jaxdrive.paper.policies import demo_step as main
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -94,3 +94,13 @@ def check_int(name, value, lo, hi):
     if not lo <= iv <= hi:
         raise ParameterError(name, req, value)
     return iv
+
+
+def check_keys(where: str, given, allowed) -> None:
+    """UsageError naming every key of ``given`` not in ``allowed`` (a spec table's unknown keys) and the valid ones;
+    also when ``given`` is not a table at all."""
+    if not isinstance(given, dict):
+        raise UsageError(f"{where}: must be a table/object, got {type(given).__name__}")
+    bad = sorted(set(given) - set(allowed), key=str)
+    if bad:
+        raise UsageError(f"{where}: unknown key(s) {bad}; valid keys: {sorted(allowed)}")

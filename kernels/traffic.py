@@ -116,20 +116,6 @@ def _uniform_int(u16, m):
 uniform_int = _uniform_int  # public name for other kernels
 
 
-# ------------------------------------------------------------------------------------- window ↔ bits
-
-def window_to_bits(window):
-    """(5, n) bool/int window → uint32 bitmask (bit row·n + lane)."""
-    w = jnp.asarray(window).astype(jnp.uint32).reshape(-1)
-    return jnp.sum(w << jnp.arange(w.shape[0], dtype=jnp.uint32), dtype=jnp.uint32)
-
-
-def bits_to_window(occ, n_lanes: int):
-    """uint32 bitmask → (5, n) bool window."""
-    cells = jnp.arange(N_ROWS * n_lanes, dtype=jnp.uint32)
-    return ((_u32(occ) >> cells) & _u32(1)).astype(bool).reshape(N_ROWS, n_lanes)
-
-
 def hv_bit(lane, n_lanes: int):
     return _u32(1) << (HV_ROW * n_lanes + jnp.asarray(lane, jnp.int32)).astype(jnp.uint32)
 

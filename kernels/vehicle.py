@@ -45,7 +45,6 @@ from . import tire, trig
 
 VX, VY, R, OMEGA, X, Y, PSI = range(7)
 STATE_DIM = 7
-INPUT_DIM = 2
 MODES = ("full", "rolling", "kinematic")
 BRAKES = ("rear", "both")
 ABS_MARGIN = 0.9  # "full" mode, brakes="both": rear brake torque <= 0.9 mu* f_Rz R_w (ideal ABS, no lock)

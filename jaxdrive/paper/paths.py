@@ -7,7 +7,7 @@ KAPPAS = (0.05, 0.1, 0.15, 0.2, 0.25)
 W = 4.0
 
 
-def run(out_dir="out/fig10_12", quick=False) -> dict:
+def demo_step(out_dir="out/fig10_12", quick=False) -> dict:
     """Figures 10-12 and the printed-vs-corrected comparison into out_dir; returns the numbers."""
     import matplotlib
 

@@ -42,7 +42,7 @@ def _policy_figure(policies, path):
     plt.close(fig)
 
 
-def run(out_dir="out/table3", quick=False) -> dict:
+def demo_step(out_dir="out/table3", quick=False) -> dict:
     """Table III runs, predicate table and policy figure into out_dir; returns the numbers."""
     steps, envs = (600, 512) if quick else (1500, 1024)
     doc = {"steps": steps, "envs": envs, "runs": {}}

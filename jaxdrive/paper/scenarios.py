@@ -29,7 +29,7 @@ def run_scenario(name, seconds=None, record=True, seed=0):
     return sc, st, rec
 
 
-def run(out_dir="out/fig14", quick=False) -> dict:
+def demo_step(out_dir="out/fig14", quick=False) -> dict:
     """Both Figure 14 rows: frame strips, GIFs (full mode) and metrics into out_dir; returns the numbers."""
     import jax
 

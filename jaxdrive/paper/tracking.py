@@ -32,7 +32,7 @@ def sweep(speeds, kappas, mode="full"):
     return out, res["config"]
 
 
-def run(out_dir="out/fig13", quick=False) -> dict:
+def demo_step(out_dir="out/fig13", quick=False) -> dict:
     """Figure 13 panels and the breakdown sweep into out_dir; returns the numbers."""
     import matplotlib
 

@@ -99,7 +99,7 @@ def train_sim(seed=0, scenario="sparse", n_vehicles=4, config=None):
             "curve_return": [None if not np.isfinite(x) else float(x) for x in curve]}
 
 
-def learning_curve(out_dir: Path, quick: bool) -> dict:
+def demo_step(out_dir: Path, quick: bool) -> dict:
     """Demo step: PPO on GridEnv vs the exact policy → ``ppo_curve.png`` + ``ppo.json`` in ``out_dir``."""
     from jaxdrive import files
 

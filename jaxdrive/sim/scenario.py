@@ -36,7 +36,6 @@ from jaxdrive.params import GRAVITY
 from jaxdrive.sim.config import HV, SimParams
 
 CELL, IDM, AGGRESSIVE = 0, 1, 2  # TV behaviour models per slot
-MODEL_NAMES = ("cell", "idm", "aggressive")
 EVENTS = ("none", "cut_in", "hard_brake", "jam_tail")  # = jaxdrive.scenarios.dist.EVENTS
 EV_NONE, EV_CUT_IN, EV_HARD_BRAKE, EV_JAM = range(4)
 HOLD = 1.0e6  # maneuver timer of an event vehicle [s]: busy, it takes no decision of its own

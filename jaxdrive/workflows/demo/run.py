@@ -38,24 +38,24 @@ def resolve(ref):
 
 
 STEPS: list[Step] = [
-    Step("paths", "Lane-change paths (Section IV, Figures 10-12)", "jaxdrive.paper.paths:run",
+    Step("paths", "Lane-change paths (Section IV, Figures 10-12)", "jaxdrive.paper.paths:demo_step",
          "jaxdrive.workflows.demo.report:paths_section"),
-    Step("policies", "Driving styles by Q-learning (Section II, Table III, VI-C)", "jaxdrive.paper.policies:run",
+    Step("policies", "Driving styles by Q-learning (Section II, Table III, VI-C)", "jaxdrive.paper.policies:demo_step",
          "jaxdrive.workflows.demo.report:policies_section"),
-    Step("tracking", "Closed-loop path tracking (Section V, Figure 13)", "jaxdrive.paper.tracking:run",
+    Step("tracking", "Closed-loop path tracking (Section V, Figure 13)", "jaxdrive.paper.tracking:demo_step",
          "jaxdrive.workflows.demo.report:tracking_section"),
-    Step("scenarios", "Traffic scenarios (Section VI, Figure 14)", "jaxdrive.paper.scenarios:run",
+    Step("scenarios", "Traffic scenarios (Section VI, Figure 14)", "jaxdrive.paper.scenarios:demo_step",
          "jaxdrive.workflows.demo.report:scenarios_section"),
     Step("traffic", "Dangerous traffic: IDM/MOBIL, cut-in, hard brake, wet road, jam tail",
-         "jaxdrive.sim.scenario:demo_gifs", "jaxdrive.workflows.demo.report:traffic_section"),
+         "jaxdrive.scenarios.runs:demo_step", "jaxdrive.workflows.demo.report:traffic_section"),
     Step("safety", "Monte Carlo safety evaluation (jaxdrive safety, random traffic, trained pi*_1)",
-         "jaxdrive.workflows.safety:safety_demo", "jaxdrive.workflows.demo.report:safety_section"),
+         "jaxdrive.workflows.safety.report:demo_step", "jaxdrive.workflows.demo.report:safety_section"),
     Step("sweep", "Policy sweep (jaxdrive sweep): style mix x alpha x seeds, certified",
          "jaxdrive.workflows.sweep.report:demo_step", "jaxdrive.workflows.demo.report:sweep_section"),
     Step("ppo", "RL on the gymnax contract: PPO on GridEnv vs the exact policy",
-         "jaxdrive.rl.example:learning_curve", "jaxdrive.workflows.demo.report:ppo_section"),
+         "jaxdrive.rl.example:demo_step", "jaxdrive.workflows.demo.report:ppo_section"),
     Step("tune", "Differentiable tuning of the ORT gains (jaxdrive tune) vs CMA-ES",
-         "jaxdrive.workflows.tune:demo", "jaxdrive.workflows.demo.report:tune_section"),
+         "jaxdrive.workflows.tune.report:demo_step", "jaxdrive.workflows.demo.report:tune_section"),
 ]
 
 
