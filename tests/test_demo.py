@@ -6,11 +6,12 @@ import pytest
 
 from jaxdrive.errors import ParameterError
 from jaxdrive.workflows import demo
+from jaxdrive.workflows.demo import steps
 
 
 @pytest.fixture
 def registry(monkeypatch):
-    monkeypatch.setattr(demo, "STEPS", list(demo.STEPS))
+    monkeypatch.setattr(steps, "STEPS", list(steps.STEPS))
     calls = []
 
     def toy(out_dir, quick):
@@ -33,7 +34,7 @@ def test_every_registered_step_is_an_installed_function():
 
 
 def test_appended_step_runs_and_renders(tmp_path, registry):
-    res = demo.run_demo(tmp_path, quick=True, only=["toy"])
+    res = demo.run(tmp_path, quick=True, only=["toy"])
     assert registry == [True]
     assert json.loads((tmp_path / "toy" / "result.json").read_text()) == {"value": 42}
     report = (tmp_path / "REPORT.md").read_text()
@@ -45,13 +46,13 @@ def test_appended_step_runs_and_renders(tmp_path, registry):
 
 
 def test_resume_skips_good_and_reruns_corrupt(tmp_path, registry, capsys):
-    demo.run_demo(tmp_path, only=["toy"])
-    demo.run_demo(tmp_path, only=["toy"], resume=True)
+    demo.run(tmp_path, only=["toy"])
+    demo.run(tmp_path, only=["toy"], resume=True)
     assert len(registry) == 1  # skipped
     for bad in ("", "{not json", "[1, 2]"):
         (tmp_path / "toy" / "result.json").write_text(bad)
         n = len(registry)
-        demo.run_demo(tmp_path, only=["toy"], resume=True)
+        demo.run(tmp_path, only=["toy"], resume=True)
         assert len(registry) == n + 1
         assert "result.json" in capsys.readouterr().err
         assert json.loads((tmp_path / "toy" / "result.json").read_text())["value"] == 42 + n

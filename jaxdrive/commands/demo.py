@@ -6,39 +6,35 @@ whose result.json is empty or corrupt."""
 
 from __future__ import annotations
 
+import json
+import sys
+from pathlib import Path
+
+from jaxdrive import files
+from jaxdrive.errors import UsageError
+from jaxdrive.workflows import demo
+
 HELP = "run every paper experiment (Figs 10-14, Table III) on embedded defaults and write out/REPORT.md"
 
 
 def add_arguments(p):
-    from jaxdrive.workflows.demo import names
-
     p.add_argument("--out", default="out", help="output folder (default: out)")
     p.add_argument("--quick", action="store_true", help="small sizes everywhere (smoke run, ~1-2 min)")
-    p.add_argument("--only", nargs="+", choices=names(), help="run only these steps")
+    p.add_argument("--only", nargs="+", choices=demo.names(), help="run only these steps")
     p.add_argument("--resume", action="store_true",
                    help="skip steps whose result.json exists (an empty or corrupt one is run again)")
     p.add_argument("--json", action="store_true", help="print the collected results as JSON on stdout")
 
 
 def run(args) -> int:
-    import json
-    import sys
-
-    from jaxdrive import files
-    from jaxdrive.workflows import demo
-
     files.check_output_path("--out", args.out, "dir")
     steps = demo.select(args.only)
     if args.resume:
-        from pathlib import Path
-
         for s in steps:  # a result.json that is a folder (or unreadable) cannot be replaced: refuse now
             p = Path(args.out) / s.name / "result.json"
             if p.exists() and not p.is_file():
-                from jaxdrive.errors import UsageError
-
                 raise UsageError(f"--resume: {str(p)!r} is not a regular file")
-    res = demo.run_demo(args.out, quick=args.quick, only=args.only, resume=args.resume)
+    res = demo.run(args.out, quick=args.quick, only=args.only, resume=args.resume)
     print(f"report: {res['report']}  ({res['seconds']:.1f} s)", file=sys.stderr)
     if args.json:
         print(json.dumps(res))

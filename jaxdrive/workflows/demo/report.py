@@ -6,6 +6,7 @@ import datetime
 from pathlib import Path
 
 from jaxdrive import files
+from jaxdrive.workflows.demo import steps as registry
 
 
 def _fmt(v, digits=4):
@@ -162,10 +163,8 @@ def traffic_section(res):
 def write_report(out_dir, results: dict, timings: dict, total_s: float, quick=False, steps=None) -> Path:
     """out_dir/REPORT.md: timings, then per result a section (the step's title and renderer from ``steps``,
     default the demo registry), its figures and a link to its result.json."""
-    from jaxdrive.workflows import demo
-
     out_dir = Path(out_dir)
-    by_name = {s.name: s for s in (steps if steps is not None else demo.STEPS)}
+    by_name = {s.name: s for s in (steps if steps is not None else registry.STEPS)}
     now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     lines = [
         "# jaxdrive demo report",
@@ -180,7 +179,7 @@ def write_report(out_dir, results: dict, timings: dict, total_s: float, quick=Fa
     for key, res in results.items():
         step = by_name.get(key)
         lines += [f"## {step.title if step else key}", ""]
-        render = demo.resolve(step.render) if step else None
+        render = registry.resolve(step.render) if step else None
         if isinstance(res, dict) and render is not None:
             try:
                 lines += render(res)

@@ -1,22 +1,17 @@
-"""`jaxdrive demo` as a library: a registry of steps, each a name, a title, an importable package function
-``run(out_dir: Path, quick: bool) -> dict`` and a report-section renderer ``render(result) -> list[str]``
-(markdown lines), run in order into out/<name>/ and collected into out/REPORT.md (jaxdrive.workflows.demo.report).
+"""The demo's step registry: each step is a name, a title, an importable function
+``demo_step(out_dir: Path, quick: bool) -> dict`` and a report-section renderer ``render(result) -> list[str]``
+(markdown lines). jaxdrive.workflows.demo.run runs them in order into out/<name>/ and
+jaxdrive.workflows.demo.report collects them into out/REPORT.md.
 
 Append a step with ``register(Step(...))``; functions are given as ``"module:attribute"`` strings (imported
-only when the step runs or renders) or as callables. Each step's result is written atomically to
-out/<name>/result.json; ``resume=True`` skips steps whose result.json holds a JSON object and re-runs a step
-whose result.json is empty, ``{}`` or corrupt (saying so on stderr, naming the file).
+only when the step runs or renders, so listing the steps stays cheap) or as callables.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import importlib
-import json
-import sys
-import time
 from collections.abc import Callable
-from pathlib import Path
 
 from jaxdrive.errors import ParameterError
 
@@ -65,14 +60,15 @@ def register(step: Step, after: str | None = None) -> Step:
         raise ParameterError("step", "a Step with a non-empty name without '/'", step)
     if any(s.name == step.name for s in STEPS):
         raise ParameterError("step.name", "a name not already registered", step.name)
-    names = [s.name for s in STEPS]
-    if after is not None and after not in names:
-        raise ParameterError("after", f"one of {', '.join(names)}", after)
-    STEPS.insert(len(STEPS) if after is None else names.index(after) + 1, step)
+    names_now = names()
+    if after is not None and after not in names_now:
+        raise ParameterError("after", f"one of {', '.join(names_now)}", after)
+    STEPS.insert(len(STEPS) if after is None else names_now.index(after) + 1, step)
     return step
 
 
 def names() -> list[str]:
+    """The registered step names, in order."""
     return [s.name for s in STEPS]
 
 
@@ -83,45 +79,3 @@ def select(only=None) -> list[Step]:
         if bad:
             raise ParameterError("only", f"names among {', '.join(names())}", bad)
     return [s for s in STEPS if not only or s.name in only]
-
-
-def read_result(path: Path):
-    """A completed step's result (dict), or None when the file is empty, not JSON or not an object."""
-    try:
-        res = json.loads(Path(path).read_text())
-    except (OSError, UnicodeDecodeError, ValueError):
-        return None
-    return res if isinstance(res, dict) and res else None  # an empty {} is not a finished step
-
-
-def run_demo(out_dir, quick=False, only=None, resume=False, log=None) -> dict:
-    """Run the selected steps into out_dir and write REPORT.md. Returns {report, seconds, timings, results}."""
-    from jaxdrive import files
-    from jaxdrive.workflows.demo.report import write_report
-
-    log = log or sys.stderr
-    out = Path(out_dir)
-    steps = select(only)
-    out.mkdir(parents=True, exist_ok=True)
-    results, timings = {}, {}
-    t_all = time.perf_counter()
-    for i, step in enumerate(steps, 1):
-        tag = f"[{i}/{len(steps)}] {step.title}"
-        done = out / step.name / "result.json"
-        if resume and done.exists():
-            res = read_result(done)
-            if res is not None:
-                print(f"{tag}: already done, skipped", file=log)
-                results[step.name] = res
-                continue
-            print(f"{tag}: {done} is empty or not a JSON object: running the step again", file=log)
-        print(f"{tag} ...", file=log, flush=True)
-        t0 = time.perf_counter()
-        res = files.to_jsonable(resolve(step.run)(out / step.name, quick))
-        timings[step.name] = time.perf_counter() - t0
-        files.write_json(done, res)
-        results[step.name] = res
-        print(f"{tag}: done in {timings[step.name]:.1f} s", file=log, flush=True)
-    total = time.perf_counter() - t_all
-    report = write_report(out, results, timings, total, quick=quick, steps=steps)
-    return {"report": str(report), "seconds": total, "timings": timings, "results": results}
