@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxdrive import mdp
 from jaxdrive.env.base import Box, Discrete, Environment
 from jaxdrive.errors import ParameterError, check_int, check_range
 from jaxdrive.kernels import traffic as T
@@ -58,8 +59,6 @@ class GridEnv(Environment):
     def make_params(self, style: str = "overtaking", max_steps: int = 200, init_density: float = 0.3,
                     kappa_period: int = 5, weights=None, tv_probs=T.TV_PROBS) -> T.MDPParams:
         """Validated MDPParams; ``max_steps`` is the episode length (``episode_len``)."""
-        from jaxdrive import mdp
-
         if not isinstance(style, str) or style not in mdp.STYLES:
             raise ParameterError("style", f"one of {sorted(mdp.STYLES)}", style)
         max_steps = check_int("max_steps", max_steps, 1, MAX_STEPS)

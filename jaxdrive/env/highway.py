@@ -20,7 +20,10 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from jaxdrive import mdp, render, scenarios, sim
+from jaxdrive import road as rd
 from jaxdrive.env.base import Box, Discrete, Environment, run_stages
 from jaxdrive.env.grid import MAX_STEPS, OBS_SIZE, observation
 from jaxdrive.errors import ParameterError, check_int, check_range
@@ -44,19 +47,12 @@ class SimEnv(Environment):
     """Continuous traffic simulator as a functional env (scenario from jaxdrive.scenarios)."""
 
     def __init__(self, scenario: str = "dense", n_vehicles: int = 16, n_lanes: int | None = None, cfg=None):
-        import inspect
-
-        from jaxdrive import scenarios, sim
-
         if not isinstance(scenario, str) or scenario not in scenarios.NAMES:
             raise ParameterError("scenario", f"one of {', '.join(scenarios.NAMES)}", scenario)
         n_vehicles = check_int("n_vehicles", n_vehicles, 2, 4096)
-        kw = {}
         if n_lanes is not None:
             n_lanes = check_int("n_lanes", n_lanes, 2, 6)
-            if "n_lanes" in inspect.signature(scenarios.get).parameters:
-                kw["n_lanes"] = n_lanes
-        self.scenario = scenarios.get(scenario, n_vehicles=n_vehicles, **kw)
+        self.scenario = scenarios.get(scenario, n_vehicles=n_vehicles)
         if n_lanes is not None and n_lanes != self.scenario.road.n_lanes:
             raise ParameterError("n_lanes", f"{self.scenario.road.n_lanes} for scenario {scenario!r}", n_lanes)
         self.cfg = cfg if cfg is not None else sim.SimConfig(n_vehicles=n_vehicles)
@@ -75,8 +71,6 @@ class SimEnv(Environment):
     def make_params(self, style: str = "overtaking", max_steps: int = 60, collision_penalty: float = 1.0,
                     weights=None) -> SimEnvParams:
         """Validated SimEnvParams (the scenario's SimParams and road; Table III weights of ``style``)."""
-        from jaxdrive import mdp
-
         if not isinstance(style, str) or style not in mdp.STYLES:
             raise ParameterError("style", f"one of {sorted(mdp.STYLES)}", style)
         max_steps = check_int("max_steps", max_steps, 1, MAX_STEPS)
@@ -100,16 +94,12 @@ class SimEnv(Environment):
         return self._observe(es.sim, params)
 
     def _observe(self, st, params: SimEnvParams):
-        from jaxdrive import sim
-
         bits, kappa, lane, _ = sim.hv_view(st, params.sim, params.road)
         inv = 1.0 / jnp.asarray(params.sim.hv_v_max, jnp.float32)  # a reciprocal, as XLA uses under vmap
         v = jnp.clip(st.x[sim.HV, 0] * inv, 0.0, 1.0)
         return jnp.concatenate([observation(bits, lane, kappa, self.n_lanes), v[None].astype(jnp.float32)])
 
     def reset_env(self, key, params: SimEnvParams):
-        from jaxdrive import sim
-
         st = sim.init_state(self.scenario.make_scene(key), params.sim, params.road)
         return self._observe(st, params), SimEnvState(st, jnp.int32(0))
 
@@ -122,22 +112,16 @@ class SimEnv(Environment):
         return (self._stage_decide, self._stage_blocks, self._stage_finish)
 
     def _stage_decide(self, key, es: SimEnvState, action, params: SimEnvParams):
-        from jaxdrive import sim
-
         a = jnp.asarray(action, jnp.int32).reshape(())
         st = sim.decide(es.sim, key, params.sim, params.road, self._q0, self.cfg, a)
         # the HV's lane and collision count before the period (decide changes neither)
         return st, es.sim.lane[sim.HV], es.sim.metrics.hv_collisions, es.step
 
     def _stage_blocks(self, carry, params: SimEnvParams):
-        from jaxdrive import sim
-
         st, lane, before, step = carry
         return sim.blocks(st, params.sim, params.road, self.cfg)[0], lane, before, step
 
     def _stage_finish(self, carry, params: SimEnvParams):
-        from jaxdrive import sim
-
         st, lane, before, step = carry
         executed = st.hv_action
         _, fam = T.decode(st.hv_index % T.N_STATES)
@@ -155,11 +139,6 @@ class SimEnv(Environment):
 
     def render_rgb(self, es: SimEnvState, params: SimEnvParams, size=(8.0, 2.4), dpi=80):
         """RGB uint8 frame of the current state (jaxdrive.render, HV-centred view with its cells)."""
-        import numpy as np
-
-        from jaxdrive import render, sim
-        from jaxdrive import road as rd
-
         st = jax.device_get(es.sim)
         s, d, _ = jax.device_get(rd.global_to_frenet(params.road, st.x[:, 4], st.x[:, 5]))
         one = lambda x: np.asarray(x)[None]
