@@ -14,10 +14,17 @@ import functools
 import math
 from dataclasses import dataclass
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh
+from jax.sharding import PartitionSpec as P
 
 from jaxdrive import xla_options
 from jaxdrive.errors import ParameterError, check_finite, check_int, check_range
+from jaxdrive.host_threads import SplitBatch
+from jaxdrive.kernels import bezier, control
+from jaxdrive.kernels import vehicle as veh
 from jaxdrive.params import ControllerParams, TyreParams, VehicleParams
 
 SPEED_RANGE = (1.0, 40.0)  # speeds the CLI and the gain design accept [m/s]
@@ -51,11 +58,6 @@ def _defaults(vehicle, tyre, ctrl):
 
 def lateral_matrices(v, vehicle=None, tyre=None, cf=None, cr=None):
     """NumPy (A, B, E, C) of eq. (31) at speed v (float64)."""
-    import jax
-    import jax.numpy as jnp
-
-    from jaxdrive.kernels import control
-
     vehicle, tyre, _ = _defaults(vehicle, tyre, None)
     with jax.enable_x64(True):
         mats = xla_options.host_jit(control.lateral_model)(jnp.float64(v), vehicle, tyre, cf, cr)
@@ -64,7 +66,7 @@ def lateral_matrices(v, vehicle=None, tyre=None, cf=None, cr=None):
 
 def lqr_gain(A, B, Q, R):
     """Continuous LQR feedback in the paper's sign: delta = G x with G = -R^-1 B' P (CARE)."""
-    import scipy.linalg
+    import scipy.linalg  # slow to import: only the gain design needs it
 
     B2 = np.asarray(B, float).reshape(-1, 1)
     try:
@@ -93,11 +95,6 @@ def check_gain(G, v, vehicle=None, tyre=None, cf=None, cr=None, margin=1e-6):
 
 def feedforward(G, v, vehicle=None, tyre=None, cf=None, cr=None):
     """H, Pi, Gamma of the regulator equations (33) at speed v (host, float64)."""
-    import jax
-    import jax.numpy as jnp
-
-    from jaxdrive.kernels import control
-
     A, B, E, C = lateral_matrices(v, vehicle, tyre, cf, cr)
     with jax.enable_x64(True):
         ff = xla_options.host_jit(control.ort_feedforward)
@@ -118,10 +115,6 @@ def ort_feedback_gain(v, vehicle=None, tyre=None, ctrl=None, cf=None, cr=None):
 
 def design_gains(speeds, vehicle=None, tyre=None, ctrl=None, cf=None, cr=None, G=None):
     """Gain table (kernels.control.Gains) over a speed grid: LQR G(V) (or the given G), H(V) from (33)."""
-    import jax.numpy as jnp
-
-    from jaxdrive.kernels import control
-
     speeds = np.atleast_1d(np.asarray(speeds, float))
     if speeds.ndim != 1 or speeds.size == 0 or np.any(np.diff(speeds) <= 0):
         raise ParameterError("speeds", "a non-empty increasing grid", speeds.tolist())
@@ -138,9 +131,6 @@ def design_gains(speeds, vehicle=None, tyre=None, ctrl=None, cf=None, cr=None, G
 
 def stack_gains(gains_list):
     """Batch of per-run Gains (same grid size) stacked along a leading axis for vmap."""
-    import jax
-    import jax.numpy as jnp
-
     return jax.tree.map(lambda *a: jnp.stack(a), *gains_list)
 
 
@@ -167,10 +157,6 @@ def lane_change_path(width, kappa_max, variant="corrected", side=1.0, n=2001, le
 
 @functools.lru_cache(maxsize=16)
 def _table_fn(variant, n):
-    import jax
-
-    from jaxdrive.kernels import bezier
-
     return jax.jit(lambda w, k, side, li, lo: bezier.lane_change_table(
         w, k, algorithm="quartic", variant=variant, side=side, start=(0.0, 0.0, 0.0), n=n, lead_in=li,
         lead_out=lo))
@@ -247,8 +233,6 @@ def make_config(duration, v_min, mode="full", dt=None, ctrl=None, vehicle=None, 
 
 
 def _batched(cfg: RunConfig, consts):
-    from jaxdrive.kernels import control
-
     def one(x0, table, gains, v_ref, vehicle, tyre, ctrl):
         return control.lane_change_closed_loop(
             x0, table, gains, v_ref, vehicle, tyre, ctrl, dt=cfg.dt, n_records=cfg.n_records,
@@ -256,8 +240,6 @@ def _batched(cfg: RunConfig, consts):
             window=cfg.window, record=cfg.record)
 
     def batch(x0, table, gains, v_ref, vehicle, tyre, ctrl):
-        import jax
-
         if consts is not None:  # params baked in as compile-time constants (XLA folds E = S_h = S_v = 0 etc.)
             vehicle, tyre, ctrl = consts
         f = lambda a: one(*a, vehicle, tyre, ctrl)
@@ -271,19 +253,11 @@ def _batched(cfg: RunConfig, consts):
 
 @functools.lru_cache(maxsize=32)
 def _split_runner(cfg: RunConfig, consts, threads):
-    import jax
-
-    from jaxdrive.host_threads import SplitBatch
-
     return SplitBatch(jax.jit(_batched(cfg, consts)), n_batched=4, threads=threads)
 
 
 @functools.lru_cache(maxsize=8)
 def _sharded_runner(cfg: RunConfig, consts, n_devices):
-    import jax
-    from jax.sharding import Mesh
-    from jax.sharding import PartitionSpec as P
-
     mesh = Mesh(np.asarray(jax.devices()[:n_devices]), ("batch",))
     b = P("batch")
     f = jax.shard_map(_batched(cfg, consts), mesh=mesh, in_specs=(b, b, b, b, P(), P(), P()), out_specs=b,
@@ -310,8 +284,6 @@ def compiled_runner(cfg: RunConfig, vehicle=None, tyre=None, ctrl=None, devices=
         except TypeError:
             consts = None
     if devices > 1:
-        import jax
-
         if len(jax.devices()) < devices:
             raise ParameterError("devices", f"<= the {len(jax.devices())} local device(s)", devices)
         return _sharded_runner(cfg, consts, int(devices))
@@ -319,10 +291,6 @@ def compiled_runner(cfg: RunConfig, vehicle=None, tyre=None, ctrl=None, devices=
 
 
 def initial_states(speeds, vehicle):
-    import jax.numpy as jnp
-
-    from jaxdrive.kernels import vehicle as veh
-
     sp = jnp.asarray(np.asarray(speeds, np.float32))
     return jnp.moveaxis(veh.initial_state(sp, vehicle=vehicle), 0, -1)
 
@@ -335,9 +303,6 @@ def track_batch(speeds, kappas, *, width=4.0, variant="corrected", mode="full", 
     Returns dict with "metrics" (kernels.control.Metrics of numpy arrays), "trajectory" (or None),
     "gains" (per-run G, H numpy), "tables" (the path tables), "config" (RunConfig).
     """
-    import jax
-    import jax.numpy as jnp
-
     vehicle, tyre, ctrl = _defaults(vehicle, tyre, ctrl)
     speeds = np.atleast_1d(np.asarray(speeds, float))
     kappas = np.atleast_1d(np.asarray(kappas, float))
