@@ -9,8 +9,11 @@ from __future__ import annotations
 
 import io as _io
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from jaxdrive import files
 from jaxdrive import road as rd
 
 TYPE_COLOURS = ("#3b6fd6", "#8c6d46", "#9b4fc2")  # sedan, truck, motorcycle
@@ -35,14 +38,10 @@ def _row_height(road, view, width_in=WIDTH_IN):
 
 
 def _np(rec):
-    import jax
-
     return jax.tree.map(np.asarray, rec)
 
 
 def _road_lines(road, s0, s1, n=120):
-    import jax.numpy as jnp
-
     s = jnp.linspace(s0, s1, n)
     half = 0.5 * road.n_lanes * road.lane_width
     lines = []
@@ -61,8 +60,7 @@ def _box(x, y, psi, length, width):
 
 def draw_frame(ax, rec, k, road, params, view=VIEW, cells=True, cell_dt_headway=None, title=None):
     """Draw block k of a single-scene record on a matplotlib axis (HV-centred window view)."""
-    import jax.numpy as jnp
-    from matplotlib.patches import Polygon
+    from matplotlib.patches import Polygon  # matplotlib: slow to import, only when drawing
 
     length = np.asarray(params.types.length)
     width = np.asarray(params.types.width)
@@ -124,7 +122,7 @@ def draw_frame(ax, rec, k, road, params, view=VIEW, cells=True, cell_dt_headway=
 
 
 def _legend(fig, bottom_in):
-    from matplotlib.lines import Line2D
+    from matplotlib.lines import Line2D  # matplotlib: slow to import, only when drawing
     from matplotlib.patches import Patch
 
     handles = [Patch(facecolor=HV_COLOUR, edgecolor="k", label="HV")]
@@ -151,10 +149,10 @@ def _layout(road, view, n_rows, suptitle=False, width_in=WIDTH_IN):
 
 def frame_figure(rec, k, road, params, cells=True, size=None, dpi=100, title=None, view=VIEW):
     """A matplotlib Figure of block k with a legend, cropped to the road (default size fits ``view``)."""
-    import matplotlib
+    import matplotlib  # slow to import, only when drawing
 
     matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # slow to import, only when drawing
 
     rec = _np(rec)
     if size is None:
@@ -175,7 +173,7 @@ def frame_figure(rec, k, road, params, cells=True, size=None, dpi=100, title=Non
 
 def frame_rgb(rec, k, road, params, cells=True, size=None, dpi=100):
     """RGB uint8 array (H, W, 3) of block k."""
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # slow to import, only when drawing
 
     fig = frame_figure(rec, k, road, params, cells=cells, size=size, dpi=dpi)
     fig.canvas.draw()
@@ -186,9 +184,7 @@ def frame_rgb(rec, k, road, params, cells=True, size=None, dpi=100):
 
 def save_png(path, rec, k, road, params, cells=True, size=None, dpi=100):
     """Write block k as a PNG (atomic); returns the image shape."""
-    from PIL import Image
-
-    from jaxdrive import files
+    from PIL import Image  # Pillow (matplotlib's image library): only when writing images
 
     img = frame_rgb(rec, k, road, params, cells=cells, size=size, dpi=dpi)
     buf = _io.BytesIO()
@@ -199,9 +195,7 @@ def save_png(path, rec, k, road, params, cells=True, size=None, dpi=100):
 
 def save_gif(path, rec, road, params, every=5, cells=True, size=None, dpi=80, fps=10):
     """Animated GIF of every ``every``-th block; returns the number of frames."""
-    from PIL import Image
-
-    from jaxdrive import files
+    from PIL import Image  # Pillow (matplotlib's image library): only when writing images
 
     rec = _np(rec)
     frames = [Image.fromarray(frame_rgb(rec, k, road, params, cells=cells, size=size, dpi=dpi))
@@ -214,9 +208,7 @@ def save_gif(path, rec, road, params, every=5, cells=True, size=None, dpi=80, fp
 
 def strip_png(path, rec, road, params, blocks, cells=True, dpi=110, title=None, view=VIEW):
     """Several blocks stacked vertically in one PNG (a Fig. 14 row), each cropped to the road."""
-    import matplotlib.pyplot as plt
-
-    from jaxdrive import files
+    import matplotlib.pyplot as plt  # slow to import, only when drawing
 
     rec = _np(rec)
     figsize, rects = _layout(road, view, len(blocks), suptitle=bool(title))
