@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import tempfile
+import tomllib
 from pathlib import Path
 
 import numpy as np
+
+from jaxdrive.errors import UsageError
 
 
 def _atomic(path, write, mode):
@@ -60,8 +64,6 @@ def write_npz(path, **arrays):
 
 def save_figure(fig, path, dpi=120):
     """Render a matplotlib figure to PNG/GIF-safe bytes and write them atomically."""
-    import io
-
     buf = io.BytesIO()
     fig.savefig(buf, format=Path(path).suffix.lstrip(".") or "png", dpi=dpi, bbox_inches="tight")
     return write_bytes(path, buf.getvalue())
@@ -76,8 +78,6 @@ def check_output_path(name: str, path, kind: str = "file", suffixes=None):
     file, a nearest existing ancestor in which a file cannot actually be created (read-only, /proc, ...).
     Raises UsageError naming the flag/parameter ``name``.
     """
-    from jaxdrive.errors import UsageError
-
     if kind not in ("file", "dir"):
         raise ValueError(kind)
     if path is None or not isinstance(path, (str, os.PathLike)) or str(path).strip() == "":
@@ -127,8 +127,6 @@ def check_output_path(name: str, path, kind: str = "file", suffixes=None):
 
 def read_json_object(path, what: str) -> dict:
     """A JSON object read from ``path``, or a UsageError that names ``what`` (the flag) and the file."""
-    from jaxdrive.errors import UsageError
-
     path = Path(path)
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
@@ -143,8 +141,6 @@ def read_spec_object(path, what: str, kind: str) -> dict:
     """A spec file's top-level object, from a .json (JSON) or .toml (TOML) file. Every failure (empty path, no
     file, another suffix, unreadable, not UTF-8, malformed, not an object/table) is a UsageError naming ``what``
     and the file; ``kind`` names the document in the empty-path message ("sweep spec", ...)."""
-    from jaxdrive.errors import UsageError
-
     if path is None or str(path).strip() in ("", "."):
         raise UsageError(f"{what}: an empty path is not a {kind}")
     p = Path(path)
@@ -156,8 +152,6 @@ def read_spec_object(path, what: str, kind: str) -> dict:
     try:
         text = p.read_text(encoding="utf-8")
         if toml:
-            import tomllib
-
             doc = tomllib.loads(text)
         else:
             doc = json.loads(text)
