@@ -1,5 +1,5 @@
-"""Host layer of the traffic MDP (docs/model.md §1): validated params, Table III styles, training with progress,
-checkpoint/resume, the exact solution, behaviour predicates and policy I/O.
+"""Host layer of the traffic MDP (docs/model.md §1): validated params, Table III styles, training with progress
+and resume (the checkpoint file: ``mdp_checkpoint``), the exact solution, behaviour predicates and policy I/O.
 
 Python API::
 
@@ -17,19 +17,25 @@ import numbers
 import time
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+from jax.sharding import PartitionSpec as P
+from tqdm import tqdm
 
 from jaxdrive import files, xla_options
+from jaxdrive import mdp_checkpoint as ckpt
 from jaxdrive.errors import ParameterError, UsageError, check_int, check_range
-from jaxdrive.kernels import traffic as _traffic
+from jaxdrive.kernels import qlearning as QL
+from jaxdrive.kernels import traffic as T
 
 # One source of truth is kernels/traffic; these are re-exports.
-FEATURES = _traffic.FEATURE_NAMES
-TV_PROBS = _traffic.TV_PROBS
-STYLES = _traffic.STYLES
-PREDICATE_PREFIX = _traffic.STYLE_PREDICATE_PREFIX
-DEFAULT_HYPER = _traffic.DEFAULT_HYPER
-CHECKPOINT = "checkpoint.npz"
+FEATURES = T.FEATURE_NAMES
+TV_PROBS = T.TV_PROBS
+STYLES = T.STYLES
+PREDICATE_PREFIX = T.STYLE_PREDICATE_PREFIX
+DEFAULT_HYPER = T.DEFAULT_HYPER
+CHECKPOINT = ckpt.CHECKPOINT
 
 # Valid ranges, one table for `jaxdrive train` and `jaxdrive sweep`: (lo, hi, lo_open, hi_open, integer).
 # γ ≤ 0.999: a horizon 1/(1-γ) of at most 1000 steps (value iteration converges in ~3·10^4 sweeps);
@@ -51,7 +57,7 @@ MAX_TRANSITIONS = 10**10  # steps × envs: about 10 min at 1.7e7 transitions/s o
 MAX_SEED = 2**31 - 1
 
 
-def _is_number(v) -> bool:
+def is_number(v) -> bool:
     return isinstance(v, numbers.Real) and not isinstance(v, bool)
 
 
@@ -67,7 +73,7 @@ def check_hyper(**hyper) -> dict:
         lo, hi, lo_open, hi_open, integer = HYPER_RANGES[name]
         if isinstance(v, np.ndarray) and v.ndim == 0:
             v = v.item()
-        if not _is_number(v):
+        if not is_number(v):
             raise ParameterError(name, "a number", v)
         out[name] = check_int(name, v, lo, hi) if integer else check_range(name, v, lo, hi, lo_open, hi_open)
     return out
@@ -76,9 +82,9 @@ def check_hyper(**hyper) -> dict:
 def check_tv_probs(p) -> tuple:
     """5 finite non-negative TV move weights (maintain, accelerate, brake, left, right), maintain > 0."""
     vals = list(p) if isinstance(p, list | tuple | np.ndarray) else None
-    if vals is None or len(vals) != 5 or not all(_is_number(x) for x in vals):
+    if vals is None or len(vals) != 5 or not all(is_number(x) for x in vals):
         raise ParameterError("tv_probs", "5 numbers (maintain, accelerate, brake, left, right)", p)
-    for name, x in zip(_traffic.ACTION_NAMES, vals):
+    for name, x in zip(T.ACTION_NAMES, vals):
         check_range(f"tv_probs.{name}", x, 0, TV_PROB_LIMIT)
     if vals[0] <= 0:
         raise ParameterError("tv_probs.maintain", "> 0 (a TV must be able to stay)", vals[0])
@@ -91,7 +97,7 @@ def check_weights(weights, name="weights") -> np.ndarray:
     if vals is None or len(vals) != len(FEATURES):
         raise ParameterError(name, f"{len(FEATURES)} numbers in order {list(FEATURES)}", weights)
     for f, v in zip(FEATURES, vals):
-        if not _is_number(v):
+        if not is_number(v):
             raise ParameterError(f"{name}.{f}", "a number", v)
         check_range(f"{name}.{f}", v, -WEIGHT_LIMIT, WEIGHT_LIMIT)
     return np.asarray(vals, np.float64)
@@ -111,28 +117,30 @@ def style_weights(style: str, weights=None) -> np.ndarray:
         except (OSError, ValueError) as e:
             raise UsageError(f"cannot read weights file {weights}: {e}") from e
     if isinstance(weights, dict):
-        unknown = set(weights) - set(FEATURES)
-        if unknown:
-            raise ParameterError("weights", f"keys among {list(FEATURES)}", sorted(unknown))
-        base = dict(zip(FEATURES, STYLES.get(style, STYLES["overtaking"])))
-        base.update(weights)
-        weights = [base[f] for f in FEATURES]
+        weights = override_weights(style, weights)
     return check_weights(weights)
+
+
+def override_weights(style: str, table: dict, name: str = "weights") -> list:
+    """The Table III weights of ``style`` (overtaking for an unnamed style) with the features that ``table``
+    names replaced by its values, in ``FEATURES`` order (values not yet checked; unknown features refused)."""
+    unknown = set(table) - set(FEATURES)
+    if unknown:
+        raise ParameterError(name, f"keys among {list(FEATURES)}", sorted(unknown))
+    base = dict(zip(FEATURES, STYLES.get(style, STYLES["overtaking"])))
+    base.update(table)
+    return [base[f] for f in FEATURES]
 
 
 def make_params(weights, tv_probs=TV_PROBS, **hyper):
     """Validated ``kernels.traffic.MDPParams`` (every field traced); ``hyper`` as in ``DEFAULT_HYPER``."""
-    import jax.numpy as jnp
-
-    from jaxdrive.kernels.traffic import MDPParams
-
     h = check_hyper(**{**DEFAULT_HYPER, **hyper, "tv_probs": tv_probs})
     p = np.asarray(h["tv_probs"], float)
     p = p / p.sum()
     w = style_weights("", weights) if not isinstance(weights, np.ndarray) else check_weights(weights)
-    return MDPParams(jnp.asarray(p, jnp.float32), jnp.asarray(w, jnp.float32), jnp.float32(h["epsilon"]),
-                     jnp.float32(h["alpha"]), jnp.float32(h["gamma"]), jnp.int32(h["episode_len"]),
-                     jnp.float32(h["init_density"]), jnp.int32(h["kappa_period"]))
+    return T.MDPParams(jnp.asarray(p, jnp.float32), jnp.asarray(w, jnp.float32), jnp.float32(h["epsilon"]),
+                       jnp.float32(h["alpha"]), jnp.float32(h["gamma"]), jnp.int32(h["episode_len"]),
+                       jnp.float32(h["init_density"]), jnp.int32(h["kappa_period"]))
 
 
 def check_n_lanes(n_lanes):
@@ -170,9 +178,6 @@ def solve_batch(weights, gamma, n_lanes: int):
 
     ``weights`` (L, 9), ``gamma`` (L,) already validated; equals ``solve`` for each row bit for bit.
     """
-    import jax
-    import jax.numpy as jnp
-
     with jax.enable_x64(True):
         _, q, opt, reach = _solve_batched(n_lanes)(jnp.asarray(weights, jnp.float64),
                                                    jnp.asarray(gamma, jnp.float64))
@@ -184,10 +189,6 @@ _SOLVERS = {}
 
 
 def _solve_batched(n_lanes):
-    import jax
-
-    from jaxdrive.kernels import qlearning as QL
-
     if n_lanes not in _SOLVERS:
         def one(w, g):
             ql = QL.value_iteration(w, g, n_lanes, VI_MAX_ITERS, tol=VI_TOL)
@@ -199,9 +200,6 @@ def _solve_batched(n_lanes):
 
 def solve(style="overtaking", weights=None, n_lanes=5, gamma=0.5) -> SolveResult:
     """Exact optimal Q of the expected-state model by value iteration in float64 to ``VI_TOL`` (docs/model.md §1)."""
-    import jax
-    import jax.numpy as jnp
-
     w = style_weights(style, weights)
     n_lanes = check_n_lanes(n_lanes)
     gamma = check_hyper(gamma=gamma)["gamma"]
@@ -215,16 +213,12 @@ def solve(style="overtaking", weights=None, n_lanes=5, gamma=0.5) -> SolveResult
 
 def failing_states(policy) -> dict:
     """Predicate name → list of failing (kappa, s) for a (3, 320) policy (-1 = unvisited, skipped)."""
-    from jaxdrive.kernels import traffic as T
-
     fails = xla_options.host_jit(T.behaviour_failures)(np.asarray(policy, np.int32))
     return {k: [tuple(map(int, ix)) for ix in np.argwhere(np.asarray(v))] for k, v in fails.items()}
 
 
 def agreement_counts(q, visits, optimal, reachable=None) -> tuple:
     """(ok visited, visited, ok reachable, reachable) of ``kernels.qlearning.policy_agreement`` as ints."""
-    from jaxdrive.kernels import qlearning as QL
-
     reachable = np.ones(320, bool) if reachable is None else np.asarray(reachable)
     agree = xla_options.host_jit(QL.policy_agreement)
     counts = agree(np.asarray(q), np.asarray(visits), np.asarray(optimal), reachable)
@@ -265,116 +259,16 @@ class TrainResult:
     metrics: dict  # evaluate(...) output plus counters
 
 
-def _state_to_arrays(state) -> dict:
-    import jax
-
-    st = _gather_state(state) if jax.process_count() > 1 else jax.device_get(state)
-    return {"q": st.q, "visits": st.visits, "occ": st.env.occ, "lane": st.env.lane, "t": st.env.t,
-            "phase": st.env.phase, "seeds": st.seeds, "step": st.step, "episodes": st.episodes}
-
-
-# name → (dtype kind, shape given envs); a checkpoint must match exactly to be resumed
-def _checkpoint_layout(envs):
-    return {"q": ("f", (3, 320, 5)), "visits": ("i", (3, 320, 5)), "occ": ("u", (envs,)), "lane": ("i", (envs,)),
-            "t": ("i", (envs,)), "phase": ("i", (envs,)), "seeds": ("u", (envs,)), "step": ("i", ()),
-            "episodes": ("i", ())}
-
-
-def read_checkpoint(path, envs) -> dict:
-    """Arrays of a learner checkpoint, checked for readability, keys, dtypes, shapes and finite Q."""
-    path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as d:
-            arrays = {k: np.asarray(d[k]) for k in d.files}
-    except Exception as e:  # noqa: BLE001 - a damaged file of any kind is a usage error naming it
-        raise UsageError(f"--resume: checkpoint {str(path)!r} is damaged ({type(e).__name__}: {e})") from None
-    for k, (kind, shape) in _checkpoint_layout(envs).items():
-        if k not in arrays:
-            raise UsageError(f"--resume: checkpoint {str(path)!r} lacks the array {k!r}")
-        v = arrays[k]
-        if v.dtype.kind != kind or v.shape != shape:
-            raise UsageError(f"--resume: checkpoint {str(path)!r}: {k!r} has dtype {v.dtype} shape {v.shape}, "
-                             f"expected kind {kind!r} shape {shape}")
-    if not np.all(np.isfinite(arrays["q"])) or int(arrays["step"]) < 0:
-        raise UsageError(f"--resume: checkpoint {str(path)!r} holds a non-finite Q table or a negative step")
-    return arrays
-
-
-def read_run_config(path) -> dict:
-    """config.json of a run folder (a dict), or a UsageError naming the file."""
-    return files.read_json_object(path, "--resume")
-
-
-def _arrays_to_state(d):
-    import jax.numpy as jnp
-
-    from jaxdrive.kernels.qlearning import EnvState, LearnerState
-
-    env = EnvState(jnp.asarray(d["occ"]), jnp.asarray(d["lane"]), jnp.asarray(d["t"]), jnp.asarray(d["phase"]))
-    return LearnerState(jnp.asarray(d["q"]), jnp.asarray(d["visits"]), env, jnp.asarray(d["seeds"]),
-                        jnp.asarray(d["step"]), jnp.asarray(d["episodes"]))
-
-
 _COMPILED = {}
 
 
 def _stepper(n_steps, n_lanes, bootstrap, mesh=None):
-    import jax
-
-    from jaxdrive.kernels import qlearning as QL
-
+    """Compiled ``n_steps`` synchronous steps of one learner (over ``mesh``: rollouts split over its devices)."""
     key = (n_steps, n_lanes, bootstrap, mesh)
     if key not in _COMPILED:
         _COMPILED[key] = jax.jit(lambda st, p: QL.train_steps(st, p, n_steps, n_lanes, bootstrap)) if mesh is None \
             else QL.sharded_train_steps(mesh, n_steps, n_lanes, bootstrap)
     return _COMPILED[key]
-
-
-# Several processes (jax.distributed): the rollouts are split in contiguous blocks over the global mesh of every
-# process's devices, the Q table is replicated, and learner_step's all-gathered update keeps the run bit-identical
-# to a single process. Every process builds the same initial state and takes its blocks of it.
-
-def _global_mesh(envs):
-    import jax
-    from jax.sharding import Mesh
-
-    devs = jax.devices()
-    if envs % len(devs):
-        raise ParameterError("envs", f"a multiple of the {len(devs)} devices of the {jax.process_count()} processes",
-                             envs)
-    return Mesh(np.array(devs), ("rollouts",))
-
-
-def _state_specs():
-    from jax.sharding import PartitionSpec as P
-
-    from jaxdrive.kernels.qlearning import EnvState, LearnerState
-
-    r = P("rollouts")
-    return LearnerState(P(), P(), EnvState(r, r, r, r), r, P(), P())
-
-
-def _to_global(tree, specs, mesh):
-    import jax
-    from jax.sharding import NamedSharding
-
-    def put(x, spec):
-        host = np.asarray(x)
-        return jax.make_array_from_callback(host.shape, NamedSharding(mesh, spec), lambda idx: host[idx])
-
-    return jax.tree.map(put, tree, specs)
-
-
-def _gather_state(state):
-    """Host copy of a process-spanning learner state (every process gets all of it)."""
-    import jax
-    from jax.experimental import multihost_utils
-
-    def get(x, spec):
-        return np.asarray(x.addressable_data(0)) if spec == jax.sharding.PartitionSpec() else \
-            np.asarray(multihost_utils.process_allgather(x, tiled=True))
-
-    return jax.tree.map(get, state, _state_specs())
 
 
 def check_bootstrap(bootstrap):
@@ -390,10 +284,10 @@ def train(style="overtaking", steps=1500, envs=1024, seed=0, bootstrap="expected
 
     With ``out`` a checkpoint (full learner state) is written atomically after every chunk and ``resume``
     continues from it; the result equals an uninterrupted run. ``max_chunks`` stops early (testing hook).
+    Under jax.distributed the rollouts are split over every process's devices, bit-identical to one process
+    (``mdp_checkpoint``); process 0 writes the files.
     ``hyper``: epsilon, alpha, gamma, episode_len, init_density, kappa_period, tv_probs (``HYPER_RANGES``).
     """
-    import jax
-
     t0 = time.perf_counter()
     w = style_weights(style, weights)
     n_lanes = check_n_lanes(n_lanes)
@@ -410,7 +304,7 @@ def train(style="overtaking", steps=1500, envs=1024, seed=0, bootstrap="expected
     if resume:
         if out is None or not (out / CHECKPOINT).exists():
             raise UsageError(f"--resume: no {CHECKPOINT} in {out}")
-        old = read_run_config(out / "config.json")
+        old = ckpt.read_run_config(out / "config.json")
         missing, extra = sorted(set(config) - set(old)), sorted(set(old) - set(config))
         if missing or extra:
             raise UsageError(f"--resume: {str(out / 'config.json')!r} is damaged: "
@@ -419,18 +313,14 @@ def train(style="overtaking", steps=1500, envs=1024, seed=0, bootstrap="expected
         if not same:
             raise UsageError(f"--resume: the run in {str(out)!r} has a different configuration "
                              "(only --steps may differ)")
-        state = _arrays_to_state(read_checkpoint(out / CHECKPOINT, envs))
-    mesh = _global_mesh(envs) if jax.process_count() > 1 else None
+        state = ckpt.arrays_to_state(ckpt.read_checkpoint(out / CHECKPOINT, envs))
+    mesh = ckpt.global_mesh(envs) if jax.process_count() > 1 else None
     writer = jax.process_index() == 0
     if state is None:
-        from jaxdrive.kernels import qlearning as QL
-
         state = xla_options.host_jit(QL.init_learner, (1, 3))(jax.random.key(seed), envs, params, n_lanes)
     if mesh is not None:
-        from jax.sharding import PartitionSpec as P
-
-        state = _to_global(state, _state_specs(), mesh)
-        step_params = _to_global(params, jax.tree.map(lambda _: P(), params), mesh)
+        state = ckpt.to_global(state, ckpt.state_specs(), mesh)
+        step_params = ckpt.to_global(params, jax.tree.map(lambda _: P(), params), mesh)
     else:
         step_params = params
     if out is not None and writer:  # only now, with the run known to be possible
@@ -438,8 +328,6 @@ def train(style="overtaking", steps=1500, envs=1024, seed=0, bootstrap="expected
     done_steps = int(state.step)
     bar = None
     if progress and writer:
-        from tqdm import tqdm
-
         bar = tqdm(total=steps * envs, initial=min(done_steps, steps) * envs, unit="tr",
                    unit_scale=True, desc=f"train {style}", leave=False)
     n_chunks = 0
@@ -452,14 +340,14 @@ def train(style="overtaking", steps=1500, envs=1024, seed=0, bootstrap="expected
         if bar is not None:
             bar.update(k * envs)
         if out is not None:
-            arrays = _state_to_arrays(state)  # a collective with several processes: every process calls it
+            arrays = ckpt.state_to_arrays(state)  # a collective with several processes: every process calls it
             if writer:
                 files.write_npz(out / CHECKPOINT, **arrays)
     if bar is not None:
         bar.close()
     wall = time.perf_counter() - t0
     if mesh is not None:
-        state = jax.tree.map(jax.numpy.asarray, _gather_state(state))
+        state = jax.tree.map(jnp.asarray, ckpt.gather_state(state))
     q, visits = np.asarray(state.q), np.asarray(state.visits)
     metrics = {"transitions": int(state.step) * envs, "episodes": int(state.episodes),
                "wall_seconds": wall, "steps_done": int(state.step), "processes": jax.process_count(),

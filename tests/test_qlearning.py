@@ -1,9 +1,13 @@
 """Batched Q-learning and value iteration (docs/model.md §1) against numpy / brute-force references."""
 
+import subprocess
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax.sharding import Mesh
 from jaxdrive.kernels import qlearning as QL
 
 from jaxdrive import mdp
@@ -185,8 +189,6 @@ def test_qlearning_defaults_reach_exact_behaviours(style):
 
 def test_sharded_train_steps_on_one_device_equals_train_steps():
     """shard_map + all-gather of the (index, target) pairs: with one device it is exactly train_steps."""
-    from jax.sharding import Mesh
-
     n, envs, steps = 5, 64, 20
     p = mdp.make_params(np.asarray(mdp.STYLES["overtaking"]))
     st = QL.init_learner(jax.random.key(11), envs, p, n)
@@ -200,9 +202,6 @@ def test_sharded_train_steps_on_one_device_equals_train_steps():
 
 def test_sharded_train_steps_on_two_devices_equals_train_steps_bit_for_bit():
     """Rollouts split over 2 host devices (a child process: the device count is fixed at JAX start-up)."""
-    import subprocess
-    import sys
-
     code = """
 import jax, numpy as np
 from jax.sharding import Mesh

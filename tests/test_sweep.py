@@ -7,16 +7,21 @@ import os
 import subprocess
 import sys
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from jaxdrive.kernels import qlearning as QL
+from jaxdrive.kernels import traffic as T
 
 from jaxdrive import cli, mdp
 from jaxdrive.workflows import sweep
+from jaxdrive.workflows.sweep import closed_loop as CL
 
 W1 = [0.075, -0.625, 0, -0.05, -0.05, 0, 0.05, 0, -0.15]
 W2 = [0.05, -0.5, 0, -0.025, -0.025, 0, 0.025, 0.225, -0.15]
-# the issue's example spec, sized down (steps / envs) so that the suite stays fast
+# an example spec, sized down (steps / envs) so that the suite stays fast
 EXAMPLE = {"style": "overtaking", "steps": 20, "envs": 32, "curve_every": 10, "eval_episodes": 4,
            "axes": {"weights": [W1, W2], "alpha": [0.75], "seed": [0, 1]}}
 TOML = """style = "overtaking"
@@ -37,7 +42,7 @@ def test_example_spec_json_toml_rows_and_bit_for_bit_with_train(tmp_path):
     (tmp_path / "s.toml").write_text(TOML)
     a, b = sweep.load_spec(tmp_path / "s.json"), sweep.load_spec(tmp_path / "s.toml")
     assert a.raw == b.raw and a.n_learners == 4
-    s = sweep.run_sweep(a, tmp_path / "out", progress=False)
+    s = sweep.run(a, tmp_path / "out", progress=False)
     assert s["complete"] and s["n_learners"] == 4
     t = pq.read_table(tmp_path / "out" / "results.parquet").to_pydict()
     rows = list(itertools.product(range(2), [0.75], [0, 1]))  # itertools.product order, last axis fastest
@@ -79,17 +84,17 @@ def test_q_tables_equal_train_and_chunk_mates_do_not_matter(tmp_path):
 
 def test_resume_and_chunk_size_give_identical_results(tmp_path):
     spec = {**EXAMPLE, "chunk": 1}
-    part = sweep.run_sweep(spec, tmp_path / "a", progress=False, max_chunks=2)
+    part = sweep.run(spec, tmp_path / "a", progress=False, max_chunks=2)
     assert not part["complete"] and part["chunks_done"] == 2
-    assert sweep.run_sweep(spec, tmp_path / "a", resume=True, progress=False)["complete"]
-    sweep.run_sweep(EXAMPLE, tmp_path / "b", progress=False)  # one chunk of 4
+    assert sweep.run(spec, tmp_path / "a", resume=True, progress=False)["complete"]
+    sweep.run(EXAMPLE, tmp_path / "b", progress=False)  # one chunk of 4
     np.testing.assert_array_equal(np.load(tmp_path / "a" / "policies.npy"), np.load(tmp_path / "b" / "policies.npy"))
     ta = pq.read_table(tmp_path / "a" / "results.parquet").to_pydict()
     tb = pq.read_table(tmp_path / "b" / "results.parquet").to_pydict()
     assert ta == tb
     (tmp_path / "a" / "chunks" / "g000_c000001.npz").write_bytes(b"garbage")
     with pytest.raises(Exception, match="g000_c000001.npz"):
-        sweep.run_sweep(spec, tmp_path / "a", resume=True, progress=False)
+        sweep.run(spec, tmp_path / "a", resume=True, progress=False)
 
 
 def test_batched_value_iteration_equals_single_solve():
@@ -151,7 +156,7 @@ import numpy as np
 from jaxdrive.workflows import sweep
 assert jax.local_device_count() == 2
 spec = json.loads(sys.argv[1])
-s = sweep.run_sweep(spec, sys.argv[2], progress=False)
+s = sweep.run(spec, sys.argv[2], progress=False)
 print(json.dumps({"devices": s["devices"]}))
 """
 
@@ -159,7 +164,7 @@ print(json.dumps({"devices": s["devices"]}))
 @pytest.mark.slow
 def test_two_host_devices_give_the_same_rows(tmp_path):
     spec = {**EXAMPLE, "axes": {"weights": [W1, W2], "seed": [0, 1, 2]}}
-    sweep.run_sweep(spec, tmp_path / "one", progress=False)
+    sweep.run(spec, tmp_path / "one", progress=False)
     env = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"}
     p = subprocess.run([sys.executable, "-c", _CHILD, json.dumps(spec), str(tmp_path / "two")], env=env,
                        capture_output=True, text=True, timeout=600)
@@ -173,10 +178,6 @@ def test_two_host_devices_give_the_same_rows(tmp_path):
 
 @pytest.mark.slow
 def test_closed_loop_column_follows_the_policy():
-    from jaxdrive.kernels import traffic as T
-
-    from jaxdrive.workflows.sweep import closed_loop as CL
-
     pol = np.stack([np.full((3, 320), T.MAINTAIN), np.full((3, 320), T.LEFT), np.full((3, 320), -1)])
     q = CL.policy_q(pol)
     assert (np.argmax(q, -1) == np.maximum(pol, 0)).all()  # -1 (never visited) drives as maintain
@@ -189,11 +190,6 @@ def test_closed_loop_column_follows_the_policy():
 def test_greedy_return_closed_form():
     """Always-maintain policy (never unsafe) with reward 1 per maintain: return = episode length exactly;
     an always-accelerate policy with reward = accident weight counts the accidents (≤ 1 per episode)."""
-    import jax
-    import jax.numpy as jnp
-    from jaxdrive.kernels import qlearning as QL
-    from jaxdrive.kernels import traffic as T
-
     seeds = jnp.arange(1, 9, dtype=jnp.uint32)
     ret = jax.jit(QL.greedy_return, static_argnums=(3, 4))  # one compile for the three checks
     w = np.zeros(9)

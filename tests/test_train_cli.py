@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from jaxdrive import cli, mdp
+from jaxdrive.errors import UsageError
 
 
 def test_resume_equals_uninterrupted(tmp_path):
@@ -99,8 +100,6 @@ def test_damaged_run_folder_and_bad_numbers_exit_2(tmp_path, capsys):
 
 
 def test_load_policy_refuses_nan_and_strings(tmp_path):
-    from jaxdrive.errors import UsageError
-
     q = np.zeros((3, 320, 5), np.float32)
     q[1, 2, 3] = np.nan
     np.save(tmp_path / "nan.npy", q)

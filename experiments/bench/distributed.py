@@ -21,6 +21,10 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
+from jaxdrive import files
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -59,13 +63,10 @@ def run(n: int, steps: int, envs: int, tmp: Path, cores_per_process: int = 1) ->
 def plot(res, path):
     """Measured aggregate rate vs processes (ideal: linear from 1), and the wall-time model of a 64-chunk sweep:
     T(N) = T_start+compile + ceil(64 / N) t_chunk, from the 1-process run's first and steady chunk."""
-    import matplotlib
+    import matplotlib  # slow to import: only when --plot asks for the figure
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
-
-    from jaxdrive import files
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.6))
     ns = np.arange(1, 17)

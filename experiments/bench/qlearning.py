@@ -23,8 +23,13 @@ import subprocess
 import sys
 import time
 
+import jax
 import numpy as np
 from harness import emit, result, time_and_compile
+from jax.sharding import Mesh
+from jaxdrive.kernels import qlearning as QL
+
+from jaxdrive import mdp
 
 P_TV = np.array([0.2522, 0.2126, 0.1494, 0.1936, 0.1922])
 W1 = np.array([0.075, -0.625, 0.0, -0.05, -0.05, 0.0, 0.05, 0.0, -0.15])
@@ -241,12 +246,6 @@ def python_loop(n_steps, n=5, seed=0):
 
 def _sharded_child(quick: bool):
     """Run inside a process started with one host device per core: jax-sharded rate and default training."""
-    import jax
-    from jax.sharding import Mesh
-    from jaxdrive.kernels import qlearning as QL
-
-    from jaxdrive import mdp
-
     mesh = Mesh(np.array(jax.devices()), ("rollouts",))
     params = mdp.make_params(np.asarray(mdp.STYLES["overtaking"]))
     n_env, k = (1024, 50) if quick else (16384, 100)
@@ -266,8 +265,6 @@ def _run_sharded(quick: bool):
 
 def _train_times(quick: bool):
     """Default training per style: wall seconds including compile, and failures of the style's predicates."""
-    from jaxdrive import mdp
-
     times = {}
     for style in ("overtaking", "tailgating"):
         t0 = time.perf_counter()
@@ -286,11 +283,6 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.sharded_child:
         return _sharded_child(args.quick)
-    import jax
-    from jaxdrive.kernels import qlearning as QL
-
-    from jaxdrive import mdp
-
     say = sys.stderr if args.json else sys.stdout
     train = _train_times(args.quick)  # first, so that its compile time is not warmed by the runs below
     print(f"default training (compile included): {train}", file=say)

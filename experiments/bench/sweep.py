@@ -24,8 +24,13 @@ import sys
 import tempfile
 import time
 
+import jax
 import numpy as np
 from harness import emit, result, time_call
+from jaxdrive.kernels import qlearning as QL
+
+from jaxdrive import mdp
+from jaxdrive.workflows import sweep
 
 CHUNK = {False: 64, True: 8}  # learners per compiled call in both sweeps (one compile), by --quick
 
@@ -44,11 +49,6 @@ def _spec(n_mix, n_alpha, n_seed, steps, envs, chunk):
 
 
 def _single_learner_rate(quick):
-    import jax
-    from jaxdrive.kernels import qlearning as QL
-
-    from jaxdrive import mdp
-
     n_env, k = (4096, 20) if quick else (16384, 100)
     params = mdp.make_params(np.asarray(mdp.STYLES["overtaking"]))
     st = QL.init_learner(jax.random.key(0), n_env, params, 5)
@@ -75,11 +75,6 @@ def main(argv=None):
         env = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", "")
                + f" --xla_force_host_platform_device_count={args.host_devices}"}
         return subprocess.run([sys.executable, os.path.abspath(__file__), *(argv or sys.argv[1:])], env=env).returncode
-    import jax
-
-    from jaxdrive import mdp
-    from jaxdrive.workflows import sweep
-
     say = sys.stderr if args.json else sys.stdout
     steps, envs = (300, 256) if args.quick else (1500, 1024)
     n_big = (4, 4, 2) if args.quick else (8, 8, 4)  # mix × alpha × seeds = 32 / 256 learners
@@ -88,7 +83,7 @@ def main(argv=None):
     with tempfile.TemporaryDirectory() as tmp:
         # the 256-learner run first and cold: its wall time includes every compile
         big = _spec(*n_big, steps, envs, CHUNK[args.quick])
-        wall, cpu, s = _timed(lambda: sweep.run_sweep(big, os.path.join(tmp, "big"), progress=False))
+        wall, cpu, s = _timed(lambda: sweep.run(big, os.path.join(tmp, "big"), progress=False))
         n = s["n_learners"]
         agg = s["transitions"] / wall
         cs = s["chunk_seconds"]
@@ -100,7 +95,7 @@ def main(argv=None):
         print(f"sweep of {n} learners: {wall:.1f} s incl. compile ({cpu:.1f} CPU s), {agg:.3g} transitions/s",
               file=say)
         spec = sweep.load_spec(_spec(*n_cmp, 1, steps, envs, CHUNK[args.quick]))
-        wall_j, cpu_j, s2 = _timed(lambda: sweep.run_sweep(spec, os.path.join(tmp, "cmp"), progress=False))
+        wall_j, cpu_j, s2 = _timed(lambda: sweep.run(spec, os.path.join(tmp, "cmp"), progress=False))
         m = s2["n_learners"]
         out.append(result("jax", m, m / wall_j, compile_s=compile_sweep, wall_seconds=round(wall_j, 2),
                           cpu_seconds=round(cpu_j, 2), devices=s2["devices"], includes_compile=False))

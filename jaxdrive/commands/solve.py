@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
+
+from jaxdrive import files, mdp
+
 HELP = "exact optimal policy of a driving style by value iteration on the expected-state model"
 
 
@@ -17,10 +21,6 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    import numpy as np
-
-    from jaxdrive import files, mdp
-
     out = files.check_output_path("--out", args.out, kind="dir") if args.out is not None else None
     sol = mdp.solve(args.style, args.weights, n_lanes=args.lanes, gamma=args.gamma)
     own = mdp.PREDICATE_PREFIX[args.style]

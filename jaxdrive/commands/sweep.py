@@ -5,7 +5,8 @@ from __future__ import annotations
 import json
 import sys
 
-from jaxdrive import distributed
+from jaxdrive import distributed, files
+from jaxdrive.workflows import sweep
 
 HELP = "policy sweep: train and certify many Q-learners over the axes of a JSON/TOML spec"
 
@@ -30,18 +31,13 @@ def add_arguments(p):
 
 def run(args) -> int:
     distributed.check_args(args)
-    from jaxdrive import files
-    from jaxdrive.workflows import sweep
-
     spec = sweep.load_spec(args.spec)
     distributed.initialize(args)
-    summary = sweep.run_sweep(spec, args.out, resume=args.resume, progress=True)
+    summary = sweep.run(spec, args.out, resume=args.resume, progress=True)
     if not distributed.is_writer():  # process 0 writes and prints
         return 0
     if not args.no_figures:
-        from jaxdrive.workflows.sweep import report as sweep_plots
-
-        summary["figures"] = sweep_plots.sweep_figures(args.out)
+        summary["figures"] = sweep.sweep_figures(args.out)
     if args.json:
         print(json.dumps(files.to_jsonable(summary)))
     else:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import sys
 
-from jaxdrive import distributed
+from jaxdrive import distributed, files, mdp
 
 HELP = "learn a driving style (overtaking / tailgating) with batched tabular Q-learning"
 
@@ -53,8 +53,6 @@ def hyper_from_args(args) -> dict:
 
 
 def run(args) -> int:
-    from jaxdrive import files, mdp
-
     distributed.check_args(args)
     distributed.initialize(args)
     # several processes: the rollouts are split over them, process 0 writes and prints (docs/scaling.md)

@@ -1,5 +1,5 @@
 """Optional closed-loop column of a sweep: each learned greedy policy drives the HV of the continuous simulator
-(jaxdrive.sim) in the same M random dense scenes on a straight highway, batched over policies.
+(jaxdrive.sim, docs/model.md §8) in the same M random dense scenes on a straight highway, batched over policies.
 
 Columns: cl_collisions (HV collisions over the M scenes), cl_unsafe_vetoed (HV actions the cells marked unsafe
 and replaced by maintain), cl_mean_speed (m/s), cl_lane_changes (HV lane changes started).
@@ -7,15 +7,15 @@ and replaced by maintain), cl_mean_speed (m/s), cl_lane_changes (HV lane changes
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+
+from jaxdrive import road as rd
+from jaxdrive import sim, xla_options
 
 N_VEHICLES = 16  # HV + up to 15 TVs per scene
 POLICY_BATCH = 16  # policies per compiled call (memory: POLICY_BATCH × scenes × vehicles)
-
-
-def check_available():
-    """Import the simulator before any training starts (a broken install fails early, not after the sweep)."""
-    from jaxdrive import road, sim  # noqa: F401
 
 
 def policy_q(policy):
@@ -28,12 +28,6 @@ def policy_q(policy):
 
 def _runner(n_lanes: int, cl: dict):
     """jit(vmap over Q tables) of the batched simulator on the sweep's fixed scenes for ``n_lanes`` lanes."""
-    import jax
-    import jax.numpy as jnp
-
-    from jaxdrive import road as rd
-    from jaxdrive import sim, xla_options
-
     road = rd.highway(4000.0, pattern="straight", n_lanes=n_lanes)
     params = sim.make_params(road.lane_width)
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(cl["scenes"]) + cl["seed"])
@@ -45,9 +39,6 @@ def _runner(n_lanes: int, cl: dict):
 
 def closed_loop_columns(policy, cfg: dict, cl: dict) -> dict:
     """Per-learner closed-loop metrics (see module doc) for greedy policies (L, 3, 320) of learners ``cfg``."""
-    import jax
-    import jax.numpy as jnp
-
     n_lanes_all = np.asarray(cfg["n_lanes"])
     L = policy.shape[0]
     out = {k: np.zeros(L, np.int64) for k in ("cl_collisions", "cl_unsafe_vetoed", "cl_lane_changes")}

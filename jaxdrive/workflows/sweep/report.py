@@ -8,16 +8,18 @@ from pathlib import Path
 import numpy as np
 
 from jaxdrive import files
-from jaxdrive.workflows import sweep
+from jaxdrive.workflows.sweep.run import run
+from jaxdrive.workflows.sweep.spec import PREDICATES
+from jaxdrive.workflows.sweep.store import axis_column, load_results
 
-METRICS = tuple(f"fail_{p}" for p in sweep.PREDICATES) + ("agreement_with_exact", "mean_return")
+METRICS = tuple(f"fail_{p}" for p in PREDICATES) + ("agreement_with_exact", "mean_return")
 
 
 def _swept(spec, res):
     """[(axis, column, sorted distinct values)] of the axes with more than one value (seed excluded)."""
     out = []
     for ax in spec.axes:
-        col = sweep.axis_column(ax)
+        col = axis_column(ax)
         vals = np.unique(res[col])
         if ax.name != "seed" and len(vals) > 1:
             out.append((ax, col, vals))
@@ -38,7 +40,7 @@ def _cell_means(res, cols, vals, metric):
 
 def behaviour_map(spec, res, path, axes=None):
     """Fraction of learners for which each of the 14 predicates holds (0 failures), and agreement, over two axes."""
-    import matplotlib
+    import matplotlib  # slow to import: only when a figure is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -51,9 +53,9 @@ def behaviour_map(spec, res, path, axes=None):
     sw = sw[:2] if len(sw) >= 2 else sw + [(None, None, np.asarray([0]))]
     cols = [c for _, c, _ in sw if c is not None]
     vals = [v for ax, _, v in sw if ax is not None]
-    names = [*(f"holds_{p}" for p in sweep.PREDICATES), "agreement_with_exact"]
+    names = [*(f"holds_{p}" for p in PREDICATES), "agreement_with_exact"]
     data = dict(res)
-    for p in sweep.PREDICATES:
+    for p in PREDICATES:
         data[f"holds_{p}"] = (res[f"fail_{p}"] == 0).astype(float)
     fig, axs = plt.subplots(3, 5, figsize=(15, 8.5), constrained_layout=True)
     for axp, name in zip(axs.flat, names):
@@ -78,7 +80,7 @@ def behaviour_map(spec, res, path, axes=None):
 
 def learning_curves(spec, res, cur, path, max_configs=8):
     """Agreement with the exact policy vs transitions: mean and min–max band over seeds, per configuration."""
-    import matplotlib
+    import matplotlib  # slow to import: only when a figure is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -113,7 +115,7 @@ def learning_curves(spec, res, cur, path, max_configs=8):
 
 def sensitivity(spec, res, path):
     """Per swept axis and metric: spread (max − min) of the metric's mean over the axis values, scaled per metric."""
-    import matplotlib
+    import matplotlib  # slow to import: only when a figure is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -140,7 +142,7 @@ def sensitivity(spec, res, path):
 
 def sweep_figures(out_dir) -> list:
     """All figures of a finished sweep folder into DIR/figures/ → list of written paths."""
-    spec, res, cur = sweep.load_results(out_dir)
+    spec, res, cur = load_results(out_dir)
     fig_dir = Path(out_dir) / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     paths = [behaviour_map(spec, res, fig_dir / "behaviour_map.png"),
@@ -166,6 +168,6 @@ def demo_step(out_dir: Path, quick: bool) -> dict:
                 "axes": {"mix": {"styles": ["overtaking", "tailgating"], "values": [0, 0.5, 1]},
                          "alpha": [0.25, 0.75], "seed": [0, 1]}}
     resume = (out_dir / "spec.json").exists()
-    summary = sweep.run_sweep(spec, out_dir, resume=resume, progress=False)
+    summary = run(spec, out_dir, resume=resume, progress=False)
     summary["figures"] = sweep_figures(out_dir)
     return summary
