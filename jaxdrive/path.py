@@ -7,7 +7,7 @@ at ``(X0, Y0) + L·(cos ψ0, sin ψ0) + side·W·(−sin ψ0, cos ψ0)`` with he
 API
 ---
 ``lane_change_table(width, kappa_max, *, algorithm="quartic", variant="corrected", side=+1,
-start=(x, y, psi), n=2001, lead_in=0., lead_out=0., n_lead=8) -> PathTable``
+start=(x, y, psi), n=2001, lead_in=0., lead_out=0., n_lead=8) -> LaneChangeTable``
     One call: plan (Algorithm 2 = "quartic", Algorithm 1 = "quadratic") and sample. Jittable: ``algorithm``,
     ``variant``, ``n``, ``n_lead`` are static; ``width``, ``kappa_max``, ``side``, ``start``, lead lengths
     may be traced (and vmapped). With concrete inputs it validates them first (ParameterError); under jit
@@ -15,13 +15,13 @@ start=(x, y, psi), n=2001, lead_in=0., lead_out=0., n_lead=8) -> PathTable``
 ``plan_lane_change(width, kappa_max, *, algorithm, variant, side, start) -> Alg1Plan | Alg2Plan``
     Control points ``plan.pieces`` (P, order+1, 2) in the global frame plus the algorithm's parameters
     (Alg1Plan: phi, psi, L, P1; Alg2Plan: K, L, d, ell, theta, base; both: valid = inputs in the domain).
-``path_table(pieces, n=2001, lead_in=0., lead_out=0., n_lead=8) -> PathTable``
+``path_table(pieces, n=2001, lead_in=0., lead_out=0., n_lead=8) -> LaneChangeTable``
     Sample any list of Bézier pieces; straight lead-in/lead-out segments along the end tangents let a
     vehicle start before and finish after the manoeuvre.
-``PathTable`` (NamedTuple pytree, arrays (N,) with N = n + 2·n_lead): x, y, heading (unwrapped), curvature,
-    s (arc length from the first sample), start/end (3,) poses of the manoeuvre, s_begin/s_end (arc length
-    where the manoeuvre starts/ends, s_begin = lead_in), length (= s[-1]), i_begin/i_end (sample indices of
-    the manoeuvre's first/last point).
+``LaneChangeTable`` (kernels.curves; NamedTuple pytree, arrays (N,) with N = n + 2·n_lead): x, y, heading
+    (unwrapped), curvature, s (arc length from the first sample) as kernels.control.PathTable, plus the
+    manoeuvre's place on it: start/end (3,) poses, s_begin/s_end (arc length where it starts/ends,
+    s_begin = lead_in), length (= s[-1]), i_begin/i_end (sample indices of its first/last point).
 ``project(table, point) -> Projection(s, lateral_error, heading, curvature, index)``
     Exact nearest point on the table's polyline (all segments; linear interpolation inside the segment;
     straight extrapolation past both ends, curvature 0 there). ``lateral_error`` > 0 when the point is LEFT
@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import math
 
+import jax
 import numpy as np
 
 from jaxdrive.errors import ParameterError, check_finite
@@ -45,24 +46,20 @@ from jaxdrive.kernels.bezier import (  # noqa: F401  (re-exported API)
     WIDTH_RANGE,
     Alg1Plan,
     Alg2Plan,
-    PathTable,
-    Projection,
     in_domain,
     lane_change,
-    path_table,
-    project,
 )
 from jaxdrive.kernels.bezier import lane_change_table as _lane_change_table_kernel
+from jaxdrive.kernels.curves import LaneChangeTable, Projection, path_table, project  # noqa: F401  (re-exported API)
+from jaxdrive.params import is_concrete
 
 ALGORITHMS = ("quartic", "quadratic")
 VARIANTS = ("corrected", "paper")
 
 
 def _is_concrete(*xs) -> bool:
-    import jax
-
-    leaves = jax.tree_util.tree_leaves(xs)
-    return not any(isinstance(v, jax.core.Tracer) for v in leaves)
+    """True when no leaf of the arguments is a JAX tracer (then the inputs can be validated on the host)."""
+    return all(is_concrete(v) for v in jax.tree_util.tree_leaves(xs))
 
 
 START_XY_MAX = 1e6  # |X0|, |Y0| ≤ 1000 km: float32 keeps ~0.1 m there
@@ -140,8 +137,6 @@ _JIT = {}
 
 def _jitted(name):
     """Compiled kernels (eager dispatch of the many small ops costs seconds on the CLI)."""
-    import jax
-
     if name not in _JIT:
         if name == "plan":
             _JIT[name] = jax.jit(lane_change, static_argnames=("algorithm", "variant"))
@@ -163,7 +158,7 @@ def plan_lane_change(width, kappa_max, *, algorithm="quartic", variant="correcte
 
 
 def lane_change_table(width, kappa_max, *, algorithm="quartic", variant="corrected", side=1.0,
-                      start=(0.0, 0.0, 0.0), n=2001, lead_in=0.0, lead_out=0.0, n_lead=8) -> PathTable:
+                      start=(0.0, 0.0, 0.0), n=2001, lead_in=0.0, lead_out=0.0, n_lead=8) -> LaneChangeTable:
     """Plan and sample a lane change (validated when inputs are concrete); see the module docstring."""
     if _is_concrete(width, kappa_max, side, start, lead_in, lead_out):
         validate(width, kappa_max, algorithm, variant, side, start, lead_in, lead_out)
@@ -174,7 +169,7 @@ def lane_change_table(width, kappa_max, *, algorithm="quartic", variant="correct
               lead_in=lead_in, lead_out=lead_out, n_lead=n_lead)
 
 
-def table_jit(pieces, n=2001, lead_in=0.0, lead_out=0.0, n_lead=8) -> PathTable:
+def table_jit(pieces, n=2001, lead_in=0.0, lead_out=0.0, n_lead=8) -> LaneChangeTable:
     """Compiled path_table (same arguments)."""
     return _jitted("table")(pieces, n=n, lead_in=lead_in, lead_out=lead_out, n_lead=n_lead)
 
@@ -183,7 +178,7 @@ def _wrap(a):
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
-def summary(table: PathTable, start=None) -> dict:
+def summary(table: LaneChangeTable, start=None) -> dict:
     """Measured quantities of the manoeuvre part of a table (floats): curvature, offsets, headings, length."""
     st = np.asarray(table.start if start is None else start, dtype=float)
     sel = slice(int(table.i_begin), int(table.i_end) + 1)

@@ -1,4 +1,4 @@
-"""Bézier lane-change planning (Section IV, docs/model.md §4): evaluation, curvature, Algorithms 1 and 2, Thms 4.1-4.3.
+"""Bézier lane-change planning (Section IV, docs/model.md §4): Theorems 4.1-4.3, Algorithms 1 and 2.
 
 Pure JAX: every function is jit/vmap-able; sizes (sample counts, Bézier order) and flags (algorithm,
 variant) are static Python values, everything else may be traced.
@@ -16,7 +16,9 @@ Frames
 
 Paths are lists of Bézier *pieces*: an array ``(n_pieces, order + 1, 2)`` of global control points, each
 piece parameterised on t ∈ [0, 1]. Algorithm 1 gives 2 quadratic pieces, Algorithm 2 gives 4 quartic pieces
-(the Fig. 7 reflections of the two halves of the base quartic, split by de Casteljau at t = ½).
+(the Fig. 7 reflections of the two halves of the base quartic, split by de Casteljau at t = ½). The curve
+evaluation, the sampled path tables and the projection onto them are kernels.curves; ``lane_change_table``
+plans and samples in one call.
 
 Corrections of the printed paper used here (each checked by brute force in tests/test_bezier.py):
 Theorem 4.1 ``tan ψ* = (√(8T²+9) − 3)/(4T)``; Algorithm 1 ``|P0M| = W/(4 sin φ)``, ``L = W/(2 tan φ)``;
@@ -25,11 +27,12 @@ eq. (17) and eq. (21) as in docs/model.md; Algorithm 2 ``variant="corrected"`` u
 
 from __future__ import annotations
 
-from math import comb
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+
+from .curves import cross2, de_casteljau_split, path_table, project, rotate  # noqa: F401  (project re-exported)
 
 SQRT3 = 3.0**0.5
 ALG1_KAPPA_W_LIMIT = 6.0 * SQRT3  # sup over φ of W·κ*(φ) for Algorithm 1 (φ → π/2)
@@ -41,104 +44,6 @@ ALG1_KAPPA_W_LIMIT = 6.0 * SQRT3  # sup over φ of W·κ*(φ) for Algorithm 1 (�
 WIDTH_RANGE = (0.1, 100.0)  # lane width / lateral offset W [m]
 KAPPA_RANGE = (1e-4, 10.0)  # curvature bound κ̄_max [1/m] (turning radius 0.1 m .. 10 km)
 ALG1_MARGIN = 1.0 - 1e-6  # Algorithm 1 also needs W·κ̄_max < 6√3·ALG1_MARGIN
-
-
-# ----------------------------------------------------------------------------------------------------------
-# Generic Bézier curves
-# ----------------------------------------------------------------------------------------------------------
-def bernstein(order: int, t):
-    """Bernstein basis B_i^n(t), i = 0..n (eq. 13), stacked on the last axis."""
-    t = jnp.asarray(t)
-    return jnp.stack([comb(order, i) * t**i * (1.0 - t) ** (order - i) for i in range(order + 1)], axis=-1)
-
-
-def derivative_points(ctrl):
-    """Control points of the derivative curve: n·(P_{i+1} − P_i) (order n−1)."""
-    n = ctrl.shape[-2] - 1
-    return n * (ctrl[..., 1:, :] - ctrl[..., :-1, :])
-
-
-def bezier_point(ctrl, t):
-    """γ(t) = Σ B_i^n(t) P_i (eqs. 10, 13) for control points ctrl (n+1, dim) and scalar/array t."""
-    ctrl = jnp.asarray(ctrl)
-    if ctrl.shape[0] == 1:
-        return jnp.broadcast_to(ctrl[0], jnp.shape(t) + ctrl.shape[1:])
-    return bernstein(ctrl.shape[0] - 1, t) @ ctrl
-
-
-def bezier_derivatives(ctrl, t, k: int = 2):
-    """(γ, γ', ..., γ^(k)) at t; derivatives of order > n are zero."""
-    ctrl = jnp.asarray(ctrl)
-    out = [bezier_point(ctrl, t)]
-    c = ctrl
-    for _ in range(k):
-        if c.shape[0] > 1:
-            c = derivative_points(c)
-            out.append(bezier_point(c, t))
-        else:
-            out.append(jnp.zeros_like(out[0]))
-    return tuple(out)
-
-
-def cross2(a, b):
-    """z-component of the planar cross product a × b."""
-    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-
-
-def signed_curvature(d1, d2):
-    """κ = (γ' × γ'')/|γ'|³ (eq. 11/15 without the absolute value; positive = turning left)."""
-    sp = jnp.sqrt(jnp.sum(d1 * d1, axis=-1))
-    return cross2(d1, d2) / jnp.maximum(sp, 1e-30) ** 3
-
-
-def bezier_curvature(ctrl, t):
-    """Signed curvature of a planar Bézier curve at t."""
-    _, d1, d2 = bezier_derivatives(ctrl, t, 2)
-    return signed_curvature(d1, d2)
-
-
-def bezier_heading(ctrl, t):
-    """Tangent direction atan2(γ'_y, γ'_x) at t (wrapped to (−π, π])."""
-    d1 = bezier_derivatives(ctrl, t, 1)[1]
-    return jnp.arctan2(d1[..., 1], d1[..., 0])
-
-
-_GL_X = (-0.9061798459386640, -0.5384693101056831, 0.0, 0.5384693101056831, 0.9061798459386640)
-_GL_W = (0.2369268850561891, 0.4786286704993665, 0.5688888888888889, 0.4786286704993665, 0.2369268850561891)
-
-
-def _gauss_legendre(a, b):
-    """5-point Gauss-Legendre nodes and weights on [a, b] (broadcast over a, b)."""
-    x = jnp.asarray(_GL_X)
-    w = jnp.asarray(_GL_W)
-    a = jnp.asarray(a)[..., None]
-    b = jnp.asarray(b)[..., None]
-    return 0.5 * (a + b) + 0.5 * (b - a) * x, 0.5 * (b - a) * w
-
-
-def arc_length(ctrl, t0=0.0, t1=1.0, n_sub: int = 16):
-    """∫_{t0}^{t1} |γ'(t)| dt by composite 5-point Gauss-Legendre over n_sub sub-intervals."""
-    edges = t0 + (t1 - t0) * jnp.linspace(0.0, 1.0, n_sub + 1)
-    nodes, w = _gauss_legendre(edges[:-1], edges[1:])
-    d1 = bezier_derivatives(ctrl, nodes, 1)[1]
-    return jnp.sum(w * jnp.sqrt(jnp.sum(d1 * d1, axis=-1)))
-
-
-def de_casteljau_split(ctrl, t=0.5):
-    """Split a Bézier curve at t: control points of the pieces on [0, t] and [t, 1]."""
-    pts = jnp.asarray(ctrl)
-    left, right = [pts[0]], [pts[-1]]
-    while pts.shape[0] > 1:
-        pts = (1.0 - t) * pts[:-1] + t * pts[1:]
-        left.append(pts[0])
-        right.append(pts[-1])
-    return jnp.stack(left), jnp.stack(right[::-1])
-
-
-def rotate(points, angle):
-    """Rotate points (..., 2) counter-clockwise by angle about the origin."""
-    c, s = jnp.cos(angle), jnp.sin(angle)
-    return jnp.stack([c * points[..., 0] - s * points[..., 1], s * points[..., 0] + c * points[..., 1]], -1)
 
 
 def paper_to_global(points, start):
@@ -385,77 +290,6 @@ def algorithm2(width, kappa_max, side=1.0, start=(0.0, 0.0, 0.0), variant: str =
     return Alg2Plan(pieces, K, L, d, ell, theta, base, valid)
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Path tables and projection
-# ----------------------------------------------------------------------------------------------------------
-class PathTable(NamedTuple):
-    """A path sampled on a fixed grid (pytree; arrays of shape (N,) unless noted), global frame.
-
-    x, y: position; heading: tangent angle (continuous/unwrapped); curvature: signed κ (left > 0);
-    s: arc length from the table's first sample; start/end: (3,) poses (x, y, ψ) of the manoeuvre's first and
-    last point; s_begin/s_end: arc length at which the manoeuvre (the Bézier part) begins and ends;
-    length: total arc length s[-1] (lead-in + manoeuvre + lead-out).
-    """
-
-    x: jax.Array
-    y: jax.Array
-    heading: jax.Array
-    curvature: jax.Array
-    s: jax.Array
-    start: jax.Array
-    end: jax.Array
-    s_begin: jax.Array
-    s_end: jax.Array
-    length: jax.Array
-    i_begin: jax.Array
-    i_end: jax.Array
-
-
-def _unwrap(a):
-    d = jnp.diff(a)
-    d = (d + jnp.pi) % (2 * jnp.pi) - jnp.pi
-    return jnp.concatenate([a[:1], a[0] + jnp.cumsum(d)])
-
-
-def path_table(pieces, n: int = 2001, lead_in=0.0, lead_out=0.0, n_lead: int = 8):
-    """Sample Bézier pieces (P, order+1, 2) on n points (uniform in the piece parameter; samples fall on the
-    joints when (n − 1) is a multiple of P) plus n_lead straight samples of length lead_in before and lead_out
-    after along the end tangents. Table length N = n + 2·n_lead."""
-    pieces = jnp.asarray(pieces)
-    P = pieces.shape[0]
-    u = jnp.linspace(0.0, float(P), n)
-    idx = jnp.minimum(jnp.floor(u).astype(jnp.int32), P - 1)
-    t = u - idx
-    pos, d1, d2 = jax.vmap(lambda c, tt: bezier_derivatives(c, tt, 2))(pieces[idx], t)
-    kap = signed_curvature(d1, d2)
-    head = _unwrap(jnp.arctan2(d1[:, 1], d1[:, 0]))
-    # arc length between consecutive samples (Gauss-Legendre on each interval, within its piece)
-    mid_idx = jnp.minimum(jnp.floor(0.5 * (u[:-1] + u[1:])).astype(jnp.int32), P - 1)
-    ta, tb = u[:-1] - mid_idx, u[1:] - mid_idx
-    nodes, w = _gauss_legendre(ta, tb)
-    dn = jax.vmap(lambda c, tt: bezier_derivatives(c, tt, 1)[1])(pieces[mid_idx], nodes)
-    ds = jnp.sum(w * jnp.sqrt(jnp.sum(dn * dn, axis=-1)), axis=-1)
-    s_curve = jnp.concatenate([jnp.zeros(1, ds.dtype), jnp.cumsum(ds)])
-    lead_in = jnp.asarray(lead_in, pos.dtype)
-    lead_out = jnp.asarray(lead_out, pos.dtype)
-    h0, h1 = head[0], head[-1]
-    e0 = jnp.stack([jnp.cos(h0), jnp.sin(h0)])
-    e1 = jnp.stack([jnp.cos(h1), jnp.sin(h1)])
-    f_in = jnp.arange(n_lead, 0, -1, dtype=pos.dtype) / max(n_lead, 1)  # 1 .. 1/n_lead (start excluded)
-    f_out = jnp.arange(1, n_lead + 1, dtype=pos.dtype) / max(n_lead, 1)
-    pin = pos[0] - (lead_in * f_in)[:, None] * e0
-    pout = pos[-1] + (lead_out * f_out)[:, None] * e1
-    xy = jnp.concatenate([pin, pos, pout])
-    heading = jnp.concatenate([jnp.full(n_lead, h0), head, jnp.full(n_lead, h1)])
-    curvature = jnp.concatenate([jnp.zeros(n_lead, kap.dtype), kap, jnp.zeros(n_lead, kap.dtype)])
-    s = jnp.concatenate([lead_in * (1.0 - f_in), lead_in + s_curve, lead_in + s_curve[-1] + lead_out * f_out])
-    start = jnp.concatenate([pos[0], h0[None]])
-    end = jnp.concatenate([pos[-1], h1[None]])
-    return PathTable(xy[:, 0], xy[:, 1], heading, curvature, s, start, end, lead_in,
-                     lead_in + s_curve[-1], s[-1],
-                     jnp.asarray(n_lead, jnp.int32), jnp.asarray(n_lead + n - 1, jnp.int32))
-
-
 def lane_change(width, kappa_max, algorithm: str = "quartic", variant: str = "corrected", side=1.0,
                 start=(0.0, 0.0, 0.0)):
     """Plan one lane change: Algorithm 2 (algorithm="quartic") or Algorithm 1 ("quadratic").
@@ -472,7 +306,7 @@ def lane_change(width, kappa_max, algorithm: str = "quartic", variant: str = "co
 
 def lane_change_table(width, kappa_max, *, algorithm: str = "quartic", variant: str = "corrected", side=1.0,
                       start=(0.0, 0.0, 0.0), n: int = 2001, lead_in=0.0, lead_out=0.0, n_lead: int = 8):
-    """Plan a lane change and sample it: PathTable of n + 2·n_lead points.
+    """Plan a lane change and sample it: a curves.LaneChangeTable of n + 2·n_lead points.
 
     No validation (a kernel cannot raise): inputs outside in_domain(width, kappa_max, algorithm, side, start)
     are clipped into it, so the table is always finite; lead_in/lead_out must be finite and ≥ 0 (NaN/negative
@@ -483,50 +317,3 @@ def lane_change_table(width, kappa_max, *, algorithm: str = "quartic", variant: 
     lead_out = jnp.where(jnp.isfinite(lead_out) & (lead_out > 0), lead_out, 0.0)
     plan = lane_change(width, kappa_max, algorithm, variant, side, start)
     return path_table(plan.pieces, n=n, lead_in=lead_in, lead_out=lead_out, n_lead=n_lead)
-
-
-class Projection(NamedTuple):
-    """Nearest point of a path to a query point."""
-
-    s: jax.Array  # arc length of the foot point (extrapolated < 0 / > length beyond the table's ends)
-    lateral_error: jax.Array  # signed distance, positive when the point is LEFT of the path
-    heading: jax.Array  # path heading ψ_t at the foot point
-    curvature: jax.Array  # path curvature ρ_ref at the foot point
-    index: jax.Array  # table segment [index, index+1] holding the foot point
-
-
-def project(table: PathTable, point) -> Projection:
-    """Project a point onto the table's polyline (exact nearest point over all segments, linear interpolation
-    of s/heading/curvature inside the segment; straight extrapolation past both ends)."""
-    p = jnp.asarray(point)
-    xy = jnp.stack([table.x, table.y], axis=-1)
-    A, B = xy[:-1], xy[1:]
-    AB = B - A
-    len2 = jnp.sum(AB * AB, axis=-1)
-    safe = jnp.maximum(len2, 1e-24)
-    lam = jnp.clip(jnp.sum((p - A) * AB, axis=-1) / safe, 0.0, 1.0)
-    lam = jnp.where(len2 > 1e-24, lam, 0.0)
-    foot = A + lam[:, None] * AB
-    dist2 = jnp.sum((p - foot) ** 2, axis=-1)
-    # rays past the ends, along the end headings
-    e0 = jnp.stack([jnp.cos(table.heading[0]), jnp.sin(table.heading[0])])
-    e1 = jnp.stack([jnp.cos(table.heading[-1]), jnp.sin(table.heading[-1])])
-    a0 = jnp.minimum(jnp.dot(p - xy[0], e0), 0.0)
-    a1 = jnp.maximum(jnp.dot(p - xy[-1], e1), 0.0)
-    r0, r1 = xy[0] + a0 * e0, xy[-1] + a1 * e1
-    d0, d1 = jnp.sum((p - r0) ** 2), jnp.sum((p - r1) ** 2)
-    k = jnp.argmin(dist2)
-    seg_dir = jnp.where(len2[k] > 1e-24, AB[k] / jnp.sqrt(safe[k]),
-                        jnp.stack([jnp.cos(table.heading[k]), jnp.sin(table.heading[k])]))
-    lk = lam[k]
-    lerp = lambda v: v[k] + lk * (v[k + 1] - v[k])
-    cand = (lerp(table.s), cross2(seg_dir, p - foot[k]), lerp(table.heading), lerp(table.curvature))
-    best = jnp.minimum(dist2[k], jnp.minimum(d0, d1))
-    use0 = (d0 <= best) & (d0 < dist2[k]) & (a0 < 0)
-    use1 = (d1 <= best) & (d1 < dist2[k]) & (a1 > 0) & ~use0
-    s = jnp.where(use0, a0, jnp.where(use1, table.s[-1] + a1, cand[0]))
-    lat = jnp.where(use0, cross2(e0, p - r0), jnp.where(use1, cross2(e1, p - r1), cand[1]))
-    head = jnp.where(use0, table.heading[0], jnp.where(use1, table.heading[-1], cand[2]))
-    kap = jnp.where(use0 | use1, 0.0, cand[3])
-    index = jnp.where(use0, 0, jnp.where(use1, xy.shape[0] - 2, k))
-    return Projection(s, lat, head, kap, index)

@@ -9,6 +9,7 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from jaxdrive.kernels import bezier as bz
+from jaxdrive.kernels import curves
 
 from jaxdrive import path as jp
 from jaxdrive.errors import ParameterError
@@ -56,7 +57,7 @@ def test_evaluation_derivatives_against_numpy_and_finite_differences():
     for order in (1, 2, 3, 4, 6):
         c = rng.normal(size=(order + 1, 2))
         t = np.linspace(0, 1, 11)
-        pos, d1, d2 = bz.bezier_derivatives(jnp.asarray(c), jnp.asarray(t), 2)
+        pos, d1, d2 = curves.bezier_derivatives(jnp.asarray(c), jnp.asarray(t), 2)
         np.testing.assert_allclose(pos, np_bezier(c, t), atol=1e-5)
         np.testing.assert_allclose(d1, np_bezier(c, t, 1), atol=1e-4)
         if order >= 2:
@@ -73,21 +74,21 @@ def test_curvature_of_circle_arc_and_arc_length():
     c = np.array([[0.0, 0.0], [1.0, 2.0], [3.0, -1.0], [4.0, 0.5]])
     p = np_bezier(c, np.linspace(0, 1, 200001))
     ref = np.sum(np.hypot(*np.diff(p, axis=0).T))
-    assert float(jax.jit(bz.arc_length)(jnp.asarray(c))) == pytest.approx(ref, rel=1e-5)
+    assert float(jax.jit(curves.arc_length)(jnp.asarray(c))) == pytest.approx(ref, rel=1e-5)
     # the quadratic (-1, 1), (0, -1), (1, 1) is the parabola y = x², κ = 2/(1 + 4x²)^(3/2)
     cc = np.array([[-1.0, 1.0], [0.0, -1.0], [1.0, 1.0]])
     t = np.linspace(0, 1, 101)
     xs = 2 * t - 1
-    kap = np.asarray(bz.bezier_curvature(jnp.asarray(cc), jnp.asarray(t)))
+    kap = np.asarray(curves.bezier_curvature(jnp.asarray(cc), jnp.asarray(t)))
     np.testing.assert_allclose(kap, 2 / (1 + 4 * xs**2) ** 1.5, rtol=1e-5)
-    head = np.asarray(bz.bezier_heading(jnp.asarray(cc), jnp.asarray(t)))
+    head = np.asarray(curves.bezier_heading(jnp.asarray(cc), jnp.asarray(t)))
     np.testing.assert_allclose(head, np.arctan(2 * xs), atol=1e-6)
     assert np.all(kap > 0)  # counter-clockwise = positive
 
 
 def test_de_casteljau_split_matches_reparameterised_curve():
     c = np.random.default_rng(2).normal(size=(5, 2))
-    left, right = bz.de_casteljau_split(jnp.asarray(c), 0.3)
+    left, right = curves.de_casteljau_split(jnp.asarray(c), 0.3)
     t = np.linspace(0, 1, 9)
     np.testing.assert_allclose(np_bezier(np.asarray(left), t), np_bezier(c, 0.3 * t), atol=1e-5)
     np.testing.assert_allclose(np_bezier(np.asarray(right), t), np_bezier(c, 0.3 + 0.7 * t), atol=1e-5)
@@ -348,7 +349,7 @@ def test_table_values_against_numpy_and_leads():
     assert np.all(np.asarray(tab.curvature)[:ib] == 0)
 
 
-PROJECT = jax.jit(bz.project)
+PROJECT = jax.jit(curves.project)
 
 
 def brute_project(px, py, P):
@@ -365,7 +366,7 @@ def test_projection_against_brute_force_dense_sampling():
     s_ref = np.concatenate([[0], np.cumsum(seg)]) + 3.0
     rng = np.random.default_rng(5)
     pts = pos[rng.integers(0, len(pos), 40)] + rng.uniform(-1.0, 1.0, (40, 2))
-    proj = jax.jit(jax.vmap(bz.project, in_axes=(None, 0)))(tab, jnp.asarray(pts, jnp.float32))
+    proj = jax.jit(jax.vmap(curves.project, in_axes=(None, 0)))(tab, jnp.asarray(pts, jnp.float32))
     for j, (px, py) in enumerate(pts):
         i, dist = brute_project(px, py, pos)
         if i in (0, len(pos) - 1):
@@ -388,10 +389,10 @@ def test_projection_beyond_ends_and_gradient():
     assert float(p.lateral_error) == pytest.approx(-0.25, abs=1e-4)
     # gradient of the lateral error w.r.t. the point: finite and equal to the left normal of the path
     q = jnp.array([0.5 * L, 2.3])
-    g = jax.jit(jax.grad(lambda z: bz.project(tab, z).lateral_error))(q)
+    g = jax.jit(jax.grad(lambda z: curves.project(tab, z).lateral_error))(q)
     h = float(PROJECT(tab, q).heading)
     np.testing.assert_allclose(np.asarray(g), [-math.sin(h), math.cos(h)], atol=2e-3)
-    gs = jax.jit(jax.grad(lambda z: bz.project(tab, z).s))(q)
+    gs = jax.jit(jax.grad(lambda z: curves.project(tab, z).s))(q)
     assert np.all(np.isfinite(np.asarray(gs)))
     fd = (PROJECT(tab, q + jnp.array([1e-2, 0])).s - PROJECT(tab, q - jnp.array([1e-2, 0])).s) / 2e-2
     assert float(gs[0]) == pytest.approx(float(fd), rel=5e-2)

@@ -79,6 +79,7 @@ def main(argv=None):
     import jax.numpy as jnp
     from harness import emit, result, time_call
     from jaxdrive.kernels import bezier as bz
+    from jaxdrive.kernels import curves
 
     rng = np.random.default_rng(0)
     W = rng.uniform(3.0, 4.5, n)
@@ -90,7 +91,7 @@ def main(argv=None):
     plan_jax = jax.jit(jax.vmap(lambda w, k, s, x: bz.algorithm2(w, k, s, x).pieces))
     t = np.linspace(0.0, 1.0, m)
     tj = jnp.asarray(t, jnp.float32)
-    curv_one = lambda c: jax.vmap(lambda cc: bz.bezier_curvature(cc, tj))(c)  # (4, m)
+    curv_one = lambda c: jax.vmap(lambda cc: curves.bezier_curvature(cc, tj))(c)  # (4, m)
     curv_jax = jax.jit(jax.vmap(curv_one))
 
     # compile (user time, its own column), then correctness in the same run: the two implementations agree

@@ -6,6 +6,12 @@ import json
 import math
 import sys
 
+import numpy as np
+
+from jaxdrive import path as jp
+from jaxdrive.errors import check_int
+from jaxdrive.files import check_output_path, save_figure
+
 HELP = "plan a Bézier lane change (Algorithm 1 'quadratic' or Algorithm 2 'quartic') and measure it"
 N_MAX = 1_000_001  # dense samples (a 1e6-point table is ~50 MB of float32 work; more measures nothing new)
 PLOT_SUFFIXES = (".png", ".pdf", ".svg")
@@ -29,15 +35,10 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from jaxdrive.errors import check_int
-    from jaxdrive.files import check_output_path, save_figure
-
     # every input validated before any work (jaxdrive.path.validate states the physical ranges)
     check_int("n", args.n, 5, N_MAX)
     if args.plot is not None:
         check_output_path("--plot", args.plot, "file", suffixes=PLOT_SUFFIXES)
-    from jaxdrive import path as jp
-
     side = 1.0 if args.side == "left" else -1.0
     start = tuple(float(v) for v in args.start)
     jp.validate(args.width, args.kappa_max, args.algorithm, args.variant, side, start)
@@ -52,11 +53,10 @@ def run(args) -> int:
         "control_points": [[[float(c) for c in p] for p in piece] for piece in plan.pieces.tolist()],
     }
     if args.plot is not None:
-        import matplotlib
+        import matplotlib  # slow to import: only for --plot
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
-        import numpy as np
 
         fig, (a1, a2) = plt.subplots(2, 1, figsize=(7, 6))
         a1.plot(np.asarray(table.x), np.asarray(table.y), "b-", label="path")

@@ -5,6 +5,13 @@ from __future__ import annotations
 import json
 import sys
 
+import numpy as np
+
+from jaxdrive import tracking
+from jaxdrive.controller import load_controller
+from jaxdrive.files import check_output_path, save_figure
+from jaxdrive.params import VehicleParams
+
 HELP = "track an Algorithm-2 lane change with ORT steering + speed hold (eqs. 22-33) and report errors"
 
 
@@ -30,12 +37,6 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    import numpy as np
-
-    from jaxdrive import tracking
-    from jaxdrive.files import check_output_path
-    from jaxdrive.params import VehicleParams
-
     tracking.check_speed(args.speed)
     tracking.check_path_args(args.width, args.kappa_max, args.variant)
     if args.plot is not None:
@@ -47,8 +48,6 @@ def run(args) -> int:
         tracking.make_config(1.0, args.speed, args.mode, args.dt)
     gains, ctrl = None, None
     if args.controller is not None:
-        from jaxdrive.controller import load_controller
-
         cf = load_controller(args.controller)
         gains, ctrl = cf.gains(vehicle), cf.controller_params()
         G_v = [float(np.interp(args.speed, cf.speeds, cf.G[:, i])) for i in range(4)]
@@ -62,8 +61,6 @@ def run(args) -> int:
     if args.controller is not None:
         out["controller"] = args.controller
     if args.plot is not None:
-        from jaxdrive.files import save_figure
-
         save_figure(plot_run(res, 0, out), args.plot)
         out["plot"] = args.plot
     if args.json:
@@ -82,11 +79,10 @@ def run(args) -> int:
 
 
 def plot_run(res, i, info):
-    import matplotlib
+    import matplotlib  # slow to import: only for --plot
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
     tab, tr = res["tables"][i], res["trajectory"]
     fig, (a0, a1) = plt.subplots(2, 1, figsize=(8, 6))
