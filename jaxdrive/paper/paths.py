@@ -3,20 +3,23 @@ kappa_max in {0.05, 0.1, 0.15, 0.2, 0.25}; plus the printed-vs-corrected Algorit
 
 from __future__ import annotations
 
+from pathlib import Path
+
+import numpy as np
+
+from jaxdrive import path as jp
+from jaxdrive.files import save_figure, write_json
+
 KAPPAS = (0.05, 0.1, 0.15, 0.2, 0.25)
 W = 4.0
 
 
-def demo_step(out_dir="out/fig10_12", quick=False) -> dict:
+def demo_step(out_dir: Path, quick: bool) -> dict:
     """Figures 10-12 and the printed-vs-corrected comparison into out_dir; returns the numbers."""
-    import matplotlib
+    import matplotlib  # slow to import: only for the figures
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
-
-    from jaxdrive import path as jp
-    from jaxdrive.files import save_figure, write_json
 
     n = 801 if quick else 4001
     numbers = {"W": W, "kappa_max": list(KAPPAS), "n_samples": n, "quartic": [], "quadratic": [], "paper": []}

@@ -4,6 +4,8 @@ bootstrap for contrast. Writes table3.json, table3.md and table3_policies.png.""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from jaxdrive import files, mdp
@@ -14,7 +16,7 @@ KAPPA = ["left curve", "straight", "right curve"]
 
 
 def _policy_figure(policies, path):
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # slow to import: only for the figure
     from matplotlib.colors import ListedColormap
 
     cmap = ListedColormap(["#dddddd", "#4c72b0", "#55a868", "#c44e52", "#8172b2", "#ccb974"])
@@ -42,7 +44,7 @@ def _policy_figure(policies, path):
     plt.close(fig)
 
 
-def demo_step(out_dir="out/table3", quick=False) -> dict:
+def demo_step(out_dir: Path, quick: bool) -> dict:
     """Table III runs, predicate table and policy figure into out_dir; returns the numbers."""
     steps, envs = (600, 512) if quick else (1500, 1024)
     doc = {"steps": steps, "envs": envs, "runs": {}}

@@ -4,16 +4,20 @@ against the friction limit kappa_max = mu_max g / V^2. Full vehicle mode, RK4 at
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import numpy as np
+
+from jaxdrive import tracking
+from jaxdrive.files import save_figure, to_jsonable, write_json
 
 FIG13 = {10.0: [0.01, 0.03, 0.05, 0.07, 0.09], 7.0: [0.01, 0.05, 0.07, 0.10, 0.15, 0.17]}
 BREAKDOWN_ERROR = 0.25  # tracking has broken down when max |e_cg| exceeds this [m]
 
 
 def sweep(speeds, kappas, mode="full"):
-    from jaxdrive import tracking
-
+    """Closed-loop runs over the (speed, kappa_max) grid: per speed the max errors and where tracking breaks
+    down (first kappa with max |e_cg| > BREAKDOWN_ERROR); also the runs' RunConfig."""
     sp = np.repeat(speeds, len(kappas))
     ka = np.tile(kappas, len(speeds))
     res = tracking.track_batch(sp, ka, mode=mode, record=False)
@@ -32,15 +36,12 @@ def sweep(speeds, kappas, mode="full"):
     return out, res["config"]
 
 
-def demo_step(out_dir="out/fig13", quick=False) -> dict:
+def demo_step(out_dir: Path, quick: bool) -> dict:
     """Figure 13 panels and the breakdown sweep into out_dir; returns the numbers."""
-    import matplotlib
+    import matplotlib  # slow to import: only for the figure
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from jaxdrive import tracking
-    from jaxdrive.files import save_figure, to_jsonable, write_json
 
     t0 = time.perf_counter()
     panels = {}
@@ -66,7 +67,7 @@ def demo_step(out_dir="out/fig13", quick=False) -> dict:
     sw, cfg = sweep(speeds, kappas)
     ax = axes[2]
     vv = np.linspace(5.5, 15, 100)
-    ax.plot(vv, 0.7 * 9.81 / vv**2, "k-", label="mu_max g / V^2")
+    ax.plot(vv, [tracking.kappa_limit(v) for v in vv], "k-", label="mu_max g / V^2")
     lo = [r["last_tracked_kappa"] for r in sw]
     hi = [r["breakdown_kappa"] for r in sw]
     ax.plot(speeds, [np.nan if h is None else h for h in hi], "rv",
