@@ -15,6 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxdrive import files, mdp
+from jaxdrive.env import GridEnv, SimEnv
 from jaxdrive.rl import ppo
 
 GRID_CONFIG = dict(lr=1e-3, num_envs=64, num_steps=128, total_timesteps=1_000_000, update_epochs=4,
@@ -48,8 +50,6 @@ def evaluate(env, params, act, key, n_episodes: int, n_steps: int):
 
 def exact_policy_act(env, params, style="overtaking"):
     """``act(obs, state)`` of the exact solution's greedy policy (mdp.solve) indexed by the full state."""
-    from jaxdrive import mdp
-
     pol = jnp.asarray(mdp.solve(style, n_lanes=env.n_lanes).policy.reshape(-1))
     return lambda obs, st: pol[env.state_index(st, params)]
 
@@ -60,8 +60,6 @@ def ppo_act(net_params):
 
 def train_grid(seed=0, quick=False, n_eval=256, config=None, style="overtaking", n_lanes=5):
     """PPO on GridEnv → dict with the learning curve and the PPO vs exact-policy evaluation returns."""
-    from jaxdrive.env import GridEnv
-
     env = GridEnv(n_lanes)
     params = env.make_params(style=style)
     cfg = config or (QUICK_GRID_CONFIG if quick else GRID_CONFIG)
@@ -86,8 +84,6 @@ def train_grid(seed=0, quick=False, n_eval=256, config=None, style="overtaking",
 
 def train_sim(seed=0, scenario="sparse", n_vehicles=4, config=None):
     """A short PPO run on SimEnv (the same algorithm, unchanged) → dict with its learning curve."""
-    from jaxdrive.env import SimEnv
-
     env = SimEnv(scenario, n_vehicles=n_vehicles)
     params = env.make_params(max_steps=8)
     cfg = config or SIM_CONFIG
@@ -101,12 +97,10 @@ def train_sim(seed=0, scenario="sparse", n_vehicles=4, config=None):
 
 def demo_step(out_dir: Path, quick: bool) -> dict:
     """Demo step: PPO on GridEnv vs the exact policy → ``ppo_curve.png`` + ``ppo.json`` in ``out_dir``."""
-    from jaxdrive import files
-
     out_dir = files.check_output_path("out_dir", out_dir, kind="dir")
     res = train_grid(quick=quick)
     res.pop("net_params")
-    import matplotlib
+    import matplotlib  # slow to import: only for the figure
 
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
