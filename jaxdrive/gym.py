@@ -22,6 +22,7 @@ the same static configuration does not compile again (params are traced argument
 from __future__ import annotations
 
 import os
+from concurrent.futures import ThreadPoolExecutor
 from types import SimpleNamespace
 
 try:
@@ -32,11 +33,14 @@ try:
 except ImportError as e:  # pragma: no cover - exercised only without gymnasium
     raise ImportError("jaxdrive.gym needs gymnasium: pip install 'jaxdrive[gym]'") from e
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jaxdrive import xla_options
 from jaxdrive.cache import enable_compilation_cache
-from jaxdrive.errors import ParameterError
+from jaxdrive.env import GridEnv, SimEnv
+from jaxdrive.errors import ParameterError, check_int
 
 _COMPILED: dict = {}
 
@@ -55,9 +59,6 @@ def compiled(env) -> SimpleNamespace:
     key = env.static_key()
     if key in _COMPILED:
         return _COMPILED[key]
-    import jax
-    import jax.numpy as jnp
-
     def reset(k, params):
         k, sub = jax.random.split(k)
         obs, st = env.reset_env(sub, params)
@@ -103,8 +104,6 @@ class StagedStep:
     instead of one program of all three (first step 4.5-6.6 s -> 3.4-4.0 s in alternating runs on 2 cores)."""
 
     def __init__(self, stages, jit_kwargs):
-        import jax
-
         def first(k, st, action, params):
             k, sub = jax.random.split(k)
             return k, stages[0](sub, st, action, params)
@@ -120,8 +119,6 @@ class StagedStep:
         first call. Later calls with other shapes compile as any jitted function does."""
         if self._done:
             return
-        from concurrent.futures import ThreadPoolExecutor
-
         traced, carry = [], None
         for i, f in enumerate(self.stages):  # tracing (Python, under the GIL) in turn: each gives the next's input
             traced.append(f.trace(k, st, action, params) if i == 0 else f.trace(carry, params))
@@ -163,8 +160,6 @@ def check_action(action, n: int) -> np.int32:
 
 
 def _seed_key(seed):
-    import jax
-
     return jax.random.PRNGKey(int(seed))
 
 
@@ -182,7 +177,7 @@ class _Render:
         self._fig = None
 
     def _show(self, img):
-        import matplotlib.pyplot as plt
+        import matplotlib.pyplot as plt  # slow to import: only for render_mode='human'
 
         if self._fig is None:
             plt.ion()
@@ -196,7 +191,7 @@ class _Render:
 
     def _close_render(self):
         if self._fig is not None:
-            import matplotlib.pyplot as plt
+            import matplotlib.pyplot as plt  # slow to import: only for render_mode='human'
 
             plt.close(self._fig)
             self._fig = None
@@ -208,8 +203,6 @@ class JaxdriveEnv(_Render, gymnasium.Env):
     metadata = {"render_modes": render_modes(), "render_fps": 4}
 
     def __init__(self, env=None, params=None, render_mode=None):
-        from jaxdrive.env import GridEnv
-
         self.env = env if env is not None else GridEnv()
         self.params = params if params is not None else self.env.default_params
         self._init_render(render_mode)
@@ -259,8 +252,6 @@ class JaxdriveEnv(_Render, gymnasium.Env):
 
 
 def jax_get(tree):
-    import jax
-
     return jax.device_get(tree)
 
 
@@ -270,9 +261,6 @@ class JaxdriveVectorEnv(_Render, VectorEnv):
     metadata = {"render_modes": render_modes(), "render_fps": 4, "autoreset_mode": AutoresetMode.NEXT_STEP}
 
     def __init__(self, env=None, params=None, num_envs: int = 1, render_mode=None):
-        from jaxdrive.env import GridEnv
-        from jaxdrive.errors import check_int
-
         self.env = env if env is not None else GridEnv()
         self.params = params if params is not None else self.env.default_params
         self.num_envs = check_int("num_envs", num_envs, 1, 2**24)
@@ -287,9 +275,6 @@ class JaxdriveVectorEnv(_Render, VectorEnv):
         self._autoreset = np.zeros(self.num_envs, bool)
 
     def reset(self, *, seed=None, options=None):
-        import jax
-        import jax.numpy as jnp
-
         super().reset(seed=seed)
         if seed is None:
             seeds = self.np_random.integers(2**31, size=self.num_envs).tolist() if self._keys is None else None
@@ -315,8 +300,6 @@ class JaxdriveVectorEnv(_Render, VectorEnv):
         return np.asarray(obs, np.float32), {}
 
     def step(self, actions):
-        import jax.numpy as jnp
-
         if self._state is None:
             raise RuntimeError("call reset() before step()")
         a = np.asarray(actions)
@@ -335,8 +318,6 @@ class JaxdriveVectorEnv(_Render, VectorEnv):
     def render(self):
         if self.render_mode is None or self._state is None:
             return None
-        import jax
-
         st0 = jax.tree.map(lambda x: x[0], self._state)
         img = self.env.render_rgb(st0, self.params)
         return self._show(img) if self.render_mode == "human" else (img,)
@@ -363,8 +344,6 @@ def _split_config(config, kwargs, env_keys, param_keys):
 
 def grid_env(config=None, **kwargs):
     """(GridEnv, params) from a highway-env-style ``config`` dict and/or keyword arguments."""
-    from jaxdrive.env import GridEnv
-
     ek, pk = _split_config(config, kwargs, GRID_ENV_KEYS, GRID_PARAM_KEYS)
     enable_compilation_cache()  # see the constructors below
     env = GridEnv(**ek)
@@ -373,8 +352,6 @@ def grid_env(config=None, **kwargs):
 
 def highway_env(config=None, **kwargs):
     """(SimEnv, params) from a ``config`` dict and/or keyword arguments (scenario, n_vehicles, n_lanes, …)."""
-    from jaxdrive.env import SimEnv
-
     ek, pk = _split_config(config, kwargs, HIGHWAY_ENV_KEYS, HIGHWAY_PARAM_KEYS)
     enable_compilation_cache()  # see the constructors below
     env = SimEnv(**ek)
