@@ -1,7 +1,8 @@
 """`jaxdrive` command line: one subcommand per workflow, each in its own module under jaxdrive.commands.
 
 A command module defines ``HELP`` (one line), ``add_arguments(parser)`` and ``run(args) -> int``;
-heavy imports (jax, kernels) happen inside ``run`` so ``--help`` is instant.
+``build_parser`` imports the command modules by name (COMMANDS), so a command whose module is not installed
+is left out of the parser.
 """
 
 from __future__ import annotations
@@ -9,8 +10,10 @@ from __future__ import annotations
 import argparse
 import errno
 import importlib
+import os
 import sys
 
+from jaxdrive import __version__
 from jaxdrive.cache import enable_compilation_cache  # noqa: F401  (re-exported: cli.enable_compilation_cache)
 from jaxdrive.errors import ParameterError, UsageError
 
@@ -32,8 +35,6 @@ def build_parser() -> argparse.ArgumentParser:
         prog="jaxdrive",
         description="JAX-accelerated highway traffic: planning, control, Q-learning and simulation.",
     )
-    from jaxdrive import __version__
-
     p.add_argument("--version", action="version", version=f"jaxdrive {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     for name, modname in COMMANDS.items():
@@ -56,8 +57,6 @@ EXIT_IO = 74  # EX_IOERR (sysexits.h): standard output could not be written (e.g
 def _detach_stdout():
     """Point fd 1 at /dev/null so the interpreter's final flush cannot fail again (Python docs, 'Note on
     SIGPIPE'); a no-op when stdout is not a real file (pytest capture, StringIO)."""
-    import os
-
     try:
         fd = sys.stdout.fileno()
     except (AttributeError, OSError, ValueError):
