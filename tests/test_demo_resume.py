@@ -9,7 +9,7 @@ import pytest
 from jaxdrive import cli
 
 
-# b"{}" included: workflows.demo.run.read_result takes an empty object as an unfinished step
+# b"{}" included: jaxdrive.workflows.demo.read_result takes an empty object as an unfinished step
 @pytest.mark.parametrize("damage", [b"\x00\xff\x13 not json", b"", b"{}", b'{"W": 4.0, "kappa_max": [0.05'])
 def test_damaged_step_result_is_run_again_naming_the_file(tmp_path, capsys, damage):
     out = tmp_path / "demo"
