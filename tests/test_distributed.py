@@ -157,14 +157,14 @@ runs = {"naive": dict(scenes=1000, chunk=250),
         "halfwidth": dict(rel_halfwidth=0.3, chunk=100, max_scenes=5000)}
 doc = {}
 for mode, kw in runs.items():
-    res = safety.run_campaign(dist, out / mode, runner=safety.SyntheticRunner(0.5), progress=False, report=False,
+    res = safety.run(dist, out / mode, runner=safety.SyntheticRunner(0.5), progress=False, report=False,
                               **kw)
     doc[mode] = {k: res[k] for k in ("scenes", "collisions", "collision_seeds", "collision_probability",
                                      "total_scenes")}
 mtimes = lambda: {str(p): p.stat().st_mtime_ns for p in sorted((out / "naive").rglob("*.parquet"))}
 before = mtimes()
 distributed.barrier("test-resume")
-res = safety.run_campaign(dist, out / "naive", runner=safety.SyntheticRunner(0.5), progress=False, report=False,
+res = safety.run(dist, out / "naive", runner=safety.SyntheticRunner(0.5), progress=False, report=False,
                           resume=True, **runs["naive"])
 doc["resumed"] = {k: res[k] for k in doc["naive"]}
 doc["recomputed"] = before != mtimes()

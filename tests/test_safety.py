@@ -63,7 +63,7 @@ def test_weighted_quantile_matches_numpy():
 def test_naive_campaign_against_the_closed_form(tmp_path):
     tau, pc = 0.5, 0.3
     truth = true_rate(tau, pc)
-    res = safety.run_campaign(synthetic_dist(pc), tmp_path / "n", runner=safety.SyntheticRunner(tau), scenes=20000,
+    res = safety.run(synthetic_dist(pc), tmp_path / "n", runner=safety.SyntheticRunner(tau), scenes=20000,
                               chunk=4000, progress=False, report=False)
     p = res["collision_probability"]
     assert p["method"].startswith("naive") and res["scenes"] == 20000
@@ -93,9 +93,9 @@ def test_naive_campaign_against_the_closed_form(tmp_path):
 def test_importance_estimate_inside_the_naive_interval(tmp_path, seed):
     dist, runner = synthetic_dist(0.3), safety.SyntheticRunner(0.5)
     truth = true_rate(0.5, 0.3)  # ~1e-2
-    naive = safety.run_campaign(dist, tmp_path / "n", runner=runner, scenes=20000, chunk=5000, seed=seed,
+    naive = safety.run(dist, tmp_path / "n", runner=runner, scenes=20000, chunk=5000, seed=seed,
                                 progress=False, report=False)["collision_probability"]
-    imp = safety.run_campaign(dist, tmp_path / "i", runner=runner, scenes=2000, chunk=1000, seed=seed,
+    imp = safety.run(dist, tmp_path / "i", runner=runner, scenes=2000, chunk=1000, seed=seed,
                               method="importance", ce_scenes=500, progress=False, report=False)
     e = imp["collision_probability"]["estimate"]
     assert naive["low"] <= e <= naive["high"]
@@ -136,7 +136,7 @@ def test_rare_event_importance_needs_100x_fewer_scenes(tmp_path):
     tau, pc = 0.09, 0.05
     truth = true_rate(tau, pc)
     assert truth <= 1e-4
-    res = safety.run_campaign(synthetic_dist(pc), tmp_path / "r", runner=safety.SyntheticRunner(tau),
+    res = safety.run(synthetic_dist(pc), tmp_path / "r", runner=safety.SyntheticRunner(tau),
                               rel_halfwidth=0.3, method="importance", chunk=500, ce_scenes=500, progress=False)
     p = res["collision_probability"]
     assert res["rel_halfwidth"] <= 0.3
@@ -163,7 +163,7 @@ class _Boom:
 
 def test_bad_input_fails_before_any_scene(tmp_path):
     d = synthetic_dist(0.3)
-    run = lambda **kw: safety.run_campaign(d, kw.pop("out", tmp_path / "o"), runner=_Boom(), progress=False,
+    run = lambda **kw: safety.run(d, kw.pop("out", tmp_path / "o"), runner=_Boom(), progress=False,
                                            **{"scenes": 10, **kw})
     with pytest.raises(ParameterError, match="'method'"):
         run(method="mcmc")
@@ -179,14 +179,14 @@ def test_bad_input_fails_before_any_scene(tmp_path):
     with pytest.raises(UsageError, match="--out"):
         run(out=tmp_path / "file")
     with pytest.raises(UsageError, match="sampled"):
-        safety.run_campaign(sd.from_dict({"parameters": {"n_tvs": 3}}), tmp_path / "f", runner=_Boom(), scenes=5,
+        safety.run(sd.from_dict({"parameters": {"n_tvs": 3}}), tmp_path / "f", runner=_Boom(), scenes=5,
                             method="importance", progress=False)
     (tmp_path / "q.npy").parent.mkdir(exist_ok=True)
     np.save(tmp_path / "q.npy", np.zeros((3, 320, 4)))
     with pytest.raises(ParameterError, match="'q'"):
-        safety.run_campaign(sd.preset("random-traffic"), tmp_path / "p", policy=tmp_path / "q.npy", scenes=5)
+        safety.run(sd.preset("random-traffic"), tmp_path / "p", policy=tmp_path / "q.npy", scenes=5)
     with pytest.raises(ParameterError, match="'curvature'"):
-        safety.run_campaign(sd.from_dict({"parameters": {"n_tvs": 3, "curvature": 0.001}}), tmp_path / "p", scenes=5)
+        safety.run(sd.from_dict({"parameters": {"n_tvs": 3, "curvature": 0.001}}), tmp_path / "p", scenes=5)
     assert not (tmp_path / "o" / "parts").exists() and not (tmp_path / "p").exists()
 
 
@@ -216,7 +216,7 @@ class Slow(safety.SyntheticRunner):
     def __call__(self, p, s):
         time.sleep(0.15)
         return super().__call__(p, s)
-safety.run_campaign(synthetic_dist(0.3), {out!r}, runner=Slow(0.5), scenes=6000, chunk=300, method="importance",
+safety.run(synthetic_dist(0.3), {out!r}, runner=Slow(0.5), scenes=6000, chunk=300, method="importance",
                     ce_scenes=600, ce_rounds=3, progress=False, report=False, resume=True)
 """
 
@@ -236,16 +236,16 @@ def test_resume_after_sigkill_gives_identical_results(tmp_path):
     kw = dict(runner=safety.SyntheticRunner(0.5), scenes=6000, chunk=300, method="importance", ce_scenes=600,
               ce_rounds=3, progress=False, report=False)
     with pytest.raises(UsageError, match="--resume"):
-        safety.run_campaign(synthetic_dist(0.3), out, **kw)
-    resumed = safety.run_campaign(synthetic_dist(0.3), out, resume=True, **kw)
-    fresh = safety.run_campaign(synthetic_dist(0.3), tmp_path / "fresh", **kw)
+        safety.run(synthetic_dist(0.3), out, **kw)
+    resumed = safety.run(synthetic_dist(0.3), out, resume=True, **kw)
+    fresh = safety.run(synthetic_dist(0.3), tmp_path / "fresh", **kw)
     for r in (resumed, fresh):
         for k in ("wall_seconds", "scene_seconds_per_wall_second"):
             r.pop(k)
     assert resumed == fresh
     assert resumed["scenes"] == 6000 and resumed["collisions"] > 0
     with pytest.raises(UsageError, match="different campaign"):
-        safety.run_campaign(synthetic_dist(0.3), out, resume=True, **{**kw, "scenes": 9000})
+        safety.run(synthetic_dist(0.3), out, resume=True, **{**kw, "scenes": 9000})
 
 
 @pytest.mark.slow
@@ -256,7 +256,7 @@ import resource, sys
 from jaxdrive.workflows import safety
 sys.path.insert(0, {tests!r})
 from test_safety import synthetic_dist
-safety.run_campaign(synthetic_dist(0.3), {out!r}, runner=safety.SyntheticRunner(0.5), scenes={n}, chunk=5000,
+safety.run(synthetic_dist(0.3), {out!r}, runner=safety.SyntheticRunner(0.5), scenes={n}, chunk=5000,
                     progress=False, report=False)
 print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 """
@@ -277,7 +277,7 @@ def test_real_simulator_runner_and_bit_identical_replay(tmp_path):
     from jaxdrive import scenarios, sim
 
     d = sd.preset("random-traffic")
-    res = safety.run_campaign(d, tmp_path / "c", scenes=8, seconds=3, chunk=8, progress=False)
+    res = safety.run(d, tmp_path / "c", scenes=8, seconds=3, chunk=8, progress=False)
     assert res["scenes"] == 8 and res["runner"]["runner"] == "sim"
     # independent path: the same scenes through sim directly
     x = d.sample(0, 0, np.arange(8))

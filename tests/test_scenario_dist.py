@@ -25,7 +25,7 @@ def test_json_and_toml_give_the_same_distribution(tmp_path):
         '[parameters.cutin_gap]\ndist = "loguniform"\nlow = 2\nhigh = 40\n'
         '[parameters.cutin_rel_speed]\ndist = "uniform"\nlow = -10\nhigh = 2\n'
         '[parameters.brake_decel]\ndist = "beta"\nlow = 0.2\nhigh = 1.0\na = 2.0\nb = 5.0\n')
-    a, b = sd.load(tmp_path / "d.json"), sd.load(tmp_path / "d.toml")
+    a, b = sd.load_spec(tmp_path / "d.json"), sd.load_spec(tmp_path / "d.toml")
     assert a.to_json() == b.to_json()
     assert a.marginals["mu"].values == (0.9, 0.6, 0.3)  # presets resolved
     assert a.marginals["n_tvs"].values == tuple(range(3, 10))
@@ -67,14 +67,14 @@ def test_bad_top_level_and_files(tmp_path):
         sd.from_dict({"name": "", "parameters": {"n_tvs": 3}})
     (tmp_path / "bad.json").write_text("{not json")
     with pytest.raises(UsageError, match="not valid JSON"):
-        sd.load(tmp_path / "bad.json")
+        sd.load_spec(tmp_path / "bad.json")
     (tmp_path / "d.yaml").write_text("a: 1")
     with pytest.raises(UsageError, match=".json or .toml"):
-        sd.load(tmp_path / "d.yaml")
+        sd.load_spec(tmp_path / "d.yaml")
     with pytest.raises(UsageError, match="no such file"):
-        sd.load(tmp_path / "missing.json")
+        sd.load_spec(tmp_path / "missing.json")
     with pytest.raises(UsageError):
-        sd.load("")
+        sd.load_spec("")
 
 
 def test_sampling_is_counter_based():

@@ -1,4 +1,4 @@
-"""sim.scenario: per-scene friction, IDM/MOBIL TVs and adversarial events in the continuous simulator,
+"""sim.events / sim.scenario: per-scene friction, IDM/MOBIL TVs and adversarial events in the continuous simulator,
 checked against closed forms (stopping distance v^2 / (2 mu g), IDM free-road speed v0, the requested event
 geometry) and by exhaustive counting (no collisions among IDM/MOBIL TVs)."""
 
@@ -12,7 +12,11 @@ from jaxdrive import road as rd
 from jaxdrive import scenarios, sim
 from jaxdrive.errors import ParameterError
 from jaxdrive.params import GRAVITY
+from jaxdrive.scenarios import runs
+from jaxdrive.scenarios.batch import scenario_values
+from jaxdrive.sim import events
 from jaxdrive.sim import scenario as scen
+from jaxdrive.workflows.safety import preset_rates
 
 N = 4
 
@@ -31,7 +35,7 @@ def _run(setup, entries, batch, seconds, brakes="both", mode="rolling", n=None):
     scenes = jax.tree.map(lambda a: jnp.broadcast_to(a, (n,) + a.shape), scene)
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(n))
     cfg = sim.SimConfig(n_vehicles=N, brakes=brakes, mode=mode, record=True)
-    vals = scen.scenario_values(batch, n, params.tyre)
+    vals = scenario_values(batch, n, params.tyre)
     st, rec = scen.compiled_scenarios(cfg, seconds)(keys, scenes, vals, params, road, q)
     return st, jax.tree.map(np.asarray, rec)
 
@@ -97,20 +101,20 @@ def test_cut_in_geometry_and_free_road_idm():
     assert abs(v[N - 1] - rec.v[0, k - 1, 0] - rel) < 0.3  # vs the HV's speed at firing (it brakes after)
     hv_lane = rd.lane_of(road, jnp.asarray(rec.d[0, k - 1, 0]))  # it cuts into the HV's lane of that moment
     assert abs(rec.d[0, -1, N - 1] - float(rd.lane_center(road, hv_lane))) < 0.3
-    drv = scen.scenario_params(jax.random.PRNGKey(0), scen.scenario_values(batch, 1, params.tyre), N).driver
+    drv = events.scenario_params(jax.random.PRNGKey(0), scenario_values(batch, 1, params.tyre), N).driver
     v0 = float(np.asarray(drv.v0)[1])
     assert abs(rec.v[0, -1, 1] - v0) < 0.02 * v0, (rec.v[0, -1, 1], v0)
 
 
 def test_scenario_values_errors():
     with pytest.raises(ParameterError, match="mu"):
-        scen.scenario_values({"mu": 3.0}, 2)
+        scenario_values({"mu": 3.0}, 2)
     with pytest.raises(ParameterError, match="event"):
-        scen.scenario_values({"event": "meteor"}, 1)
+        scenario_values({"event": "meteor"}, 1)
     with pytest.raises(ParameterError, match="scenario parameters"):
-        scen.scenario_values({"nope": 1.0}, 1)
+        scenario_values({"nope": 1.0}, 1)
     with pytest.raises(ParameterError):
-        scen.scenario_values({"tv_frac_idm": 0.8, "tv_frac_aggressive": 0.5}, 1)
+        scenario_values({"tv_frac_idm": 0.8, "tv_frac_aggressive": 0.5}, 1)
     with pytest.raises(ParameterError, match="brakes"):
         sim.SimConfig(brakes="front")
 
@@ -118,7 +122,7 @@ def test_scenario_values_errors():
 @pytest.mark.slow
 def test_idm_mobil_traffic_1000_scenes_60s_no_collisions():
     # IDM/MOBIL-only TVs (highway-idm preset, random drivers and densities): no collision between TVs
-    st, _, _, _, _ = scen.preset_run("highway-idm", 1024, 60, seed=7, n_vehicles=16)
+    st, _, _, _, _ = runs.preset_run("highway-idm", 1024, 60, seed=7, n_vehicles=16)
     m = jax.tree.map(np.asarray, st.metrics)
     assert int(np.sum(m.collisions - m.hv_collisions)) == 0
 
@@ -126,7 +130,7 @@ def test_idm_mobil_traffic_1000_scenes_60s_no_collisions():
 @pytest.mark.slow
 def test_adversarial_presets_collide_sometimes():
     # the adversarial presets produce HV collisions at a measurable (non-zero) rate
-    rates = [scen.preset_rates(p, 128, 45)["hv_collision_scenes"] for p in ("cut-in", "hard-brake", "jam")]
+    rates = [preset_rates(p, 128, 45)["hv_collision_scenes"] for p in ("cut-in", "hard-brake", "jam")]
     assert sum(rates) > 0, rates
 
 

@@ -116,7 +116,7 @@ def test_replay_reruns_a_campaign_scene_bit_identically(tmp_path, capsys):
     from jaxdrive.scenarios import dist as sd
     from jaxdrive.workflows import safety
 
-    res = safety.run_campaign(sd.preset("random-traffic"), tmp_path / "c", scenes=4, seconds=3, chunk=4,
+    res = safety.run(sd.preset("random-traffic"), tmp_path / "c", scenes=4, seconds=3, chunk=4,
                               progress=False)
     assert res["scenes"] == 4
     seed = int(sd.scene_seed(0, 0, np.arange(4))[2])

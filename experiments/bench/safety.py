@@ -12,25 +12,28 @@ import sys
 import tempfile
 import time
 
+import harness as benchmark
+import jax
 import numpy as np
+
+from jaxdrive import sim
+from jaxdrive.scenarios import dist as sd
+from jaxdrive.workflows import safety
 
 
 def bench_campaign(scenes, seconds, chunk):
     """Full campaign pipeline (sampling, simulator, Parquet parts, statistics), compile excluded by a warm-up."""
-    from jaxdrive.scenarios import dist as sd
-    from jaxdrive.workflows import safety
-
     dist = sd.preset("random-traffic")
     runner = safety.SimRunner(None, dist, seconds, chunk)
     tmp = tempfile.mkdtemp(prefix="bench_safety_")
     try:
         t0 = time.perf_counter()
-        safety.run_campaign(dist, f"{tmp}/warm", runner=runner, scenes=chunk, seconds=seconds, chunk=chunk,
-                            progress=False, report=False)
+        safety.run(dist, f"{tmp}/warm", runner=runner, scenes=chunk, seconds=seconds, chunk=chunk,
+                   progress=False, report=False)
         compile_s = time.perf_counter() - t0
         t0 = time.perf_counter()
-        res = safety.run_campaign(dist, f"{tmp}/run", runner=runner, scenes=scenes, seconds=seconds, chunk=chunk,
-                                  seed=1, progress=False, report=False)
+        res = safety.run(dist, f"{tmp}/run", runner=runner, scenes=scenes, seconds=seconds, chunk=chunk,
+                         seed=1, progress=False, report=False)
         wall = time.perf_counter() - t0
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -40,12 +43,6 @@ def bench_campaign(scenes, seconds, chunk):
 
 def bench_sim(scenes, seconds, chunk):
     """The same scenes through one compiled sim call per chunk (no sampling, Parquet or statistics)."""
-    import jax
-
-    from jaxdrive import sim
-    from jaxdrive.scenarios import dist as sd
-    from jaxdrive.workflows import safety
-
     dist = sd.preset("random-traffic")
     runner = safety.SimRunner(None, dist, seconds, chunk)
     f = sim.compiled(runner.cfg, seconds, True, min(chunk, sim.CHUNK))
@@ -92,8 +89,6 @@ def bench_highway_env(scenes, seconds, budget_s):
 
 
 def main(argv=None):
-    import harness as benchmark
-
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--quick", action="store_true")

@@ -19,18 +19,18 @@ import subprocess
 import sys
 import time
 
+import harness as benchmark
+import jax
+import jax.numpy as jnp
 import numpy as np
+
+from jaxdrive import scenarios, sim
+from jaxdrive.scenarios import dist as sd
 
 SHARD_DEVICES = 2
 
 
 def bench_jax(batch, seconds, mode="rolling", dt=None, integrator="rk4", n_vehicles=16, sharded=False, threads=None):
-    import harness as benchmark
-    import jax
-    import jax.numpy as jnp
-
-    from jaxdrive import scenarios, sim
-
     sc = scenarios.get("dense", n_vehicles=n_vehicles)
     q = sim.overtaking_q(sc.road.n_lanes)
     cfg = sim.SimConfig(n_vehicles=n_vehicles, dt=dt, mode=mode, integrator=integrator)
@@ -53,21 +53,13 @@ def bench_jax(batch, seconds, mode="rolling", dt=None, integrator="rk4", n_vehic
 
 def bench_scenario(batch, seconds, mode="rolling", n_vehicles=16):
     """sim.scenario path: the highway-idm preset (IDM/MOBIL TVs, per-scene drivers and density)."""
-    import harness as benchmark
-    import jax
-
-    from jaxdrive import scenarios, sim
-    from jaxdrive.scenarios import dist as sd
-    from jaxdrive.sim import scenario as scen
-
-    d = sd.preset("highway-idm")
-    dist = sd.ScenarioDist(d.marginals, d.name, d.description, d.road, n_vehicles)
+    dist = sd.preset("highway-idm").with_vehicles(n_vehicles)
     sc = scenarios.get(dist.road, n_vehicles=n_vehicles)
     cfg = sim.SimConfig(n_vehicles=n_vehicles, mode=mode, brakes="both")
     keys = jax.vmap(jax.random.PRNGKey)(jax.numpy.arange(batch))
-    scenes, values = scen.dist_batch(dist, keys, np.arange(batch), 0, sc)
+    scenes, values = scenarios.dist_batch(dist, keys, np.arange(batch), 0, sc)
     q = sim.overtaking_q(sc.road.n_lanes)
-    f = scen.compiled_scenarios(cfg, seconds)
+    f = sim.compiled_scenarios(cfg, seconds)
     t0 = time.perf_counter()
     c = f.precompile(keys, scenes, values, sc.params, sc.road, q)
     compile_s = time.perf_counter() - t0
@@ -118,8 +110,6 @@ def _sharded_child(runs):
 
 
 def main(argv=None):
-    import harness as benchmark
-
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--quick", action="store_true")

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
-from jaxdrive import distributed
+import json
+import sys
+
+from jaxdrive import distributed, scenarios
+from jaxdrive.workflows import safety
 
 HELP = "safety campaign: collision probability and rates with 95% intervals, naive or importance sampling"
 
@@ -33,24 +37,15 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    import json
-    import sys
-
-    from jaxdrive import files
-    from jaxdrive.scenarios import dist as sd
-
     distributed.check_args(args)
-
-    dist = sd.load(args.scenario_dist) if args.scenario_dist is not None else sd.preset(args.scenario)
-    files.check_output_path("--out", args.out, kind="dir")
-    from jaxdrive.workflows.safety import run_campaign
-
+    dist = scenarios.load_spec(args.scenario_dist) if args.scenario_dist is not None else \
+        scenarios.preset(args.scenario)
     scenes = args.scenes if args.scenes is not None or args.rel_halfwidth is not None else 1024
     distributed.initialize(args)
-    res = run_campaign(dist, args.out, policy=args.policy, scenes=scenes, rel_halfwidth=args.rel_halfwidth,
-                       seconds=args.seconds, method=args.method, seed=args.seed, resume=args.resume,
-                       chunk=args.chunk, max_scenes=args.max_scenes, ce_rounds=args.ce_rounds,
-                       ce_scenes=args.ce_scenes, progress=True)
+    res = safety.run(dist, args.out, policy=args.policy, scenes=scenes, rel_halfwidth=args.rel_halfwidth,
+                     seconds=args.seconds, method=args.method, seed=args.seed, resume=args.resume,
+                     chunk=args.chunk, max_scenes=args.max_scenes, ce_rounds=args.ce_rounds,
+                     ce_scenes=args.ce_scenes, progress=True)
     if not distributed.is_writer():  # process 0 reports
         return 0
     p = res["collision_probability"]

@@ -11,15 +11,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import jax
 import numpy as np
+
+from jaxdrive import files, render, scenarios, sim
 
 
 def run_scenario(name, seconds=None, record=True, seed=0):
     """One named scenario, one scene: (Scenario, final SimState, records)."""
-    import jax
-
-    from jaxdrive import scenarios, sim
-
     sc = scenarios.get(name)
     secs = int(round(seconds or sc.seconds))
     q = sim.overtaking_q(sc.road.n_lanes)
@@ -31,10 +30,6 @@ def run_scenario(name, seconds=None, record=True, seed=0):
 
 def demo_step(out_dir="out/fig14", quick=False) -> dict:
     """Both Figure 14 rows: frame strips, GIFs (full mode) and metrics into out_dir; returns the numbers."""
-    import jax
-
-    from jaxdrive import files, render, sim
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     results = {"vehicle_model": "rolling-wheel single-track + Pacejka lateral tyres, RK4, dt = 0.01 s",

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from jaxdrive import road as rd
 from jaxdrive import sim
 from jaxdrive.errors import ParameterError, check_int, check_range
+from jaxdrive.scenarios.batch import default_n_tvs
 
 NAMES = ("fig14-overtake", "fig14-brake", "dense", "sparse", "dense-curvy")
 
@@ -65,7 +66,7 @@ def get(name: str, n_vehicles: int = 16, seconds: float | None = None) -> Scenar
     curvy = name == "dense-curvy"
     road = rd.highway(4000.0, pattern="mixed" if curvy else "straight", n_lanes=5)
     params = sim.make_params(road.lane_width)
-    n_tvs = n - 1 if name.startswith("dense") else max(1, (n - 1) // 3)
+    n_tvs = default_n_tvs(name, n)
     scene = lambda key: sim.random_scene(key, n, params, road, n_tvs=n_tvs)
     desc = {"dense": "random dense traffic on a straight 5-lane highway, TVs enter and leave",
             "sparse": "random sparse traffic on a straight 5-lane highway",

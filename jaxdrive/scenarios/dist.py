@@ -16,6 +16,7 @@ refuses anything else with an error naming the parameter (flip an entry when the
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,11 +24,11 @@ from pathlib import Path
 import numpy as np
 
 from jaxdrive.errors import ParameterError, UsageError
-from jaxdrive.params import ROAD_FRICTION
+from jaxdrive.files import read_spec_object
+from jaxdrive.params import ROAD_FRICTION, ROAD_MU_RANGE
+from jaxdrive.sim.events import EVENTS
 
-G = 9.81
 MU_PRESETS = ROAD_FRICTION  # one table of road-friction presets (jaxdrive.params)
-EVENTS = ("none", "cut_in", "hard_brake", "jam_tail")
 ROADS = ("dense", "sparse", "dense-curvy")  # jaxdrive.scenarios with random traffic
 N_LANES = 5  # every road in ROADS
 SPAN_KM = 0.28  # length of the random_scene placement window (sim.random_scene span = (-120, 160) m)
@@ -48,7 +49,7 @@ class Param:
 SCHEMA: dict[str, Param] = {p.name: p for p in (
     Param("density", "real", "veh/km/lane", 1.0, 150.0, description="initial traffic density"),
     Param("n_tvs", "int", "vehicles", 0, 63, description="number of target vehicles in the scene"),
-    Param("mu", "real", "-", 0.05, 1.2,
+    Param("mu", "real", "-", *ROAD_MU_RANGE,
           description="road friction coefficient (presets dry 0.9, wet 0.6, snow 0.2, ice 0.1)"),
     Param("curvature", "real", "1/m", -0.01, 0.01, description="road curvature (+ left)"),
     Param("tv_frac_idm", "real", "-", 0.0, 1.0, description="fraction of TVs driven by IDM/MOBIL"),
@@ -74,7 +75,7 @@ SCHEMA: dict[str, Param] = {p.name: p for p in (
 
 # What the simulator honours per scene today: True, or the single value it implements (a parameter fixed
 # at that value is accepted, anything else refused). Flip entries as the simulator gains them.
-SIM_SUPPORT: dict[str, object] = {k: True for k in SCHEMA}  # jaxdrive.sim.scenario
+SIM_SUPPORT: dict[str, object] = {k: True for k in SCHEMA}  # jaxdrive.sim.events
 SIM_SUPPORT["curvature"] = False  # the road's curvature profile is fixed per run (jaxdrive.scenarios)
 
 DISTS = ("fixed", "uniform", "loguniform", "categorical", "beta")
@@ -167,7 +168,7 @@ class Marginal:
 
     def ppf(self, u):
         """Inverse CDF at u in (0, 1): values (categoricals: the category values)."""
-        from scipy import stats
+        from scipy import stats  # slow to import: only when a Beta marginal is sampled
 
         if self.dist == "fixed":
             return np.full(np.shape(u), self.value, dtype=object if isinstance(self.value, str) else np.float64)
@@ -190,7 +191,7 @@ class Marginal:
 
     def log_prob(self, x) -> np.ndarray:
         """Log-density (continuous, per unit of the parameter) or log-probability (categorical)."""
-        from scipy import stats
+        from scipy import stats  # slow to import: only for densities
 
         if self.dist == "fixed":
             return np.zeros(np.shape(x))
@@ -211,7 +212,7 @@ class Marginal:
         if self.dist == "categorical":
             p = np.asarray(self.probs, float)
             return self.codes(x), [str(v) for v in self.values], p / p.sum()
-        from scipy import stats
+        from scipy import stats  # slow to import: only for strata
 
         z = self.unit(x)
         cdf = z if self.dist != "beta" else stats.beta.cdf(z, self.a, self.b)
@@ -350,9 +351,14 @@ class ScenarioDist:
         return lp
 
     def replace(self, **marginals) -> ScenarioDist:
+        """The distribution with the named parameters' marginals replaced."""
         m = dict(self.marginals)
         m.update(marginals)
         return ScenarioDist(m, self.name, self.description, self.road, self.n_vehicles)
+
+    def with_vehicles(self, n_vehicles: int) -> ScenarioDist:
+        """The same distribution on ``n_vehicles`` slots per scene (HV + TVs)."""
+        return dataclasses.replace(self, n_vehicles=int(n_vehicles))
 
 
 def _typed(name, x):
@@ -407,10 +413,8 @@ def _upper(m: Marginal) -> float:
     return m.high
 
 
-def load(path) -> ScenarioDist:
+def load_spec(path) -> ScenarioDist:
     """Read a .json or .toml scenario distribution."""
-    from jaxdrive.files import read_spec_object
-
     d = read_spec_object(path, "--scenario-dist", "scenario distribution")
     try:
         return from_dict(d, str(path))
@@ -430,7 +434,7 @@ def preset(name: str) -> ScenarioDist:
     names = preset_names()
     if name not in names:
         raise ParameterError("scenario", f"one of {', '.join(names)}", name)
-    return load(PRESET_DIR / f"{name}.json")
+    return load_spec(PRESET_DIR / f"{name}.json")
 
 
 def check_supported(dist: ScenarioDist, support: dict | None = None) -> None:

@@ -12,6 +12,9 @@ A package of small modules, each composing the kernels:
 - ``physics``: one block of control + vehicle steps (kernels.control, kernels.vehicle)
 - ``metrics``: collisions (kernels.geometry SAT), gaps, TTC, onsets; ``summarize``
 - ``rollout``: lax.scan over blocks and decisions, ``step_with_action``, batching, chunking, sharding
+- ``events``: the traced per-scene scenario hooks (friction, IDM + MOBIL TVs, adversarial events, EventLog)
+- ``scenario``: scenes run under their scenario values (``compiled_scenarios``), ``summarize_events``
+- ``policy``: the exact overtaking Q (``overtaking_q``) and Q-table checks (``check_q``, ``load_q``)
 
 Time structure: a *decision* every ``decision_period`` (1 s), then *blocks* of ``block_period`` (0.1 s:
 leaders, collisions and metrics) of *physics steps* of ``dt``. Vehicle model ``mode="rolling"`` (default,
@@ -23,13 +26,6 @@ functions on the simulation path are lane-independent: kernels.tire.atan, contro
 
 from __future__ import annotations
 
-import functools
-
-import jax.numpy as jnp
-import numpy as np
-
-from jaxdrive.errors import ParameterError
-from jaxdrive.kernels import traffic
 from jaxdrive.kernels.geometry import box_corners, leaders, sat_overlap  # noqa: F401
 from jaxdrive.kernels.traffic import ACCELERATE, BRAKE, LEFT, MAINTAIN, RIGHT  # noqa: F401
 from jaxdrive.sim.config import DT_DEFAULT, DT_MAX, HV, SimConfig, SimParams, check_dt, default_dt, stack_params  # noqa: F401
@@ -47,7 +43,9 @@ from jaxdrive.sim.design import (  # noqa: F401
     make_params,
     vehicle_types,
 )
+from jaxdrive.sim.events import EVENTS, EventLog, ScenarioParams, ScenarioValues  # noqa: F401
 from jaxdrive.sim.metrics import summarize  # noqa: F401
+from jaxdrive.sim.policy import check_q, load_q, overtaking_q  # noqa: F401
 from jaxdrive.sim.rollout import (  # noqa: F401
     CHUNK,
     block,
@@ -60,29 +58,6 @@ from jaxdrive.sim.rollout import (  # noqa: F401
     simulate_batch,
     step_with_action,
 )
+from jaxdrive.sim.scenario import compiled_scenarios, simulate_scenario, summarize_events  # noqa: F401
 from jaxdrive.sim.scenes import fixed_scene, random_scene, spawn_clear  # noqa: F401
 from jaxdrive.sim.state import Metrics, Record, Scene, SimState, init_state  # noqa: F401
-
-
-@functools.lru_cache(maxsize=8)
-def _overtaking_q_np(n_lanes: int):
-    from jaxdrive import mdp
-
-    return np.asarray(mdp.solve("overtaking", n_lanes=n_lanes).q, np.float32)
-
-
-def overtaking_q(n_lanes: int = 5):
-    """Exact optimal Q (3, 320, 5) of the overtaking weights w1 (jaxdrive.mdp.solve), float32."""
-    if isinstance(n_lanes, bool) or int(n_lanes) != n_lanes or not 2 <= int(n_lanes) <= 6:
-        raise ParameterError("n_lanes", "an integer in [2, 6] (MDP window)", n_lanes)
-    return jnp.asarray(_overtaking_q_np(int(n_lanes)))
-
-
-def check_q(q):
-    """Validate a Q table: shape (3, 320, 5), finite; returned as float32."""
-    a = np.asarray(q)
-    if a.shape != (3, traffic.N_STATES, traffic.N_ACTIONS):
-        raise ParameterError("policy Q", f"an array of shape (3, {traffic.N_STATES}, 5)", a.shape)
-    if not np.issubdtype(a.dtype, np.number) or not np.all(np.isfinite(a)):
-        raise ParameterError("policy Q", "finite numbers", "non-finite entries")
-    return jnp.asarray(a, jnp.float32)

@@ -12,6 +12,7 @@ import dataclasses
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jaxdrive.errors import ParameterError, check_finite, check_int, check_range
@@ -213,8 +214,6 @@ class SimParams:
 
 def stack_params(params_list) -> SimParams:
     """Per-scene SimParams stacked along a leading axis (all built with the same table sizes)."""
-    import jax.numpy as jnp
-
     if not params_list:
         raise ParameterError("params_list", "a non-empty list of SimParams", params_list)
     return jax.tree.map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *params_list)

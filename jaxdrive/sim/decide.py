@@ -25,11 +25,11 @@ from jaxdrive.kernels import cells, traffic
 from jaxdrive.kernels import control as ctl
 from jaxdrive.kernels import vehicle as veh
 from jaxdrive.kernels.traffic import ACCELERATE, BRAKE, LEFT, MAINTAIN, RIGHT
-from jaxdrive.sim import scenario as scen
+from jaxdrive.sim import events
 from jaxdrive.sim.config import HV, SimConfig, SimParams
 from jaxdrive.sim.physics import headways
 from jaxdrive.sim.scenes import draw_lane, draw_type, spawn_clear
-from jaxdrive.sim.state import SimState, vehicle_state
+from jaxdrive.sim.state import SimState, lane_sets, vehicle_state
 
 
 @functools.partial(jax.jit, static_argnames="n_lanes")  # traced once, not per view (decide takes two a vehicle)
@@ -59,11 +59,6 @@ def safe_actions(b, lane, n_lanes):
     """(5,) bool: actions the 8 neighbour bits allow (the MDP's accident rule, kernels.traffic.unsafe)."""
     fam = traffic.family(lane, n_lanes)
     return ~jax.vmap(lambda a: traffic.unsafe(b, fam, a))(jnp.arange(traffic.N_ACTIONS))
-
-
-def lane_sets(lane, target, lane_measured):
-    """(N, 3) lanes a vehicle occupies: origin, target and the lane its CG is in."""
-    return jnp.stack([lane, target, lane_measured], axis=-1)
 
 
 def hv_view(state: SimState, params: SimParams, road: rd.Road):
@@ -145,9 +140,9 @@ def decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimCo
         w = jnp.where(params.tv_random > 0.5, w, jnp.eye(traffic.N_ACTIONS)[MAINTAIN])
         a_tv = jax.random.categorical(k_act, jnp.log(jnp.maximum(w, 1e-30)))
         a_tv = jnp.where(safe[a_tv], a_tv, MAINTAIN)
-        if params.scenario is not None:  # IDM + MOBIL TVs (sim.scenario)
-            a_tv = scen.tv_action(i, a_tv, safe, c["s"], c["v"], c["length"], c["lanes"], c["valid"], lane_i,
-                                     n_lanes, params)
+        if params.scenario is not None:  # IDM + MOBIL TVs (sim.events)
+            a_tv = events.tv_action(i, a_tv, safe, c["s"], c["v"], c["length"], c["lanes"], c["valid"], lane_i,
+                                       n_lanes, params)
         a_raw = jnp.where(i == HV, a_hv, a_tv)
         ok = safe[a_raw] & (a_raw >= 0) & (a_raw < traffic.N_ACTIONS)  # an invalid action counts as unsafe
         a = jnp.where(ok, a_raw, MAINTAIN)
@@ -163,7 +158,7 @@ def decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimCo
         hold = jnp.where((i != HV) & (a == MAINTAIN), params.tv_maintain_hold, params.hv_hold)
         hold = jnp.where(a == BRAKE, params.brake_hold, hold)
         tgt = lane_i + jnp.where(a == LEFT, -1, jnp.where(a == RIGHT, 1, 0))
-        lc_k = scen.path_index(vi, params) if params.scenario is None else scen.tv_path_index(i, vi, params)
+        lc_k = events.path_index(vi, params) if params.scenario is None else events.tv_path_index(i, vi, params)
         upd = lambda name, val: c[name].at[i].set(jnp.where(decide_i, val, c[name][i]))
         c["maneuver"] = upd("maneuver", a)
         c["v_set"] = upd("v_set", v_set)

@@ -12,11 +12,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxdrive import tracking
 from jaxdrive.controller import ControllerFile, load_controller
-from jaxdrive.errors import ParameterError
-from jaxdrive.kernels import traffic
+from jaxdrive.errors import ParameterError, check_range
+from jaxdrive.kernels import bezier, traffic
 from jaxdrive.params import ControllerParams, TyreParams, VehicleParams, pytree_dataclass
-from jaxdrive.sim.config import SimParams
+from jaxdrive.sim.config import SIM_RANGES, SimParams
 
 SEDAN, TRUCK, MOTORCYCLE = range(3)
 TYPE_NAMES = ("sedan", "truck", "motorcycle")
@@ -85,8 +86,6 @@ def _type_vehicle(table, k) -> VehicleParams:
 def _gain_tables(type_key, ctrl_key, cf_key=None):
     """ORT gain schedules (G, H) per type over GAIN_SPEEDS (cached): tracking.design_gains, or with ``cf_key`` a
     tuned controller file's G(V) (interpolated, clamped) with H of eq. (33) per type, each G checked Hurwitz."""
-    from jaxdrive import tracking
-
     table = dict(type_key)
     ctrl = ControllerParams(**dict(ctrl_key))
     Gs, Hs = [], []
@@ -120,8 +119,6 @@ def _gain_tables(type_key, ctrl_key, cf_key=None):
 def _path_tables(lane_width):
     """Algorithm-2 lane changes for every LC_KAPPAS, resampled uniformly in the longitudinal coordinate:
     (n_k, LC_SAMPLES, 3) lateral offset / heading / curvature and (n_k,) lengths."""
-    from jaxdrive.kernels import bezier
-
     kb = jnp.asarray(LC_KAPPAS, jnp.float32)
     plan = lambda k: bezier.lane_change_table(float(lane_width), k, side=1.0, n=LC_DESIGN_SAMPLES, n_lead=1)
     tab = jax.jit(jax.vmap(plan))(kb)
@@ -172,9 +169,6 @@ def make_params(lane_width=4.0, ctrl=None, tyre=None, types=None, type_probs=TYP
     a tuned controller (jaxdrive.controller.load_controller result or its file path) whose G(V) replaces the LQR
     design in the gain tables (H by eq. (33) per type) and whose speed gain replaces ctrl's; any other
     SimParams field by keyword."""
-    from jaxdrive.errors import check_range
-    from jaxdrive.sim.config import SIM_RANGES
-
     lo, hi, unit, _ = SIM_RANGES["lane_width"]
     lane_width = check_range("lane_width", lane_width, lo, hi, lo_open=True)
     cf, cf_key = _controller_key(controller)

@@ -12,7 +12,7 @@ from jaxdrive import road as rd
 from jaxdrive.kernels import control as ctl
 from jaxdrive.kernels import tire
 from jaxdrive.kernels import vehicle as veh
-from jaxdrive.sim import scenario as scen
+from jaxdrive.sim import events
 from jaxdrive.sim.config import HV, SimConfig, SimParams
 from jaxdrive.sim.design import GAIN_SPEEDS
 from jaxdrive.sim.state import SimState
@@ -105,8 +105,8 @@ def physics(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, l
         gap_des = params.standstill_gap + headway * vx
         a_gap = ctl.gap_accel(0.0, vx, gap, pick(vx), pick(acc), gap_des, ctrl)
         a_cmd = jnp.where(has_leader, jnp.minimum(a_spd, a_gap), a_spd)
-        if params.scenario is not None:  # IDM TVs and the event vehicle (sim.scenario)
-            a_cmd = scen.accel(a_cmd, vx, pick(vx), gap, has_leader, state.t, state, params)
+        if params.scenario is not None:  # IDM TVs and the event vehicle (sim.events)
+            a_cmd = events.accel(a_cmd, vx, pick(vx), gap, has_leader, state.t, state, params)
         a_sat = ctl.saturate_accel(a_cmd, beta, vp, params.tyre, ctrl, cfg.brakes)
         torque = ctl.wheel_torque(a_sat, vp)
         ui = jax.vmap(veh.input_terms)(jnp.stack([delta, torque], -1), vp)

@@ -9,17 +9,19 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh
+from jax.sharding import PartitionSpec as P
 
 from jaxdrive import host_threads, xla_options
 from jaxdrive import road as rd
 from jaxdrive.kernels import geometry
 from jaxdrive.kernels import vehicle as veh
-from jaxdrive.sim import scenario as scen
+from jaxdrive.sim import events
 from jaxdrive.sim.config import SimConfig, SimParams
-from jaxdrive.sim.decide import close_lane_changes, decide, lane_sets
+from jaxdrive.sim.decide import close_lane_changes, decide
 from jaxdrive.sim.metrics import measure
 from jaxdrive.sim.physics import physics
-from jaxdrive.sim.state import Record, Scene, SimState, init_state
+from jaxdrive.sim.state import Record, Scene, SimState, init_state, lane_sets
 
 CHUNK = 512  # scenes per vmapped chunk in batched runs (cache-sized working set; ~10% faster at 4096 on CPU)
 
@@ -32,7 +34,7 @@ def block(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig):
     """One block: (scenario event,) leaders, steps_per_block physics steps, then lane-change closing,
     collisions and metrics."""
     if state.event is not None:
-        state = scen.event_step(state, params, road)
+        state = events.event_step(state, params, road)
     s, d, _ = _frenet(state.x, road)
     leader = geometry.leaders(s, lane_sets(state.lane, state.target, rd.lane_of(road, d)), state.valid)
     state = state._replace(leader=leader)
@@ -131,9 +133,6 @@ def compiled(cfg: SimConfig, n_decisions: int, batched: bool, chunk: int = CHUNK
 def compiled_sharded(cfg: SimConfig, n_decisions: int, chunk: int = CHUNK):
     """jit(shard_map(batched simulate)): scenes split over all local devices (e.g. host CPUs exposed with
     ``XLA_FLAGS=--xla_force_host_platform_device_count=<cores>``); the batch must divide by the device count."""
-    from jax.sharding import Mesh
-    from jax.sharding import PartitionSpec as P
-
     mesh = Mesh(np.asarray(jax.devices()), ("scenes",))
     f = jax.shard_map(simulate_batch(cfg, n_decisions, chunk), mesh=mesh,
                       in_specs=(P("scenes"), P("scenes"), P(), P(), P()), out_specs=P("scenes"), check_vma=False)

@@ -102,6 +102,11 @@ def vehicle_state(v, X, Y, psi, wheel_radius):
     return jnp.stack([v, z, z, v * (1.0 / wheel_radius), X, Y, psi], axis=-1)
 
 
+def lane_sets(lane, target, lane_measured):
+    """(N, 3) lanes a vehicle occupies: origin, target and the lane its CG is in."""
+    return jnp.stack([lane, target, lane_measured], axis=-1)
+
+
 def init_state(scene: Scene, params: SimParams, road: rd.Road) -> SimState:
     """SimState from a Scene: vehicles on their lane centres, heading along the road, rolling wheels."""
     N = scene.s.shape[0]

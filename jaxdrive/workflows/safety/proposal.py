@@ -1,0 +1,90 @@
+"""Cross-entropy importance sampling of a safety campaign (Rubinstein's multilevel method): scene criticality
+scores, the weighted-MLE proposal update in the proposal families (Beta on each continuous parameter's unit
+interval, categorical frequencies) and the CE rounds that fit the proposal the estimate samples from."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from jaxdrive.scenarios.dist import Marginal
+
+
+def default_score(out: dict) -> np.ndarray:
+    """Criticality for CE levels (>= 0 iff collision): -min_gap/10 (finite gaps), 0 on collision."""
+    if "score" in out:
+        return np.asarray(out["score"], np.float64)
+    g = np.asarray(out["min_gap"], np.float64)
+    s = -np.where(np.isfinite(g), g, 1e3) / 10.0
+    return np.where(out["collision"], 0.0, np.minimum(s, -1e-9))
+
+
+
+def fit_proposal(dist, current, params: dict, v: np.ndarray, smoothing: float = 0.7, floor: float = 0.02):
+    """Weighted-MLE update of the product proposal (CE step): Beta (moments) on each continuous parameter's
+    unit interval, categorical frequencies (mixed with ``floor`` of the nominal so no category is lost);
+    ``smoothing`` blends with the current proposal. ``v``: elite weights (nominal / current likelihood ratio)."""
+    v = np.asarray(v, np.float64)
+    if not v.sum() > 0:
+        return current
+    v = v / v.sum()
+    new = {}
+    for name in dist.sampled:
+        nom, cur = dist.marginals[name], current.marginals[name]
+        x = params[name]
+        if nom.dist == "categorical":
+            codes = nom.codes(x)
+            p = np.bincount(codes, weights=v, minlength=len(nom.values))
+            p = smoothing * p + (1 - smoothing) * np.asarray(cur.probs)
+            p = (1 - floor) * p + floor * np.asarray(nom.probs)
+            new[name] = Marginal("categorical", values=nom.values, probs=tuple(float(q) for q in p / p.sum()))
+            continue
+        z = np.clip(nom.unit(x), 1e-6, 1 - 1e-6)
+        m = float((v * z).sum())
+        s2 = max(float((v * (z - m) ** 2).sum()), 1e-6)
+        common = max(m * (1 - m) / s2 - 1, 1e-3)
+        a, b = np.clip(m * common, 0.05, 500.0), np.clip((1 - m) * common, 0.05, 500.0)
+        a0, b0 = (cur.a, cur.b) if cur.dist == "beta" else (1.0, 1.0)
+        a, b = smoothing * a + (1 - smoothing) * a0, smoothing * b + (1 - smoothing) * b0
+        log = nom.log or nom.dist == "loguniform"
+        new[name] = Marginal("beta", low=nom.low, high=nom.high, a=float(a), b=float(b), log=log)
+    return current.replace(**new)
+
+
+def proposal_as_nominal(dist):
+    """The nominal distribution written in proposal families (uniform -> Beta(1, 1), log-uniform -> log Beta(1, 1))."""
+    m = {k: (Marginal("beta", low=v.low, high=v.high, log=v.dist == "loguniform" or v.log, a=v.a, b=v.b)
+             if v.dist in ("uniform", "loguniform") else v) for k, v in dist.marginals.items()}
+    return dist.replace(**m)
+
+
+def cross_entropy(dist, store, ce: dict):
+    """Multilevel CE (Rubinstein): rounds of ce['scenes'] scenes (stream r, through ``store.get``); levels =
+    (1 - rho) score quantiles capped at 0. Returns (proposal, round log, scenes used, the first round's outcomes:
+    scenes of the nominal distribution, for the nominal exposure)."""
+    proposal = proposal_as_nominal(dist)
+    log, used = [], 0
+    n, chunk = ce["scenes"], store.chunk
+    for r in range(1, ce["rounds"] + 1):
+        parts = [store.get(f"ce{r}", r, proposal if r > 1 else dist, c, min(chunk, n - c * chunk), n)
+                 for c in range(-(-n // chunk))]
+        used += n
+        params = {k: np.concatenate([p[0][k] for p in parts]) for k in dist.names}
+        out = {k: np.concatenate([p[1][k] for p in parts]) for k in parts[0][1]}
+        log_w = np.concatenate([p[2] for p in parts])
+        score = default_score(out)
+        top = np.argsort(-score, kind="stable")[: max(1, int(math.ceil(ce["rho"] * n)))]  # rank-based elites
+        gamma = min(float(score[top[-1]]), 0.0)
+        elite = np.zeros(n, bool)
+        elite[top] = True
+        elite |= score >= gamma if gamma >= 0 else False  # level reached: every failure is elite
+        v = np.where(elite, np.exp(log_w), 0.0)
+        proposal = fit_proposal(dist, proposal, params, v, ce["smoothing"])
+        log.append({"round": r, "scenes": n, "level": gamma, "collisions": int(np.sum(out["collision"])),
+                    "elite": int(elite.sum()), "proposal": proposal.to_json()["parameters"]})
+        if r == 1:
+            nominal_out = out
+        if gamma >= 0:
+            break
+    return proposal, log, used, nominal_out
