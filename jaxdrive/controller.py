@@ -1,6 +1,7 @@
 """The tuned-controller file of ``jaxdrive tune`` (format ``jaxdrive-controller`` version 1): the ORT feedback G(V)
-of eq. (32) on a speed grid, the feedforward H(V) of eq. (33) for the nominal vehicle and the speed gain k2.
-Read by ``jaxdrive track --controller`` and ``jaxdrive simulate --controller``."""
+of eq. (32) on a speed grid, the feedforward H(V) of eq. (33) for the nominal vehicle and the speed gain k2
+(docs/model.md §6). Written by ``write_controller``; read by ``load_controller`` for ``jaxdrive track
+--controller`` and ``jaxdrive simulate --controller``."""
 
 from __future__ import annotations
 
@@ -11,12 +12,14 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdrive import tracking
-from jaxdrive.errors import UsageError
+from jaxdrive import files, tracking
+from jaxdrive.errors import ParameterError, UsageError
 from jaxdrive.kernels import control
 from jaxdrive.params import ControllerParams
 
 CONTROLLER_FORMAT = "jaxdrive-controller"
+CONTROLLER_NOTE = ("ORT feedback G(V) of eq. (32) on a speed grid (linear interpolation, clamped); H(V) of eq. (33) "
+                   "for the nominal vehicle (users recompute H for their vehicle)")
 
 
 class ControllerFile(NamedTuple):
@@ -34,6 +37,18 @@ class ControllerFile(NamedTuple):
         sp = np.asarray(speeds, float)
         G = np.stack([np.interp(sp, self.speeds, self.G[:, i]) for i in range(4)], -1)
         H = np.array([tracking.feedforward(g, v, vehicle, tyre)[0] for g, v in zip(G, sp)])
+        return G, H
+
+    def stable_schedule(self, speeds, vehicle=None, tyre=None, who="the vehicle"):
+        """``schedule`` with every G(V) checked: A + B G of eq. (32) Hurwitz at each speed for ``vehicle``/``tyre``
+        (tracking.check_gain); otherwise ParameterError('controller', ...) naming ``who``, the speed and the file."""
+        G, H = self.schedule(speeds, vehicle, tyre)
+        for g, v in zip(G, np.asarray(speeds, float)):
+            try:
+                tracking.check_gain(g, float(v), vehicle, tyre)
+            except ParameterError as e:
+                raise ParameterError("controller", f"a G(V) that stabilises every vehicle type ({who} at V = "
+                                     f"{v:g} m/s: {e.requirement})", self.path) from None
         return G, H
 
     def gains(self, vehicle=None, tyre=None):
@@ -79,3 +94,25 @@ def load_controller(path) -> ControllerFile:
     if k2 is not None:
         ControllerParams(speed_gain=k2)  # validated (> 0, finite)
     return ControllerFile(sp, G, H, k2, str(p))
+
+
+def controller_document(speeds, G, H, speed_gain, *, parametrisation, lqr_q=None, lqr_r=None,
+                        stability_margin=None) -> dict:
+    """The file's JSON object: format, version, provenance (parametrisation, LQR weights for "lqr"), speeds [K],
+    G [K, 4], H [K], speed_gain and, if given, stability_margin {"speeds", "margin"} of the nominal vehicle."""
+    out = {"format": CONTROLLER_FORMAT, "version": 1, "parametrisation": parametrisation,
+           "speeds": [float(v) for v in np.asarray(speeds)], "G": np.asarray(G, float).tolist(),
+           "H": np.asarray(H, float).tolist(), "speed_gain": float(np.asarray(speed_gain)), "note": CONTROLLER_NOTE}
+    if lqr_q is not None:
+        out["lqr_q"] = np.asarray(lqr_q, float).tolist()
+        out["lqr_r"] = float(lqr_r)
+    if stability_margin is not None:
+        sp, margin = stability_margin
+        out["stability_margin"] = {"speeds": np.asarray(sp, float).tolist(),
+                                   "margin": np.asarray(margin, float).tolist()}
+    return out
+
+
+def write_controller(path, speeds, G, H, speed_gain, **provenance) -> Path:
+    """Write a controller file (``controller_document``'s object as indented JSON, atomically); returns the path."""
+    return files.write_json(path, controller_document(speeds, G, H, speed_gain, **provenance))

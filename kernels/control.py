@@ -264,6 +264,25 @@ def _preview_errors_soa(st, tab, index, preview, window):
 # ------------------------------------------------------------------------------------------ closed loop
 
 
+def ort_control(st, packed, index, gains, v_ref, vehicle, tyre, ctrl, s_star, *, window: int = 16, brakes="rear"):
+    """One controller instant of a lane change: the errors of (31) on the split state ``st`` and a pack_table
+    array, ORT steering (32) clipped to steer_max, and the speed hold (22) saturated (24) by the bounds of (30)
+    (brakes="both": braking bound -mu* g) as the wheel torque of (26).
+
+    s_star: tire.peak_slip(tyre) (or ModelConstants.s_star). Returns (u = [delta, T_R], err = (beta, r, dy, dpsi),
+    e_cg, s, index of the nearest path point)."""
+    err, tan_beta, rho, e, s, j = _preview_errors_soa(st, packed, index, vehicle.preview, window)
+    G, H = gains_at(gains, st[veh.VX])
+    steer = ort_steer(jnp.stack(err), rho, G, H)  # (32)
+    delta = jnp.clip(steer, -ctrl.steer_max, ctrl.steer_max)
+    f_up, f_lo = tire.rear_force_bounds_tan(tan_beta, vehicle, tyre, s_star)  # (30)
+    a_lo = -tire.peak_mu(tyre) * vehicle.gravity if brakes == "both" else f_lo / vehicle.mass
+    lo = jnp.maximum(a_lo, ctrl.accel_min)
+    hi = jnp.minimum(f_up / vehicle.mass, ctrl.accel_max)
+    a = jnp.clip(speed_accel(st[veh.VX], v_ref, ctrl), lo, hi)  # (22), (24)
+    return jnp.stack([delta, wheel_torque(a, vehicle)]), err, e, s, j
+
+
 class Metrics(NamedTuple):
     """Closed-loop lane-change metrics (per vehicle)."""
 
@@ -308,27 +327,14 @@ def lane_change_closed_loop(x0, table, gains, v_ref, vehicle, tyre, ctrl, *, dt,
     vkw = dict(kw, brakes=brakes) if brakes != "rear" else kw
     mc = veh.model_constants(vehicle, tyre, **kw)
     s_star = mc.s_star if mc.s_star is not None else tire.peak_slip(tyre)
-    ls = vehicle.preview
     n_ctrl = n_records * record_every
-    torque_gain = vehicle.wheel_radius * vehicle.mass + vehicle.wheel_inertia / vehicle.wheel_radius  # eq. (26)
 
     packed = pack_table(table)
 
-    def control(st, idx):
-        err, tan_beta, rho, e, s, j = _preview_errors_soa(st, packed, idx, ls, window)
-        G, H = gains_at(gains, st[veh.VX])
-        steer = ort_steer(jnp.stack(err), rho, G, H)  # (32)
-        delta = jnp.clip(steer, -ctrl.steer_max, ctrl.steer_max)
-        f_up, f_lo = tire.rear_force_bounds_tan(tan_beta, vehicle, tyre, s_star)  # (30)
-        a_lo = -tire.peak_mu(tyre) * vehicle.gravity if brakes == "both" else f_lo / vehicle.mass
-        lo = jnp.maximum(a_lo, ctrl.accel_min)
-        hi = jnp.minimum(f_up / vehicle.mass, ctrl.accel_max)
-        a = jnp.clip(speed_accel(st[veh.VX], v_ref, ctrl), lo, hi)  # (22), (24)
-        return jnp.stack([delta, a * torque_gain]), err, e, s, j
-
     def ctrl_step(carry, _):
         st, idx, acc = carry
-        u, err, e, s, j = control(st, idx)
+        u, err, e, s, j = ort_control(st, packed, idx, gains, v_ref, vehicle, tyre, ctrl, s_star, window=window,
+                                      brakes=brakes)
         ui = veh.input_terms(u, vehicle)
         k1 = veh.derivatives(st, ui, mc, vehicle, tyre, **vkw)  # also the lateral acceleration sample
         a_y = k1[veh.VY] + st[veh.VX] * st[veh.R]

@@ -289,6 +289,15 @@ def _cos_sin_small(d):
     return c, sn
 
 
+def _rk4_stage(s, k, h, ui, mc, heading_trig, vehicle, tyre, kw):
+    """Derivatives at the RK4 stage s + h k; heading_trig = (cos, sin) of psi of s, rotated by the small angle
+    h k[psi] for the stage heading."""
+    c0, s0 = heading_trig
+    cd, sd = _cos_sin_small(h * k[PSI])
+    st = tuple(ai + h * ki for ai, ki in zip(s, k))
+    return derivatives(st, ui, mc, vehicle, tyre, heading_trig=(c0 * cd - s0 * sd, s0 * cd + c0 * sd), **kw)
+
+
 def rk4_soa(s, ui, mc, dt, vehicle, tyre, *, mode="full", beyond_peak="literal", load_transfer=True, k1=None,
             brakes="rear"):
     """One RK4 step on the split state (inputs and constants shared by the 4 stages; k1 if already known).
@@ -301,9 +310,7 @@ def rk4_soa(s, ui, mc, dt, vehicle, tyre, *, mode="full", beyond_peak="literal",
     c0, s0 = trig.sincos(s[PSI])
 
     def stage(h, k):
-        cd, sd = _cos_sin_small(h * k[PSI])
-        st = tuple(ai + h * ki for ai, ki in zip(s, k))
-        return derivatives(st, ui, mc, vehicle, tyre, heading_trig=(c0 * cd - s0 * sd, s0 * cd + c0 * sd), **kw)
+        return _rk4_stage(s, k, h, ui, mc, (c0, s0), vehicle, tyre, kw)
 
     k1 = derivatives(s, ui, mc, vehicle, tyre, heading_trig=(c0, s0), **kw) if k1 is None else k1
     k2 = stage(0.5 * dt, k1)
@@ -311,6 +318,35 @@ def rk4_soa(s, ui, mc, dt, vehicle, tyre, *, mode="full", beyond_peak="literal",
     k4 = stage(dt, k3)
     out = tuple(a + (dt / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(s, k1, k2, k3, k4))
     return _stop_clamp(out, ui_cmd, vehicle, mode)
+
+
+def rk4_scan(s, ui, mc, dt, n, vehicle, tyre, *, mode="full", beyond_peak="literal", load_transfer=True,
+             brakes="rear"):
+    """n rk4_soa steps at a held input (zero-order hold) as one lax.scan over the 4 n stages.
+
+    Same arithmetic as n rk4_soa steps (standstill hold and clamp included), but one copy of the model in the
+    compiled graph instead of 4 n: a differentiated closed loop with 2 RK4 steps per controller step compiles and
+    runs about 1.5x faster than with rk4_soa. n is static."""
+    _check(mode, brakes)
+    kw = dict(mode=mode, beyond_peak=beyond_peak, load_transfer=load_transfer, brakes=brakes)
+    dtype = s[0].dtype
+    hs = jnp.tile(jnp.asarray([0.0, 0.5, 0.5, 1.0], dtype) * dt, n)  # stage nodes: k1 at s + 0 k
+    ws = jnp.tile(jnp.asarray([1.0, 2.0, 2.0, 1.0], dtype), n)  # k1 + 2 k2 + 2 k3 + k4, summed in that order
+    last = jnp.tile(jnp.asarray([False, False, False, True]), n)
+
+    def stage(carry, hwl):
+        base, cs, k, acc = carry
+        h, w, end = hwl
+        k = _rk4_stage(base, k, h, _hold_input(base, ui), mc, cs, vehicle, tyre, kw)
+        acc = tuple(a + w * b for a, b in zip(acc, k))
+        out = _stop_clamp(tuple(a + (dt / 6.0) * b for a, b in zip(base, acc)), ui, vehicle, mode)
+        base = tuple(jnp.where(end, o, a) for o, a in zip(out, base))
+        cs = tuple(jnp.where(end, t, c) for t, c in zip(trig.sincos(base[PSI]), cs))
+        acc = tuple(jnp.where(end, 0.0, a) for a in acc)
+        return (base, cs, k, acc), None
+
+    z = tuple(jnp.zeros_like(a) for a in s)
+    return jax.lax.scan(stage, (s, trig.sincos(s[PSI]), z, z), (hs, ws, last))[0][0]
 
 
 def tyre_forces(x, u, vehicle, tyre, *, mode="full", beyond_peak="literal", load_transfer=True,

@@ -1,5 +1,5 @@
-"""Gain tuning (jaxdrive/tune.py, `jaxdrive tune`): Riccati vs SciPy, gradients vs central differences in float64,
-refusal of destabilising starts, exact resume, no retracing, controller files, spec validation."""
+"""Gain tuning (jaxdrive.workflows.tune, `jaxdrive tune`): Riccati vs SciPy, gradients vs central differences in
+float64, refusal of destabilising starts, exact resume, no retracing, controller files, spec validation."""
 
 import dataclasses
 import json
@@ -8,9 +8,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jaxdrive.kernels import riccati
+from jaxdrive.kernels import vehicle as veh
 
 from jaxdrive import tracking
+from jaxdrive.cli import main
+from jaxdrive.controller import load_controller
 from jaxdrive.errors import ParameterError, UsageError
+from jaxdrive.params import TyreParams, VehicleParams
 from jaxdrive.workflows import tune
 
 TINY = {"train": {"n": 2}, "heldout": {"n": 2}, "duration": 1.0, "segment": 10, "table_points": 201,
@@ -20,7 +25,7 @@ TINY = {"train": {"n": 2}, "heldout": {"n": 2}, "duration": 1.0, "segment": 10, 
 def test_care_gain_matches_scipy():
     rng = np.random.default_rng(0)
     with jax.enable_x64(True):
-        gain = jax.jit(tune.lqr_gain_jnp)
+        gain = jax.jit(riccati.lqr_gain_jnp)
         for v in (3.0, 10.0, 22.0, 38.0):
             A, B, _, _ = tracking.lateral_matrices(v)
             for _ in range(3):
@@ -35,7 +40,7 @@ def test_riccati_gradient_matches_central_differences_of_scipy():
     A, B, _, _ = tracking.lateral_matrices(12.0)
     q0, r0, w = np.array([0.3, 0.2, 1.0, 1.5]), 0.7, np.array([0.3, -1.0, 2.0, 0.5])
     with jax.enable_x64(True):
-        f = lambda q, r: jnp.dot(jnp.asarray(w), tune.lqr_gain_jnp(jnp.asarray(A), jnp.asarray(B), jnp.diag(q), r))
+        f = lambda q, r: jnp.dot(jnp.asarray(w), riccati.lqr_gain_jnp(jnp.asarray(A), jnp.asarray(B), jnp.diag(q), r))
         gq, gr = jax.jit(jax.grad(f, argnums=(0, 1)))(jnp.asarray(q0), jnp.asarray(r0))
     fs = lambda q, r: float(w @ tracking.lqr_gain(A, B, np.diag(q), r))  # SciPy, independent of the JAX solve
     h = 1e-6
@@ -43,6 +48,19 @@ def test_riccati_gradient_matches_central_differences_of_scipy():
     np.testing.assert_allclose(gq, fd_q, rtol=1e-5, atol=1e-8)
     np.testing.assert_allclose(gr, (fs(q0, r0 + h) - fs(q0, r0 - h)) / (2 * h), rtol=1e-5)
     assert np.max(np.abs(fd_q)) > 1e-3
+
+
+def test_rk4_scan_is_rk4_soa_steps():
+    vehicle, tyre = VehicleParams(), TyreParams()
+    s = veh.split_state(jnp.array([12.0, 0.3, 0.2, 12.0 / vehicle.wheel_radius, 1.0, -2.0, 0.4]))
+    ui = veh.input_terms(jnp.array([0.05, 150.0]), vehicle)
+    for mode in ("rolling", "full"):
+        mc = veh.model_constants(vehicle, tyre, mode=mode)
+        ref = s
+        for _ in range(3):
+            ref = veh.rk4_soa(ref, ui, mc, 2e-3, vehicle, tyre, mode=mode)
+        got = veh.rk4_scan(s, ui, mc, 2e-3, 3, vehicle, tyre, mode=mode)
+        np.testing.assert_allclose(np.array(got), np.array(ref), rtol=1e-6, atol=1e-6)
 
 
 def _fd_check(parametrisation):
@@ -85,13 +103,11 @@ def test_barrier_is_infinite_past_the_margin_and_zero_far_from_it():
 def test_destabilising_start_is_refused(tmp_path, capsys):
     spec = tune.spec_from_dict({**TINY, "parametrisation": "gain", "init_G": [0.0, 0.0, 0.0, 0.0]})
     with pytest.raises(ParameterError, match="destabilising start"):
-        tune.tune(spec, tmp_path / "a", progress=False)
+        tune.run(spec, tmp_path / "a", progress=False)
     # Hurwitz but inside the margin: -sigma = -3 is more than the default LQR gives at 6 m/s
     spec = tune.spec_from_dict({**TINY, "parametrisation": "schedule", "sigma": 5.0})
     with pytest.raises(ParameterError, match="spectral abscissa"):
-        tune.tune(spec, tmp_path / "b", progress=False)
-    from jaxdrive.cli import main
-
+        tune.run(spec, tmp_path / "b", progress=False)
     p = tmp_path / "s.json"
     p.write_text(json.dumps({"parametrisation": "gain", "init_G": [0, 0, -1, -2]}))
     assert main(["tune", str(p), "--out", str(tmp_path / "c")]) == 2
@@ -99,14 +115,12 @@ def test_destabilising_start_is_refused(tmp_path, capsys):
 
 
 def test_tune_resume_exact_no_retrace_and_controller_file(tmp_path, capsys):
-    from jaxdrive.cli import main
-
     spec = tune.spec_from_dict(TINY)
-    r_full = tune.tune(spec, tmp_path / "full", progress=False, figures=False)
-    tune.tune(spec, tmp_path / "part", steps=2, progress=False, figures=False)
+    r_full = tune.run(spec, tmp_path / "full", progress=False, figures=False)
+    tune.run(spec, tmp_path / "part", steps=2, progress=False, figures=False)
     with pytest.raises(UsageError, match="--resume"):
-        tune.tune(spec, tmp_path / "part", progress=False, figures=False)
-    r_res = tune.tune(spec, tmp_path / "part", resume=True, progress=False, figures=False)
+        tune.run(spec, tmp_path / "part", progress=False, figures=False)
+    r_res = tune.run(spec, tmp_path / "part", resume=True, progress=False, figures=False)
     a = json.loads((tmp_path / "full" / "controller.json").read_text())
     b = json.loads((tmp_path / "part" / "controller.json").read_text())
     assert a["G"] == b["G"] and a["speed_gain"] == b["speed_gain"]  # bit-exact resume
@@ -122,7 +136,7 @@ def test_tune_resume_exact_no_retrace_and_controller_file(tmp_path, capsys):
     # a damaged checkpoint is a clear error naming the file
     (tmp_path / "part" / "checkpoint.npz").write_bytes(b"garbage")
     with pytest.raises(UsageError, match="checkpoint.npz"):
-        tune.tune(spec, tmp_path / "part", resume=True, progress=False, figures=False)
+        tune.run(spec, tmp_path / "part", resume=True, progress=False, figures=False)
     # CLI: same graph (only the budget differs), JSON keys, and `track --controller` accepts the file
     sp = tmp_path / "spec.json"
     sp.write_text(json.dumps(TINY))
@@ -132,7 +146,7 @@ def test_tune_resume_exact_no_retrace_and_controller_file(tmp_path, capsys):
     for k in ("train_cost_before", "train_cost_after", "heldout_cost_before", "heldout_cost_after",
               "min_stability_margin", "controller_file"):
         assert k in out
-    cf = tune.load_controller(out["controller_file"])
+    cf = load_controller(out["controller_file"])
     assert cf.G.shape == (6, 4) and cf.speed_gain > 0
     assert main(["track", "--speed", "10", "--kappa-max", "0.03", "--mode", "rolling", "--json", "--controller",
                  out["controller_file"]]) == 0
@@ -145,7 +159,7 @@ def test_load_controller_errors(tmp_path):
             "H": [0.1, 0.2], "speed_gain": 1.0}
     p = tmp_path / "c.json"
     p.write_text(json.dumps(good))
-    cf = tune.load_controller(p)
+    cf = load_controller(p)
     G, H = cf.schedule([6.0, 10.0, 14.0])
     np.testing.assert_allclose(G[1], [-1, 0, 1, 2])
     assert np.all(np.isfinite(H)) and H.shape == (3,)
@@ -153,12 +167,12 @@ def test_load_controller_errors(tmp_path):
                 {**good, "H": ["a", 1]}, {**good, "speed_gain": -1.0}, [1, 2]):
         p.write_text(json.dumps(bad))
         with pytest.raises((UsageError, ParameterError)):
-            tune.load_controller(p)
+            load_controller(p)
     p.write_text("{not json")
     with pytest.raises(UsageError, match="c.json"):
-        tune.load_controller(p)
+        load_controller(p)
     with pytest.raises(UsageError):
-        tune.load_controller("")
+        load_controller("")
 
 
 def test_spec_validation_and_toml(tmp_path):

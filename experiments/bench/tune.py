@@ -9,18 +9,22 @@ Usage: python experiments/bench/tune.py [--json] [--quick] [--n N] [--steps S] [
 from __future__ import annotations
 
 import argparse
+import json
 import resource
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+import jax
+from harness import emit, peak_rss_mb, result, time_call
+
+from jaxdrive.workflows import tune
+
 
 def cpu_time_call(fn, *args, repeats=3):
     """Least process CPU time (user + system, all threads) of fn(*args) over repeats: less sensitive to other
     processes sharing the cores than wall time."""
-    import jax
-
     def cpu():
         r = resource.getrusage(resource.RUSAGE_SELF)
         return r.ru_utime + r.ru_stime
@@ -44,12 +48,6 @@ def main(argv=None):
     ap.add_argument("--out", default=None, help="folder for the race's outputs (default: a temporary folder)")
     a = ap.parse_args(argv)
     log = sys.stderr if a.json else sys.stdout
-
-    import jax
-    from harness import emit, peak_rss_mb, result, time_call
-
-    from jaxdrive.workflows import tune
-
     n = a.n or (8 if a.quick else 64)
     steps = a.steps or (6 if a.quick else 30)
     spec = tune.spec_from_dict({"train": {"n": n}, "heldout": {"n": n}, "duration": 4.0 if a.quick else 8.5,
@@ -88,7 +86,7 @@ def main(argv=None):
             "parametrisation": spec.parametrisation}
     if not a.no_race:
         out = Path(a.out) if a.out else Path(tempfile.mkdtemp(prefix="jaxdrive-bench-tune-"))
-        r = tune.tune(spec, out, progress=False, figures=True, log=lambda m: print(m, file=log))
+        r = tune.run(spec, out, progress=False, figures=True, log=lambda m: print(m, file=log))
         keys.update({k: r[k] for k in ("train_cost_before", "train_cost_after", "heldout_cost_before",
                                        "heldout_cost_after", "min_stability_margin", "gradient_wall_s",
                                        "cma_final_cost", "cma_wall_s", "gradient_time_to_cma_final_s",
@@ -100,8 +98,6 @@ def main(argv=None):
               f"{r['cma_final_cost']:.5g} after {r['cma_wall_s']:.1f} s; gradient reached it after "
               f"{r['gradient_time_to_cma_final_s']} s = {frac if frac is None else round(frac, 3)} of CMA-ES's time",
               file=log)
-        import json
-
         cma = json.loads((out / "cma.json").read_text())
         results.append(result("tune-gradient", n, n * steps / max(r["gradient_wall_s"], 1e-9), steps=steps,
                               final_cost=r["train_cost_after"]))  # lane changes simulated (with gradient) / s

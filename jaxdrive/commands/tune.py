@@ -5,6 +5,10 @@ from __future__ import annotations
 import json
 import sys
 
+from jaxdrive import files
+from jaxdrive.errors import check_int
+from jaxdrive.workflows import tune
+
 HELP = "tune the ORT steering gains by gradient descent over a distribution of lane changes (+ CMA-ES baseline)"
 
 
@@ -20,14 +24,10 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from jaxdrive import files
-    from jaxdrive.errors import check_int
-    from jaxdrive.workflows import tune
-
     steps = None if args.steps is None else check_int("--steps", args.steps, 0, 100_000)
     files.check_output_path("--out", args.out, kind="dir")
     spec = tune.load_spec(args.spec) if args.spec is not None else tune.TuneSpec()
-    res = tune.tune(spec, args.out, resume=args.resume, steps=steps, progress=True)
+    res = tune.run(spec, args.out, resume=args.resume, steps=steps, progress=True)
     if args.json:
         print(json.dumps(files.to_jsonable({k: v for k, v in res.items() if k != "stability_margin"})))
     else:
