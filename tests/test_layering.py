@@ -156,14 +156,15 @@ def test_modules_keep_to_one_concept():
     assert big == {}
 
 
-HISTORY = re.compile(r"\b(this session|previous session|latest session|earlier session|in this session|issue #?\d+|"
-                     r"earlier name|used to be|SPEC\.md|SPEC §)", re.I)
+S, SP = "session", "SPEC"  # split so that this file does not match its own pattern
+HISTORY = re.compile("|".join([rf"\b(this|previous|latest|earlier|in this) {S}", r"\bissue #?\d+", "earlier name",
+                               "used to be", rf"{SP}\.md", f"{SP} §"]), re.I)
 
 
 def test_code_and_docs_speak_of_the_project_only():
     paths = [*ROOT.glob("jaxdrive/**/*.py"), *ROOT.glob("kernels/*.py"), *ROOT.glob("experiments/**/*.py"),
              *ROOT.glob("tests/*.py"), *ROOT.glob("docs/*.md"), ROOT / "README.md", ROOT / "Makefile"]
-    hits = [f"{p.relative_to(ROOT)}:{i}" for p in paths if p.name != "test_layering.py"
+    hits = [f"{p.relative_to(ROOT)}:{i}" for p in paths
             for i, line in enumerate(p.read_text(errors="ignore").splitlines(), 1) if HISTORY.search(line)]
     assert hits == []
 
