@@ -157,8 +157,8 @@ def test_modules_keep_to_one_concept():
 
 
 S, SP = "session", "SPEC"  # split so that this file does not match its own pattern
-HISTORY = re.compile("|".join([rf"\b(this|previous|latest|earlier|in this) {S}", r"\bissue #?\d+", "earlier name",
-                               "used to be", rf"{SP}\.md", f"{SP} §"]), re.I)
+HISTORY = re.compile("|".join([rf"\b(this|previous|latest|earlier|in this) {S}", r"\bissue #?\d+", "earlier" + " name",
+                               "used" + " to be", rf"{SP}\.md", f"{SP} §"]), re.I)
 
 
 def test_code_and_docs_speak_of_the_project_only():
