@@ -32,7 +32,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .curves import cross2, de_casteljau_split, path_table, project, rotate  # noqa: F401  (project re-exported)
+from .curves import cross2, de_casteljau_split, path_table, rotate
 
 SQRT3 = 3.0**0.5
 ALG1_KAPPA_W_LIMIT = 6.0 * SQRT3  # sup over φ of W·κ*(φ) for Algorithm 1 (φ → π/2)

@@ -147,7 +147,7 @@ def ort_steer(x_err, rho, G, H):
 
 
 class PathTable(NamedTuple):
-    """Reference path on a fine grid (same fields as bezier.PathTable): x, y, heading, curvature, s."""
+    """Reference path on a fine grid: x, y, heading, curvature, s (the first fields of curves.LaneChangeTable)."""
 
     x: jax.Array
     y: jax.Array

@@ -7,7 +7,7 @@ import pytest
 import scipy.linalg
 from hypothesis import given
 from hypothesis import strategies as st
-from jaxdrive.kernels import control
+from jaxdrive.kernels import control, curves
 from jaxdrive.kernels import vehicle as veh
 
 from jaxdrive.params import AUTHORS_G, ControllerParams, TyreParams, VehicleParams
@@ -150,8 +150,7 @@ def test_preview_error_signs_straight_path():
     assert int(j) == 20
 
 
-def test_project_near_matches_brute_force_and_bezier_project():
-    from jaxdrive.kernels import bezier
+def test_project_near_matches_brute_force_and_curves_project():
 
     from jaxdrive import tracking
 
@@ -168,7 +167,7 @@ def test_project_near_matches_brute_force_and_bezier_project():
     seg = xy[:-1][None] + t * (xy[1:] - xy[:-1])[None]
     d = np.array([np.linalg.norm(seg - p, axis=-1).min() for p in pts])
     np.testing.assert_allclose(np.abs(e), d, atol=2e-4)
-    ref = jax.vmap(lambda p: bezier.project(tab, p))(jnp.asarray(pts, jnp.float32))
+    ref = jax.vmap(lambda p: curves.project(tab, p))(jnp.asarray(pts, jnp.float32))
     for a, b in ((s, ref.s), (e, ref.lateral_error), (h, ref.heading), (c, ref.curvature)):
         np.testing.assert_allclose(a, b, atol=2e-4)
 
