@@ -1,5 +1,6 @@
 """A scenario distribution's batch (``ScenarioDist.sample``: name -> (n,) arrays) as the simulator runs it:
-random scenes with the batch's TV counts and one ``sim.events.ScenarioValues`` row per scene.
+random scenes with the batch's TV counts and one ``sim.events.ScenarioValues`` row per scene (docs/model.md
+§9-§10).
 
 The TV count of a scene is the batch's ``n_tvs``, else its ``density`` (dist.density_to_n_tvs), else the
 road's default: dense roads fill every slot, others a third (``default_n_tvs``, also the catalog's rule).

@@ -1,4 +1,4 @@
-"""Scenario distributions: per-scene traffic parameters sampled from a small spec (JSON or TOML).
+"""Scenario distributions (docs/model.md §10): per-scene traffic parameters sampled from a small spec (JSON or TOML).
 
 A spec names each scenario parameter (see ``SCHEMA``: units, valid range) as fixed, uniform, log-uniform,
 categorical or beta (on the parameter's [low, high], optionally in log space)::

@@ -1,4 +1,4 @@
-"""Traced per-scene scenario hooks of the continuous simulator (docs/model.md §8): road friction, the TV
+"""Traced per-scene scenario hooks of the continuous simulator (docs/model.md §9): road friction, the TV
 behaviour model of every slot (the paper's cell policy, IDM + MOBIL, aggressive IDM + MOBIL, kernels.idm) with
 per-slot driver parameters, and one adversarial event per scene (cut-in ahead of the HV, hard braking of the
 HV's leader, a slow / stopped jam tail ahead), logged with its time and parameters in ``EventLog``.

@@ -1,4 +1,4 @@
-"""A Monte Carlo safety campaign (``jaxdrive safety``, docs/model.md §7-§8): scenes sampled from a scenario
+"""A Monte Carlo safety campaign (``jaxdrive safety``, docs/model.md §10): scenes sampled from a scenario
 distribution (jaxdrive.scenarios.dist) run in compiled chunks through a scene runner (runners: ``SimRunner`` on
 jaxdrive.sim, or any callable with the same contract), per-scene rows streamed to Parquet parts (store:
 resumable after kill -9), constant-memory estimates (stats.Accumulator): collision probability per scene
