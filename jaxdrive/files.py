@@ -162,3 +162,14 @@ def read_spec_object(path, what: str, kind: str) -> dict:
     if not isinstance(doc, dict):
         raise UsageError(f"{what}: {str(p)!r} must hold an object/table at the top level")
     return doc
+
+
+def fmt(v, digits: int = 4, missing: str = "—") -> str:
+    """A value as a report cell: floats to ``digits`` significant digits, booleans yes/no, None as ``missing``."""
+    if v is None:
+        return missing
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.{digits}g}"
+    return str(v)

@@ -190,7 +190,7 @@ class VehicleParams(_Validated):
 # Road peak friction coefficients mu* [-], Wong, Theory of Ground Vehicles (4th ed., Table 1.3, peak values):
 # asphalt/concrete dry 0.8-0.9, asphalt wet 0.5-0.7, snow hard-packed 0.2, ice 0.1.
 ROAD_FRICTION = {"dry": 0.9, "wet": 0.6, "snow": 0.2, "ice": 0.1}
-ROAD_MU_RANGE = (0.05, 1.5)  # documented valid range of a road mu* (road_tyre)
+ROAD_MU_RANGE = (0.05, 1.2)  # valid road mu* everywhere (road_tyre, scenario distributions, tune specs)
 
 
 @pytree_dataclass
@@ -227,8 +227,11 @@ class TyreParams(_Validated):
 
 def road_tyre(mu, tyre: TyreParams | None = None) -> TyreParams:
     """tyre (default: Table II) on a road of peak friction mu* = mu: mu_scale = mu / D. mu is a number or
-    concrete array in ROAD_MU_RANGE, or a preset name of ROAD_FRICTION ("dry", "wet", "snow", "ice")."""
+    concrete array in ROAD_MU_RANGE, or a preset name of ROAD_FRICTION ("dry", "wet", "snow", "ice"). A traced mu
+    (per scene inside jit, validated on the host before) is scaled without checks."""
     tyre = TyreParams() if tyre is None else tyre
+    if not isinstance(mu, str) and not is_concrete(mu):
+        return tyre.replace(mu_scale=mu / tyre.D)
     if isinstance(mu, str):
         if mu not in ROAD_FRICTION:
             raise ParameterError("road.mu", f"one of {sorted(ROAD_FRICTION)} or a number in "

@@ -93,14 +93,7 @@ def _gain_tables(type_key, ctrl_key, cf_key=None):
         path, speeds, G = cf_key
         cf = ControllerFile(np.asarray(speeds), np.asarray(G), np.zeros(len(speeds)), None, path)
         for k in range(len(TYPE_NAMES)):
-            veh = _type_vehicle(table, k)
-            Gk, Hk = cf.schedule(GAIN_SPEEDS, veh, TyreParams())
-            for g, v in zip(Gk, GAIN_SPEEDS):
-                try:
-                    tracking.check_gain(g, float(v), veh, TyreParams())
-                except ParameterError as e:
-                    raise ParameterError("controller", f"a G(V) that stabilises every vehicle type ({TYPE_NAMES[k]}"
-                                         f" at V = {v:g} m/s: {e.requirement})", path) from None
+            Gk, Hk = cf.stable_schedule(GAIN_SPEEDS, _type_vehicle(table, k), TyreParams(), who=TYPE_NAMES[k])
             Gs.append(np.asarray(Gk))
             Hs.append(np.asarray(Hk))
         return np.stack(Gs), np.stack(Hs)

@@ -29,7 +29,7 @@ from jaxdrive import road as rd
 from jaxdrive.kernels import idm, tire
 from jaxdrive.kernels import vehicle as veh
 from jaxdrive.kernels.traffic import LEFT, MAINTAIN, RIGHT
-from jaxdrive.params import GRAVITY
+from jaxdrive.params import GRAVITY, road_tyre
 from jaxdrive.sim.config import HV, SimParams
 from jaxdrive.sim.state import lane_sets, vehicle_state
 
@@ -117,7 +117,7 @@ def scenario_params(key, values: ScenarioValues, n_vehicles: int) -> ScenarioPar
 
 def with_scenario(params: SimParams, scn: ScenarioParams) -> SimParams:
     """SimParams carrying the scene's scenario, its tyre on a road of friction mu* = values.mu."""
-    tyre = params.tyre.replace(mu_scale=scn.values.mu / params.tyre.D)  # params.road_tyre's mu_scale = mu / D
+    tyre = road_tyre(scn.values.mu, params.tyre)
     return params.replace(scenario=scn, tyre=tyre)
 
 

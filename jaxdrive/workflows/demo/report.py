@@ -6,23 +6,14 @@ import datetime
 from pathlib import Path
 
 from jaxdrive import files
+from jaxdrive.files import fmt
 from jaxdrive.workflows.demo import steps as registry
-
-
-def _fmt(v, digits=4):
-    if v is None:
-        return "—"
-    if isinstance(v, bool):
-        return "yes" if v else "no"
-    if isinstance(v, float):
-        return f"{v:.{digits}g}"
-    return str(v)
 
 
 def _table(cols, rows):
     out = ["| " + " | ".join(c for c, _ in cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:
-        out.append("| " + " | ".join(_fmt(get(r)) for _, get in cols) + " |")
+        out.append("| " + " | ".join(fmt(get(r)) for _, get in cols) + " |")
     return out + [""]
 
 
@@ -38,7 +29,7 @@ def _figures(out_dir: Path, key: str):
 
 
 def paths_section(res):
-    lines = [f"Lane width W = {_fmt(res.get('W'))} m. Curvature measured on the dense path; "
+    lines = [f"Lane width W = {fmt(res.get('W'))} m. Curvature measured on the dense path; "
              "heading errors are relative to the lane direction.", ""]
     cols = [("κ̄_max", lambda r: r["kappa_max"]), ("max κ on path", lambda r: r["max_curvature"]),
             ("length along lane [m]", lambda r: r["longitudinal_length"]),
@@ -68,15 +59,15 @@ def policies_section(res):
 
 
 def tracking_section(res):
-    lines = [f"Mode `{res.get('mode')}`, step {_fmt(res.get('dt'))} s, controller period "
-             f"{_fmt(res.get('control_period'))} s.", ""]
+    lines = [f"Mode `{res.get('mode')}`, step {fmt(res.get('dt'))} s, controller period "
+             f"{fmt(res.get('control_period'))} s.", ""]
     cols = [("κ̄_max", lambda r: r["kappa_max"]), ("max abs Δy [m]", lambda r: r["max_lateral_error"]),
             ("RMS [m]", lambda r: r["rms_lateral_error"]), ("max steer [°]", lambda r: r["max_steer_deg"]),
             ("max a_y [m/s²]", lambda r: r["max_lateral_accel"]), ("completed", lambda r: r["completed"])]
     for v, rows in res.get("panels", {}).items():
         lines += [f"**V = {v} m/s**", ""] + _table(cols, rows)
     if res.get("sweep"):
-        lines += [f"Breakdown (first κ̄ with max error > {_fmt(res.get('breakdown_error_threshold'))} m) "
+        lines += [f"Breakdown (first κ̄ with max error > {fmt(res.get('breakdown_error_threshold'))} m) "
                   "against κ_max = μg/V²:", ""]
         lines += _table([("V [m/s]", lambda r: r["speed"]), ("μg/V²", lambda r: r["kappa_limit"]),
                          ("last tracked κ̄", lambda r: r["last_tracked_kappa"]),
@@ -90,7 +81,7 @@ def _getter(key):
 
 def scenarios_section(res):
     lines = [f"Vehicle model: {res.get('vehicle_model', '?')}; decision period "
-             f"{_fmt(res.get('decision_period_s'))} s; policy: {res.get('policy', '?')}.", ""]
+             f"{fmt(res.get('decision_period_s'))} s; policy: {res.get('policy', '?')}.", ""]
     rows = [dict(name=k, description=v.get("description", ""), final_speed=v.get("final_speed"),
                  **v.get("metrics", {})) for k, v in res.get("scenarios", {}).items()]
     if rows:
@@ -110,8 +101,8 @@ def safety_section(res):
             "hard_brakes", "lane_departures", "off_road", "mean_speed", "mean_speed_ci95", "min_gap",
             "min_gap_p05", "min_ttc", "min_ttc_p05", "simulated_vehicle_seconds_per_wall_second"]
     rows = [(k, res[k]) for k in keys if k in res]
-    fmt = lambda v: "[" + ", ".join(_fmt(x) for x in v) + "]" if isinstance(v, list | tuple) else v
-    return lines + _table([("metric", lambda r: r[0]), ("value", lambda r: fmt(r[1]))], rows)
+    show = lambda v: "[" + ", ".join(fmt(x) for x in v) + "]" if isinstance(v, list | tuple) else v
+    return lines + _table([("metric", lambda r: r[0]), ("value", lambda r: show(r[1]))], rows)
 
 
 def _stats_row(name, st):
@@ -121,7 +112,7 @@ def _stats_row(name, st):
 def sweep_section(res):
     lines = [f"{res.get('n_learners')} learners (axes: "
              + ", ".join(f"{k} × {v}" for k, v in (res.get("axes") or {}).items())
-             + f"), {_fmt(res.get('transitions'))} transitions in all, trained in one compiled call per chunk and "
+             + f"), {fmt(res.get('transitions'))} transitions in all, trained in one compiled call per chunk and "
              "certified against the exact policy of each learner's own weights (batched value iteration). "
              f"{res.get('learners_with_zero_style_failures')} of {res.get('n_learners')} learners pass all seven "
              f"{res.get('style')} predicates.", ""]
@@ -133,9 +124,9 @@ def sweep_section(res):
 
 def ppo_section(res):
     return [f"PPO (purejaxrl-style, one jitted `lax.scan`, gymnax API only) on `GridEnv`, "
-            f"{_fmt(res.get('timesteps'))} environment steps in {_fmt(res.get('train_seconds'), 3)} s: greedy mean "
-            f"return {_fmt(res.get('eval_return_ppo'))} against {_fmt(res.get('eval_return_exact'))} for the exact "
-            f"policy (`jaxdrive solve`) on the same evaluation episodes (ratio {_fmt(res.get('ratio_to_exact'), 3)}; "
+            f"{fmt(res.get('timesteps'))} environment steps in {fmt(res.get('train_seconds'), 3)} s: greedy mean "
+            f"return {fmt(res.get('eval_return_ppo'))} against {fmt(res.get('eval_return_exact'))} for the exact "
+            f"policy (`jaxdrive solve`) on the same evaluation episodes (ratio {fmt(res.get('ratio_to_exact'), 3)}; "
             "the exact policy is optimal for γ = 0.5 on the expected-state model, PPO maximises the undiscounted "
             "return). Details: ppo.json.", ""]
 

@@ -13,12 +13,7 @@ from jaxdrive.workflows.safety.stats import HIST, Accumulator
 
 
 def _fmt(x, d=4):
-    # the same number format as jaxdrive.workflows.demo.report._fmt (to be shared by both reports)
-    if x is None:
-        return "-"
-    if isinstance(x, float):
-        return f"{x:.{d}g}"
-    return str(x)
+    return files.fmt(x, d, missing="-")
 
 
 def _ci(e):
