@@ -1,8 +1,8 @@
 """`jaxdrive` command line: one subcommand per workflow, each in its own module under jaxdrive.commands.
 
-A command module defines ``HELP`` (one line), ``add_arguments(parser)`` and ``run(args) -> int``;
-``build_parser`` imports the command modules by name (COMMANDS), so a command whose module is not installed
-is left out of the parser.
+A command module defines ``add_arguments(parser)`` and ``run(args) -> int``; its one-line help is in COMMANDS.
+``main`` imports only the module of the command it runs (a command imports its workflow at module top), so
+``jaxdrive --help`` answers at once; a command whose module is not installed is left out of the parser.
 """
 
 from __future__ import annotations
@@ -17,37 +17,57 @@ from jaxdrive import __version__
 from jaxdrive.cache import enable_compilation_cache  # noqa: F401  (re-exported: cli.enable_compilation_cache)
 from jaxdrive.errors import ParameterError, UsageError
 
-COMMANDS = {
-    "plan": "jaxdrive.commands.plan",
-    "track": "jaxdrive.commands.track",
-    "train": "jaxdrive.commands.train",
-    "solve": "jaxdrive.commands.solve",
-    "simulate": "jaxdrive.commands.simulate",
-    "sweep": "jaxdrive.commands.sweep",
-    "safety": "jaxdrive.commands.safety",
-    "tune": "jaxdrive.commands.tune",
-    "demo": "jaxdrive.commands.demo",
+COMMANDS = {  # name: (module, one-line help)
+    "plan": ("jaxdrive.commands.plan",
+             "plan a Bézier lane change (Algorithm 1 'quadratic' or Algorithm 2 'quartic') and measure it"),
+    "track": ("jaxdrive.commands.track",
+             "track an Algorithm-2 lane change with ORT steering + speed hold (eqs. 22-33) and report errors"),
+    "train": ("jaxdrive.commands.train",
+             "learn a driving style (overtaking / tailgating) with batched tabular Q-learning"),
+    "solve": ("jaxdrive.commands.solve",
+             "exact optimal policy of a driving style by value iteration on the expected-state model"),
+    "simulate": ("jaxdrive.commands.simulate",
+             "continuous traffic simulation (policy -> cells -> maneuver -> path -> control -> dynamics), batched"),
+    "sweep": ("jaxdrive.commands.sweep",
+             "policy sweep: train and certify many Q-learners over the axes of a JSON/TOML spec"),
+    "safety": ("jaxdrive.commands.safety",
+             "safety campaign: collision probability and rates with 95% intervals, naive or importance sampling"),
+    "tune": ("jaxdrive.commands.tune",
+             "tune the ORT steering gains by gradient descent over a distribution of lane changes (+ CMA-ES baseline)"),
+    "demo": ("jaxdrive.commands.demo",
+             "run every paper experiment (Figs 10-14, Table III) on embedded defaults and write out/REPORT.md"),
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The parser of every subcommand, or with ``only`` a name the flags of that one command (the others are
+    listed with their help line, their modules not imported: ``jaxdrive --help`` does not load JAX)."""
     p = argparse.ArgumentParser(
         prog="jaxdrive",
         description="JAX-accelerated highway traffic: planning, control, Q-learning and simulation.",
     )
     p.add_argument("--version", action="version", version=f"jaxdrive {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    for name, modname in COMMANDS.items():
+    for name, (modname, text) in COMMANDS.items():
+        if only is not None and name != only:
+            sub.add_parser(name, help=text.replace("%", "%%"), description=text)
+            continue
         try:
             mod = importlib.import_module(modname)
         except ModuleNotFoundError as e:
             if e.name == modname:
                 continue
             raise
-        sp = sub.add_parser(name, help=mod.HELP.replace("%", "%%"), description=mod.HELP)  # help is %-formatted
+        sp = sub.add_parser(name, help=text.replace("%", "%%"), description=text)  # help is %-formatted
         mod.add_arguments(sp)
         sp.set_defaults(_run=mod.run, _name=name)
     return p
+
+
+def requested_command(argv) -> str:
+    """The subcommand named on a command line ('' when none is)."""
+    argv = sys.argv[1:] if argv is None else argv
+    return next((a for a in argv if not a.startswith("-")), "")
 
 
 EXIT_PIPE = 141  # 128 + SIGPIPE: what a shell reports for a writer whose reader went away (`| head`)
@@ -102,7 +122,7 @@ def main(argv=None) -> int:
     stdout = sys.stdout
     sys.stdout = guard = _StdoutGuard(stdout)
     try:
-        parser = build_parser()
+        parser = build_parser(only=requested_command(argv))
         try:
             args = parser.parse_args(argv)
         except SystemExit:  # --help/--version/usage error: argparse ignores failed writes, the guard does not

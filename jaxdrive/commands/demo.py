@@ -14,8 +14,6 @@ from jaxdrive import files
 from jaxdrive.errors import UsageError
 from jaxdrive.workflows import demo
 
-HELP = "run every paper experiment (Figs 10-14, Table III) on embedded defaults and write out/REPORT.md"
-
 
 def add_arguments(p):
     p.add_argument("--out", default="out", help="output folder (default: out)")

@@ -12,7 +12,6 @@ from jaxdrive import path as jp
 from jaxdrive.errors import check_int
 from jaxdrive.files import check_output_path, save_figure
 
-HELP = "plan a Bézier lane change (Algorithm 1 'quadratic' or Algorithm 2 'quartic') and measure it"
 N_MAX = 1_000_001  # dense samples (a 1e6-point table is ~50 MB of float32 work; more measures nothing new)
 PLOT_SUFFIXES = (".png", ".pdf", ".svg")
 

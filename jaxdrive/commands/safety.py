@@ -8,8 +8,6 @@ import sys
 from jaxdrive import distributed, scenarios
 from jaxdrive.workflows import safety
 
-HELP = "safety campaign: collision probability and rates with 95% intervals, naive or importance sampling"
-
 
 def add_arguments(p):
     src = p.add_mutually_exclusive_group(required=True)

@@ -10,8 +10,6 @@ from jaxdrive.controller import load_controller
 from jaxdrive.errors import UsageError, check_int
 from jaxdrive.workflows import safety
 
-HELP = "continuous traffic simulation (policy -> cells -> maneuver -> path -> control -> dynamics), batched"
-
 
 def add_arguments(p):
     p.add_argument("--scenario", default=None,

@@ -8,8 +8,6 @@ import numpy as np
 
 from jaxdrive import files, mdp
 
-HELP = "exact optimal policy of a driving style by value iteration on the expected-state model"
-
 
 def add_arguments(p):
     p.add_argument("--style", choices=["overtaking", "tailgating"], default="overtaking")

@@ -8,8 +8,6 @@ import sys
 from jaxdrive import distributed, files
 from jaxdrive.workflows import sweep
 
-HELP = "policy sweep: train and certify many Q-learners over the axes of a JSON/TOML spec"
-
 
 def add_arguments(p):
     p.add_argument("spec", metavar="SPEC", help=(

@@ -12,8 +12,6 @@ from jaxdrive.controller import load_controller
 from jaxdrive.files import check_output_path, save_figure
 from jaxdrive.params import VehicleParams
 
-HELP = "track an Algorithm-2 lane change with ORT steering + speed hold (eqs. 22-33) and report errors"
-
 
 def add_arguments(p):
     p.add_argument("--speed", type=float, required=True, help="held speed V [m/s], in [1, 40]")

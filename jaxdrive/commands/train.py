@@ -7,8 +7,6 @@ import sys
 
 from jaxdrive import distributed, files, mdp
 
-HELP = "learn a driving style (overtaking / tailgating) with batched tabular Q-learning"
-
 # hyper-parameter flags (ranges: mdp.HYPER_RANGES, shared with `jaxdrive sweep`)
 HYPER_FLAGS = (
     ("--alpha", float, "learning rate α in (0, 1] (default 0.75)"),

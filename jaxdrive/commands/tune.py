@@ -9,8 +9,6 @@ from jaxdrive import files
 from jaxdrive.errors import check_int
 from jaxdrive.workflows import tune
 
-HELP = "tune the ORT steering gains by gradient descent over a distribution of lane changes (+ CMA-ES baseline)"
-
 
 def add_arguments(p):
     p.add_argument("spec", nargs="?", default=None, metavar="SPEC",
