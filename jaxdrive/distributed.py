@@ -11,6 +11,10 @@ from __future__ import annotations
 
 import os
 import re
+import sys
+
+import jax
+from jax.experimental import multihost_utils
 
 from jaxdrive.errors import ParameterError, UsageError, check_int
 
@@ -63,7 +67,6 @@ def initialize(args) -> tuple[int, int]:
     if kw is not None and kw["num_processes"] == 1:
         _STATE.update(index=0, count=1)
         return 0, 1
-    import jax
 
     _native_stdout_to_stderr()
     jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU devices' collectives (GPUs: NCCL)
@@ -78,7 +81,6 @@ def initialize(args) -> tuple[int, int]:
 def _native_stdout_to_stderr():
     """Gloo's C++ status lines go to file descriptor 1: point it at stderr, keep Python's stdout on the real one
     (so ``--json`` stays the last line of stdout)."""
-    import sys
 
     try:
         sys.stdout.flush()
@@ -106,6 +108,5 @@ def mine(c: int) -> bool:
 def barrier(name: str):
     """Wait for every process (no-op in a single process)."""
     if _STATE["count"] > 1:
-        from jax.experimental import multihost_utils
 
         multihost_utils.sync_global_devices(name)

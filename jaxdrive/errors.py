@@ -1,5 +1,9 @@
 """Errors raised at the boundary (params constructors, CLI) before anything reaches jit."""
 
+import math
+import numbers
+import operator
+
 
 class ParameterError(ValueError):
     """A user-supplied parameter is outside its valid range; the message names it and the range."""
@@ -32,7 +36,6 @@ def _scalar(value):
 def check_finite(name, value):
     """A finite real number (Python, NumPy, 0-d or size-1 array) as float; strings, bools, None, larger arrays,
     NaN and ±inf are refused with a ParameterError naming ``name``."""
-    import math
 
     if _non_number(value):
         raise ParameterError(name, "a finite number", value)
@@ -68,9 +71,6 @@ def check_range(name, value, lo=None, hi=None, lo_open=False, hi_open=False):
 def check_int(name, value, lo, hi):
     """Validate an integer size/count/seed in [lo, hi] (bools, strings, floats with a fraction, NaN, inf and
     out-of-range values refused; integral floats and size-1 arrays accepted); returns a Python int."""
-    import math
-    import numbers
-    import operator
 
     req = f"an integer in [{lo}, {hi}]"
     if _non_number(value):

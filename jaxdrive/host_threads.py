@@ -19,6 +19,8 @@ import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 MIN_SLICE = 64  # smallest slice worth a thread (smaller batches run as one call)
@@ -28,7 +30,6 @@ MAX_THREADS = 8  # default cap (each execution still uses XLA's intra-op threads
 def default_threads() -> int:
     """Host threads for one device's batch calls: the usable cores on the CPU backend (at most MAX_THREADS),
     else 1."""
-    import jax
 
     if jax.default_backend() != "cpu":
         return 1
@@ -40,7 +41,6 @@ def default_threads() -> int:
 
 
 def _signature(args):
-    import jax
 
     leaves, tree = jax.tree.flatten(args)
     return tree, tuple((np.shape(x), str(getattr(x, "dtype", type(x).__name__)), bool(getattr(x, "weak_type", False)),
@@ -49,7 +49,6 @@ def _signature(args):
 
 def _take(x, idx):
     """Rows idx of a batched leaf (host NumPy where possible: no device op to compile)."""
-    import jax
 
     if hasattr(x, "dtype") and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
         return x[idx]
@@ -73,7 +72,6 @@ class SplitBatch:
         self._lock = threading.Lock()
 
     def _batch_size(self, args) -> int:
-        import jax
 
         return int(np.shape(jax.tree.leaves(args[0])[0])[0])
 
@@ -91,7 +89,6 @@ class SplitBatch:
         return exe
 
     def _slices(self, args):
-        import jax
 
         n = self._batch_size(args)
         k, m = self.plan(n)
@@ -113,7 +110,6 @@ class SplitBatch:
         return len(self._exe)
 
     def __call__(self, *args):
-        import jax
 
         if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(args)):
             return self.jitted(*args)  # under a transformation: no concrete rows to split
@@ -128,8 +124,6 @@ class SplitBatch:
 
 def _join(parts, n, m):
     """Slice outputs joined along axis 0 (each must have m rows: an unbatched output cannot be split)."""
-    import jax
-    import jax.numpy as jnp
 
     if any(np.ndim(x) == 0 or np.shape(x)[0] != m for x in parts):
         raise ValueError(f"SplitBatch: every output must be batched along axis 0 ({m} rows per slice), "

@@ -18,8 +18,7 @@ import jax
 import numpy as np
 
 from jaxdrive.errors import ParameterError
-
-GRAVITY = 9.81
+from jaxdrive.kernels.tire import GRAVITY  # noqa: F401  (params.GRAVITY: the vehicles' default g)
 
 
 def static(default, **kw):
@@ -78,7 +77,9 @@ def _show_any(v):
         return repr(v)
 
 
-class _Validated:
+class Validated:
+    """Base of the params dataclasses: concrete fields validated on construction and on ``replace``."""
+
     def __post_init__(self):
         vals = {}
         for f in dataclasses.fields(self):
@@ -127,7 +128,7 @@ AXLE_SHARE_RANGE = (0.1, 0.9)  # l_f / L, l_r / L: an axle with < 10 % of the lo
 
 
 @pytree_dataclass
-class VehicleParams(_Validated):
+class VehicleParams(Validated):
     """Single-track vehicle, Table II, and the brake-force distribution (not in the paper).
 
     Ranges (validated): mass (0, 1e5] kg, yaw_inertia (0, 1e7] kg m^2, wheel_inertia (0, 100] kg m^2,
@@ -194,7 +195,7 @@ ROAD_MU_RANGE = (0.05, 1.2)  # valid road mu* everywhere (road_tyre, scenario di
 
 
 @pytree_dataclass
-class TyreParams(_Validated):
+class TyreParams(Validated):
     """Pacejka magic formula eq. (7), Table II, and the road friction scaling mu_scale (Pacejka's lambda_mu):
     peak friction mu* = D mu_scale (kernels.tire.peak_mu). Build a road with road_tyre(mu) or a preset name.
 
@@ -250,7 +251,7 @@ AUTHORS_G = (-3.46476, -0.742157, 1.13262, 4.63213)
 
 
 @pytree_dataclass
-class ControllerParams(_Validated):
+class ControllerParams(Validated):
     """Speed control eqs. (22)-(26) and ORT lane-switching control eqs. (31)-(33)."""
 
     gap_gain: float = 0.5  # k1 = -lambda1 of eq. (22) [1/s^2]

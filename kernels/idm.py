@@ -13,6 +13,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .tire import GRAVITY
+
 GAP_EPS = 0.01  # gaps below this [m] are evaluated at GAP_EPS (zero gap = finite, very hard braking)
 A_FLOOR = -30.0  # default lower clip of the IDM acceleration [m/s^2] (keeps zero-gap outputs finite)
 
@@ -170,7 +172,7 @@ def event_params(kind="none", t0=0.0, duration=float("inf"), decel=6.0, target_l
     return EventParams(*(a.astype(jnp.int32) if n in ints else a for n, a in zip(EventParams._fields, vals)))
 
 
-def friction_decel(decel, mu, gravity=9.81):
+def friction_decel(decel, mu, gravity=GRAVITY):
     """Requested deceleration clipped to the friction limit mu g (both >= 0): min(decel, mu g)."""
     return jnp.minimum(jnp.maximum(decel, 0.0), mu * gravity)
 
@@ -180,7 +182,7 @@ def event_active(t, ev: EventParams):
     return (ev.kind != NO_EVENT) & (t >= ev.t0) & (t < ev.t0 + ev.duration)
 
 
-def event_command(t, ev: EventParams, v, lane, a_nominal, mu, gravity=9.81, gain=1.0):
+def event_command(t, ev: EventParams, v, lane, a_nominal, mu, gravity=GRAVITY, gain=1.0):
     """Commanded (acceleration, target lane, active) of the vehicle affected by ev at time t.
 
     HARD_BRAKE: -min(decel, mu g) until standstill (0 once v <= 0: the vehicle stops, not reverses).

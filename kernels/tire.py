@@ -19,6 +19,7 @@ import numpy as np
 
 from . import trig
 
+GRAVITY = 9.81  # [m/s^2]: friction forces mu f_z and the bound mu g
 SLIP_EPS = 1e-6  # s = sqrt(sx^2 + sy^2 + eps^2): forces exactly 0 at zero slip, finite gradients
 SPEED_EPS = 0.1  # eq. (6) denominator regularisation max(wR, 0.1 m/s) [m/s]
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from jaxdrive.errors import ParameterError, check_finite, check_int, check_range
 from jaxdrive.kernels import vehicle as veh
-from jaxdrive.params import as_real, is_concrete, pytree_dataclass
+from jaxdrive.params import Validated, as_real, is_concrete, pytree_dataclass
 
 HV = 0  # slot of the host vehicle
 INTEGRATORS = ("rk4", "heun")
@@ -129,7 +129,7 @@ SIM_RANGES = {
 
 
 @pytree_dataclass
-class SimParams:
+class SimParams(Validated):
     """Traced simulator parameters. Scalars may be arrays with a leading scene axis (see module doc)."""
 
     ctrl: Any = None  # params.ControllerParams
@@ -180,20 +180,6 @@ class SimParams:
                 continue
             vals[f.name] = as_real("SimParams", f.name, val)
         self._validate(vals)
-
-    def replace(self, **kw) -> SimParams:
-        """Copy with fields replaced (validated; unknown names are a ParameterError)."""
-        names = {f.name for f in dataclasses.fields(self)}
-        for k in kw:
-            if k not in names:
-                raise ParameterError(k, "a SimParams field", kw[k])
-        return dataclasses.replace(self, **kw)
-
-    @staticmethod
-    def _need(v, name, cond, requirement):
-        if name in v and not np.all(cond(v[name])):
-            a = v[name]
-            raise ParameterError(f"SimParams.{name}", requirement, a.item() if a.ndim == 0 else a.tolist())
 
     def _validate(self, v):
         for name, (lo, hi, unit, lo_open) in SIM_RANGES.items():
