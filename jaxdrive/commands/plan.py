@@ -6,8 +6,7 @@ import json
 import math
 import sys
 
-import numpy as np
-
+from jaxdrive import figures
 from jaxdrive import path as jp
 from jaxdrive.errors import check_int
 from jaxdrive.files import check_output_path, save_figure
@@ -52,29 +51,8 @@ def run(args) -> int:
         "control_points": [[[float(c) for c in p] for p in piece] for piece in plan.pieces.tolist()],
     }
     if args.plot is not None:
-        import matplotlib  # slow to import: only for --plot
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig, (a1, a2) = plt.subplots(2, 1, figsize=(7, 6))
-        a1.plot(np.asarray(table.x), np.asarray(table.y), "b-", label="path")
-        cp = np.asarray(plan.pieces).reshape(-1, 2)
-        a1.plot(cp[:, 0], cp[:, 1], "o--", color="0.6", ms=3, lw=0.8, label="control points")
-        a1.set_aspect("equal", adjustable="datalim")
-        a1.set_xlabel("X [m]")
-        a1.set_ylabel("Y [m]")
-        a1.legend(fontsize=8)
-        a1.set_title(f"{args.algorithm} ({args.variant}), W={args.width:g} m, "
-                     f"κ̄max={args.kappa_max:g} 1/m, {args.side}")
-        a2.plot(np.asarray(table.s), np.asarray(table.curvature), "r-")
-        a2.axhline(args.kappa_max, color="k", ls=":", lw=0.8)
-        a2.axhline(-args.kappa_max, color="k", ls=":", lw=0.8)
-        a2.set_xlabel("arc length s [m]")
-        a2.set_ylabel("curvature [1/m]")
-        fig.tight_layout()
-        save_figure(fig, args.plot)
-        plt.close(fig)
+        title = f"{args.algorithm} ({args.variant}), W={args.width:g} m, κ̄max={args.kappa_max:g} 1/m, {args.side}"
+        save_figure(figures.lane_change_figure(table, plan.pieces, args.kappa_max, title), args.plot)
         out["plot"] = args.plot
     if args.json:
         print(json.dumps(out))

@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 
-from jaxdrive import tracking
+from jaxdrive import figures, tracking
 from jaxdrive.controller import load_controller
 from jaxdrive.files import check_output_path, save_figure
 from jaxdrive.params import VehicleParams
@@ -59,7 +59,7 @@ def run(args) -> int:
     if args.controller is not None:
         out["controller"] = args.controller
     if args.plot is not None:
-        save_figure(plot_run(res, 0, out), args.plot)
+        save_figure(figures.tracking_figure(res, 0, out), args.plot)
         out["plot"] = args.plot
     if args.json:
         print(json.dumps(out))
@@ -74,25 +74,3 @@ def run(args) -> int:
         else:
             print(f"gain schedule from {args.controller}: {len(out['H'])} speeds", file=sys.stdout)
     return 0
-
-
-def plot_run(res, i, info):
-    import matplotlib  # slow to import: only for --plot
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    tab, tr = res["tables"][i], res["trajectory"]
-    fig, (a0, a1) = plt.subplots(2, 1, figsize=(8, 6))
-    a0.plot(np.asarray(tab.x), np.asarray(tab.y), "k--", lw=1, label="reference (Algorithm 2)")
-    a0.plot(tr.X[i], tr.Y[i], "C0", lw=1.5, label="closed loop")
-    a0.set_xlabel("X [m]")
-    a0.set_ylabel("Y [m]")
-    a0.legend(loc="best")
-    a0.set_title(f"V = {info['speed']:g} m/s, kappa_max = {info['kappa_max']:g} 1/m, completed = {info['completed']}")
-    a1.plot(tr.t[i], tr.lateral_error[i], label="lateral error e_cg [m]")
-    a1.plot(tr.t[i], np.degrees(tr.delta[i]) / 10, label="steer / 10 [deg]")
-    a1.set_xlabel("t [s]")
-    a1.legend(loc="best")
-    fig.tight_layout()
-    return fig
