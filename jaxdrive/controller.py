@@ -89,8 +89,9 @@ def load_controller(path) -> ControllerFile:
                          f"{H.shape})")
     if not (np.all(np.isfinite(sp)) and np.all(np.isfinite(G)) and np.all(np.isfinite(H))):
         raise UsageError(f"--controller: {str(p)!r}: non-finite numbers")
-    if np.any(np.diff(sp) <= 0) or sp[0] < 1.0 or sp[-1] > 40.0:
-        raise UsageError(f"--controller: {str(p)!r}: speeds must increase within [1, 40] m/s")
+    lo, hi = tracking.SPEED_RANGE
+    if np.any(np.diff(sp) <= 0) or sp[0] < lo or sp[-1] > hi:
+        raise UsageError(f"--controller: {str(p)!r}: speeds must increase within [{lo:g}, {hi:g}] m/s")
     if k2 is not None:
         ControllerParams(speed_gain=k2)  # validated (> 0, finite)
     return ControllerFile(sp, G, H, k2, str(p))

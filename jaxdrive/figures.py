@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from jaxdrive.files import save_figure
+
 
 def _pyplot():
     import matplotlib  # slow to import: only when a figure is drawn
@@ -54,3 +56,9 @@ def tracking_figure(res, i: int, info: dict):
     a1.legend(loc="best")
     fig.tight_layout()
     return fig
+
+
+def save(fig, path) -> None:
+    """Write ``fig`` atomically (files.save_figure) and close it."""
+    save_figure(fig, path)
+    _pyplot().close(fig)

@@ -9,7 +9,7 @@ import sys
 from jaxdrive import figures
 from jaxdrive import path as jp
 from jaxdrive.errors import check_int
-from jaxdrive.files import check_output_path, save_figure
+from jaxdrive.files import check_output_path
 
 N_MAX = 1_000_001  # dense samples (a 1e6-point table is ~50 MB of float32 work; more measures nothing new)
 PLOT_SUFFIXES = (".png", ".pdf", ".svg")
@@ -52,7 +52,7 @@ def run(args) -> int:
     }
     if args.plot is not None:
         title = f"{args.algorithm} ({args.variant}), W={args.width:g} m, κ̄max={args.kappa_max:g} 1/m, {args.side}"
-        save_figure(figures.lane_change_figure(table, plan.pieces, args.kappa_max, title), args.plot)
+        figures.save(figures.lane_change_figure(table, plan.pieces, args.kappa_max, title), args.plot)
         out["plot"] = args.plot
     if args.json:
         print(json.dumps(out))

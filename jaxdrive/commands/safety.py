@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import sys
 
-from jaxdrive import distributed, scenarios
+from jaxdrive import distributed, files, scenarios
 from jaxdrive.workflows import safety
 
 
@@ -38,6 +38,7 @@ def run(args) -> int:
     distributed.check_args(args)
     dist = scenarios.load_spec(args.scenario_dist) if args.scenario_dist is not None else \
         scenarios.preset(args.scenario)
+    files.check_output_path("--out", args.out, kind="dir")  # before the processes wait for each other
     scenes = args.scenes if args.scenes is not None or args.rel_halfwidth is not None else 1024
     distributed.initialize(args)
     res = safety.run(dist, args.out, policy=args.policy, scenes=scenes, rel_halfwidth=args.rel_halfwidth,

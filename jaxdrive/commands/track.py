@@ -9,7 +9,7 @@ import numpy as np
 
 from jaxdrive import figures, tracking
 from jaxdrive.controller import load_controller
-from jaxdrive.files import check_output_path, save_figure
+from jaxdrive.files import check_output_path
 from jaxdrive.params import VehicleParams
 
 
@@ -59,7 +59,7 @@ def run(args) -> int:
     if args.controller is not None:
         out["controller"] = args.controller
     if args.plot is not None:
-        save_figure(figures.tracking_figure(res, 0, out), args.plot)
+        figures.save(figures.tracking_figure(res, 0, out), args.plot)
         out["plot"] = args.plot
     if args.json:
         print(json.dumps(out))

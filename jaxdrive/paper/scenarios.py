@@ -28,7 +28,7 @@ def run_scenario(name, seconds=None, record=True, seed=0):
     return sc, st, rec
 
 
-def demo_step(out_dir="out/fig14", quick=False) -> dict:
+def demo_step(out_dir: Path, quick: bool) -> dict:
     """Both Figure 14 rows: frame strips, GIFs (full mode) and metrics into out_dir; returns the numbers."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
