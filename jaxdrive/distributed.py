@@ -1,7 +1,7 @@
-"""Multi-process runs on JAX's runtime: flags, ``jax.distributed`` start-up, barrier.
+"""Multi-process runs on JAX's runtime: flags, ``jax.distributed`` start-up, ``sync_processes``.
 
 Work split used by ``jaxdrive sweep`` / ``safety``: process i of N computes the chunks c with c % N == i and
-writes only their chunk files (atomic, one writer per file; a shared folder); after a barrier every process
+writes only their chunk files (atomic, one writer per file; a shared folder); after ``sync_processes`` every process
 reads the chunk files, so the results are those of a single-process run bit for bit, and process 0 alone
 writes the shared outputs. ``jax.distributed`` is started with the flags, or by JAX's own cluster detection
 when the environment describes a cluster (SLURM, Open MPI, JAX_COORDINATOR_ADDRESS).
@@ -105,8 +105,7 @@ def mine(c: int) -> bool:
     return c % _STATE["count"] == _STATE["index"]
 
 
-def barrier(name: str):
+def sync_processes(name: str):
     """Wait for every process (no-op in a single process)."""
     if _STATE["count"] > 1:
-
         multihost_utils.sync_global_devices(name)

@@ -41,7 +41,6 @@ def default_threads() -> int:
 
 
 def _signature(args):
-
     leaves, tree = jax.tree.flatten(args)
     return tree, tuple((np.shape(x), str(getattr(x, "dtype", type(x).__name__)), bool(getattr(x, "weak_type", False)),
                         getattr(x, "sharding", None)) for x in leaves)
@@ -72,7 +71,6 @@ class SplitBatch:
         self._lock = threading.Lock()
 
     def _batch_size(self, args) -> int:
-
         return int(np.shape(jax.tree.leaves(args[0])[0])[0])
 
     def plan(self, n: int) -> tuple[int, int]:
@@ -89,7 +87,6 @@ class SplitBatch:
         return exe
 
     def _slices(self, args):
-
         n = self._batch_size(args)
         k, m = self.plan(n)
         if k == 1:
@@ -110,7 +107,6 @@ class SplitBatch:
         return len(self._exe)
 
     def __call__(self, *args):
-
         if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(args)):
             return self.jitted(*args)  # under a transformation: no concrete rows to split
         n, m, parts = self._slices(args)

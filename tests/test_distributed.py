@@ -163,7 +163,7 @@ for mode, kw in runs.items():
                                      "total_scenes")}
 mtimes = lambda: {str(p): p.stat().st_mtime_ns for p in sorted((out / "naive").rglob("*.parquet"))}
 before = mtimes()
-distributed.barrier("test-resume")
+distributed.sync_processes("test-resume")
 res = safety.run(dist, out / "naive", runner=safety.SyntheticRunner(0.5), progress=False, report=False,
                           resume=True, **runs["naive"])
 doc["resumed"] = {k: res[k] for k in doc["naive"]}

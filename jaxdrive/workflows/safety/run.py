@@ -78,7 +78,7 @@ def run(dist, out_dir, runner=None, policy=None, scenes: int | None = None,
     if isinstance(runner, SimRunner):
         cfg["policy"] = EXACT_POLICY if policy is None else str(Path(policy).resolve())
     man_path = check_out(out, cfg, resume)
-    distributed.barrier("safety-checked")  # every process checked --out before process 0 writes
+    distributed.sync_processes("safety-checked")  # every process checked --out before process 0 writes
     out.mkdir(parents=True, exist_ok=True)
     if distributed.is_writer():
         files.write_json(man_path, {**cfg, "version": 1, "status": "running"})

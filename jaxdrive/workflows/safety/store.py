@@ -117,14 +117,15 @@ class Store:
         return part_path(self.out, phase, c)
 
     def _prefetch(self, phase: str, stream: int, proposal, c: int, limit: int):
-        """Multi-process: chunks c..c+N-1 of the phase (scenes < limit), chunk b by process b % N; barrier."""
+        """Multi-process: chunks c..c+N-1 of the phase (scenes < limit), chunk b by
+        process b % N, then every process waits for the others."""
         d = distributed
         n = d.process()[1]
         block = range(c, min(c + n, -(-limit // self.chunk)))
         for b in block:
             if d.mine(b) and not (self.resume and self._path(phase, b).exists()):
                 self._run(phase, stream, proposal, b, min(self.chunk, limit - b * self.chunk))
-        d.barrier(f"safety-{phase}-{c}")
+        d.sync_processes(f"safety-{phase}-{c}")
         self.ready.update((phase, b) for b in block)
 
     def _run(self, phase: str, stream: int, proposal, c: int, size: int):

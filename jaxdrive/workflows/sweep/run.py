@@ -145,7 +145,7 @@ def run(spec, out_dir, resume: bool = False, progress: bool = True, max_chunks: 
     if bar is not None:
         bar.close()
     if multi:  # every chunk file written: process 0 reads them all, the others are done
-        distributed.barrier("sweep-chunks")
+        distributed.sync_processes("sweep-chunks")
         if not distributed.is_writer():
             return {"complete": True, "writer": False, "chunks_done": len(parts), "chunks": len(plan)}
         if max_chunks is None:

@@ -58,12 +58,12 @@ class SweepWriter:
         self._doc = doc
 
     def start(self):
-        distributed.barrier("sweep-checked")  # every process checked --out before process 0 writes
+        distributed.sync_processes("sweep-checked")  # every process checked --out before process 0 writes
         if distributed.is_writer():
             self.chunks.mkdir(parents=True, exist_ok=True)
             if not (self.out / "spec.json").exists():
                 files.write_json(self.out / "spec.json", self._doc)
-        distributed.barrier("sweep-started")
+        distributed.sync_processes("sweep-started")
 
     def chunk_path(self, group: int, chunk: int) -> Path:
         return self.chunks / f"g{group:03d}_c{chunk:06d}.npz"
