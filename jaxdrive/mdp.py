@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import numbers
+import sys
 import time
 from pathlib import Path
 
@@ -283,7 +284,8 @@ def train(style="overtaking", steps=1500, envs=1024, seed=0, bootstrap="expected
     """Batched Q-learning: ``envs`` rollouts × ``steps`` synchronous steps, in lax.scan chunks of ``chunk``.
 
     With ``out`` a checkpoint (full learner state) is written atomically after every chunk and ``resume``
-    continues from it; the result equals an uninterrupted run. ``max_chunks`` stops early (testing hook).
+    continues from it (a folder without one, a run killed before its first chunk, starts afresh); the result
+    equals an uninterrupted run. ``max_chunks`` stops early (testing hook).
     Under jax.distributed the rollouts are split over every process's devices, bit-identical to one process
     (``mdp_checkpoint``); process 0 writes the files.
     ``hyper``: epsilon, alpha, gamma, episode_len, init_density, kappa_period, tv_probs (``HYPER_RANGES``).
@@ -301,9 +303,13 @@ def train(style="overtaking", steps=1500, envs=1024, seed=0, bootstrap="expected
                                                                     for k, v in hyper.items()}}
     state = None
     out = files.check_output_path("--out", out, kind="dir") if out is not None else None
+    if resume and out is None:
+        raise UsageError("--resume: needs --out, the folder of the run to continue")
+    if resume and not (out / CHECKPOINT).exists():  # killed before its first checkpoint: nothing to continue
+        if progress:
+            print(f"--resume: no {CHECKPOINT} in {str(out)!r} yet: starting the run afresh", file=sys.stderr)
+        resume = False
     if resume:
-        if out is None or not (out / CHECKPOINT).exists():
-            raise UsageError(f"--resume: no {CHECKPOINT} in {out}")
         old = ckpt.read_run_config(out / "config.json")
         missing, extra = sorted(set(config) - set(old)), sorted(set(old) - set(config))
         if missing or extra:

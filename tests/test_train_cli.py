@@ -21,6 +21,19 @@ def test_resume_equals_uninterrupted(tmp_path):
     np.testing.assert_array_equal(mdp.load_policy(tmp_path / "a"), c.q)
 
 
+def test_resume_before_the_first_checkpoint_is_a_fresh_run(tmp_path, capsys):
+    kw = dict(style="tailgating", steps=20, envs=16, seed=3, progress=False, evaluate_policy=False, chunk=10)
+    (tmp_path / "killed").mkdir()  # a run killed before it wrote anything
+    b = mdp.train(out=tmp_path / "killed", resume=True, **kw)
+    c = mdp.train(out=tmp_path / "c", **kw)
+    np.testing.assert_array_equal(b.q, c.q)
+    np.testing.assert_array_equal(b.visits, c.visits)
+    assert b.transitions == c.transitions == 20 * 16
+    assert (tmp_path / "killed" / "checkpoint.npz").is_file()
+    assert cli.main(["train", "--resume", "--steps", "10", "--envs", "8", "--out", str(tmp_path / "none")]) == 0
+    assert "starting the run afresh" in capsys.readouterr().err
+
+
 def test_train_cli_json(tmp_path, capsys):
     out = tmp_path / "run"
     rc = cli.main(["train", "--style", "overtaking", "--steps", "20", "--envs", "32", "--chunk", "10",
@@ -53,7 +66,6 @@ def test_bad_input_exit_2(tmp_path, capsys):
     bad.write_text("{not json")
     assert cli.main(["solve", "--weights", str(bad)]) == 2
     assert cli.main(["solve", "--lanes", "9"]) == 2
-    assert cli.main(["train", "--resume", "--out", str(tmp_path / "none")]) == 2
     err = capsys.readouterr().err
     assert "steps" in err and "Traceback" not in err
 
