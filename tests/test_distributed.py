@@ -206,11 +206,12 @@ def test_safety_two_processes_bit_identical(tmp_path):
 
 def test_train_two_processes_split_rollouts_bit_identical(tmp_path):
     """One learner, its rollouts split over 2 processes (all-gathered updates): q.npz and the counts equal a
-    single-process run bit for bit, and a --resume from the 2-process checkpoint finishes the same run."""
+    single-process run bit for bit, and a --resume from the 2-process checkpoint finishes the same run. Steps are
+    whole --chunk multiples (50, then 100): one compiled chunk per process instead of a second for a remainder."""
     outs = {}
     for n in (1, 2):
         d = tmp_path / f"p{n}"
-        res = launch(lambda i, port, n=n, d=d: [sys.executable, "-m", "jaxdrive.cli", "train", "--steps", "60",
+        res = launch(lambda i, port, n=n, d=d: [sys.executable, "-m", "jaxdrive.cli", "train", "--steps", "50",
                                                 "--envs", "64", "--chunk", "25", "--lanes", "4", "--out", str(d),
                                                 "--json", *flags(i, port, n)], n)
         outs[n] = (d, res)
@@ -218,13 +219,13 @@ def test_train_two_processes_split_rollouts_bit_identical(tmp_path):
     a, b = np.load(d1 / "q.npz"), np.load(d2 / "q.npz")
     assert np.array_equal(a["q"], b["q"]) and np.array_equal(a["visits"], b["visits"])
     m1, m2 = (json.loads(r[0][1].strip().splitlines()[-1]) for r in (r1, r2))
-    assert (m1["transitions"], m1["episodes"]) == (m2["transitions"], m2["episodes"]) == (60 * 64, m1["episodes"])
+    assert (m1["transitions"], m1["episodes"]) == (m2["transitions"], m2["episodes"]) == (50 * 64, m1["episodes"])
     assert m1["policy"] == m2["policy"]
     assert (m1["processes"], m1["devices"], m2["processes"], m2["devices"]) == (1, 1, 2, 2)
     assert r2[1][1] == ""  # process 1 prints nothing on stdout
     c1, c2 = np.load(d1 / "checkpoint.npz"), np.load(d2 / "checkpoint.npz")
     assert all(np.array_equal(c1[k], c2[k]) for k in c1.files)  # the gathered state, whole
-    # resume the 2-process run for 40 more steps with 2 processes, and the 1-process run with 1: still equal
+    # resume the 2-process run for 50 more steps with 2 processes, and the 1-process run with 1: still equal
     for n, d in ((1, d1), (2, d2)):
         launch(lambda i, port, n=n, d=d: [sys.executable, "-m", "jaxdrive.cli", "train", "--steps", "100",
                                           "--envs", "64", "--chunk", "25", "--lanes", "4", "--out", str(d),

@@ -19,6 +19,9 @@ from jaxdrive.sim import scenario as scen
 from jaxdrive.workflows.safety import preset_rates
 
 N = 4
+# The hard-brake and cut-in tests share one compiled simulator (same SimConfig, horizon and batch shape: one
+# compile per (cfg, n_decisions, batch shape), and the compile is nearly all of their time).
+SECONDS, SCENES = 40, 2
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +52,7 @@ def test_hard_brake_stopping_distance_per_scene_mu_no_reversing(setup):
     entries = [(50.0, 2, v0, 0), (110.0, 2, v0, 0)]
     batch = {"mu": np.array([0.9, 0.4]), "event": np.array(["hard_brake"] * 2, object),
              "brake_decel": np.array([1.0, 1.0]), "event_time": np.array([1.0, 1.0])}
-    st, rec = _run(setup, entries, batch, 12)
+    st, rec = _run(setup, entries, batch, SECONDS)
     assert np.asarray(st.event.fired).all() and (np.asarray(st.event.slot) == 1).all()
     for b, mu in enumerate((0.9, 0.4)):
         t, s, v = rec.t[b], rec.s[b, :, 1], rec.v[b, :, 1]
@@ -79,19 +82,17 @@ def test_rear_only_braking_cannot_brake_hard(setup):
     assert a.min() > -0.6 * 0.9 * GRAVITY
 
 
-def test_cut_in_geometry_and_free_road_idm():
+def test_cut_in_geometry_and_free_road_idm(setup):
     # cut-in: the last slot appears next to the HV at the requested bumper gap and relative speed, then
     # ends in the HV's lane; an IDM TV alone on its lane reaches its desired speed v0 (closed form: the
     # free-road IDM fixed point).
-    road = scenarios.get("dense", n_vehicles=N).road
-    params = sim.make_params(spawn=0.0, tv_random=0.0, despawn=5000.0, spawn_max=200.0)
-    q = sim.overtaking_q(5)
+    road, params, q = setup
     entries = [(50.0, 2, 22.0, 0), (-400.0, 4, 18.0, 0)]
     gap, rel = 12.0, -3.0
     batch = {"event": np.array(["cut_in"], object), "cutin_gap": np.array([gap]),
              "cutin_rel_speed": np.array([rel]), "event_time": np.array([2.0]), "tv_frac_idm": np.array([1.0]),
              "idm_v0": np.array([25.0])}
-    st, rec = _run((road, params, q), entries, batch, 40)
+    st, rec = _run((road, params, q), entries, batch, SECONDS, n=SCENES)  # scene 1 repeats scene 0
     log = jax.tree.map(lambda a: np.asarray(a)[0], st.event)
     assert log.fired and log.slot == N - 1
     k = int(np.argmin(np.abs(rec.t[0] - log.t))) + 1  # the firing block's record (its end, 0.1 s later)
