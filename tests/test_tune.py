@@ -70,8 +70,10 @@ def _fd_check(parametrisation):
         b64 = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64) if a.dtype == jnp.float32 else a, batch)
         th = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), tune.initial_theta(spec))
         cfg = tune.loop_config(spec, remat=True)
-        f = jax.jit(lambda t: tune.batch_cost(t, b64, tune.nominal_params(), spec, cfg)[0])
-        g = jax.jit(jax.grad(lambda t: tune.batch_cost(t, b64, tune.nominal_params(), spec, cfg)[0]))(th)
+        # one compile serves the gradient and the values of the differences
+        vg = jax.jit(jax.value_and_grad(lambda t: tune.batch_cost(t, b64, tune.nominal_params(), spec, cfg)[0]))
+        f = lambda t: vg(t)[0]
+        g = vg(th)[1]
         rng = np.random.default_rng(1)
         d = jax.tree.map(lambda a: jnp.asarray(rng.normal(size=a.shape)), th)
         h = 1e-6
