@@ -81,6 +81,10 @@ def test_simulate_with_controller_runs(tmp_path, capsys):
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["controller"] == str(f)
     assert all(np.isfinite(v) for v in out["aggregate"].values() if isinstance(v, float))
+    # timing keys: 1 scene x 4 vehicle slots x 2 s; the run (wall - compile - set-up) gives the reported rate
+    assert out["vehicles"] == 4 and 0 < out["compile_seconds"] < out["wall_seconds"]
+    run_s = out["vehicles"] * out["seconds"] / out["vehicle_seconds_per_s"]
+    assert 0 < run_s <= out["wall_seconds"] - out["compile_seconds"]
 
 
 @pytest.mark.parametrize("argv,needle", [

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -87,6 +88,7 @@ def simulate(spec: RunSpec, q=None, controller=None, record: bool = False, progr
     (default: the exact overtaking policy); ``controller``: a jaxdrive.controller.ControllerFile whose G(V)
     replaces the LQR gain tables (Hurwitz-checked per vehicle type). The summary is sim.summarize's per-scene
     and aggregate metrics plus, for a distribution, the events (sim.scenario.summarize_events) and the spec."""
+    t_start = time.perf_counter()
     dist = spec.dist
     sc = catalog.get(spec.scenario if dist is None else dist.road, n_vehicles=spec.n_vehicles)
     if controller is not None:  # tuned gains (ParameterError unless Hurwitz per type) before any scene
@@ -103,13 +105,18 @@ def simulate(spec: RunSpec, q=None, controller=None, record: bool = False, progr
         print(f"simulating {spec.scenes} scene(s) x {secs} s of {spec.scenario!r} ({spec.mode}, dt={dt:g} s, "
               f"brakes={spec.brakes})...", file=sys.stderr)
     if dist is None:
-        scenes = jax.jit(jax.vmap(sc.make_scene))(keys)
-        st, rec = sim.compiled(cfg, secs, True)(keys, scenes, sc.params, sc.road, q)
+        scenes = jax.block_until_ready(jax.jit(jax.vmap(sc.make_scene))(keys))
+        fn, args = sim.compiled(cfg, secs, True), (keys, scenes, sc.params, sc.road, q)
     else:
         if dist.n_vehicles != spec.n_vehicles:
             dist = dist.with_vehicles(spec.n_vehicles)
-        scenes, values = dist_batch(dist, keys, np.arange(spec.scenes), spec.seed, sc)
-        st, rec = compiled_scenarios(cfg, secs)(keys, scenes, values, sc.params, sc.road, q)
+        scenes, values = jax.block_until_ready(dist_batch(dist, keys, np.arange(spec.scenes), spec.seed, sc))
+        fn, args = compiled_scenarios(cfg, secs), (keys, scenes, values, sc.params, sc.road, q)
+    t_compile = time.perf_counter()
+    fn.precompile(*args)  # timed on its own: compile time is the user's time too, but not the simulator's rate
+    t_run = time.perf_counter()
+    st, rec = jax.block_until_ready(fn(*args))
+    t_end = time.perf_counter()
     summ = sim.summarize(st.metrics, seeds)
     if dist is not None:
         ev = summarize_events(st.event)
@@ -122,6 +129,11 @@ def simulate(spec: RunSpec, q=None, controller=None, record: bool = False, progr
     summ["brakes"] = spec.brakes
     summ["vehicle_model"] = f"{spec.mode} single-track, {cfg.integrator.upper()}, dt={dt:g} s"
     summ["controller"] = None if controller is None else controller.path
+    vehicles = spec.scenes * spec.n_vehicles  # vehicle slots simulated (HV and TVs of every scene)
+    summ["vehicles"] = vehicles
+    summ["wall_seconds"] = t_end - t_start  # set-up, compile and run
+    summ["compile_seconds"] = t_run - t_compile
+    summ["vehicle_seconds_per_s"] = vehicles * secs / max(t_end - t_run, 1e-9)  # simulated / run time
     return summ, rec, sc
 
 
