@@ -9,6 +9,7 @@ import pytest
 from jaxdrive import road as rd
 from jaxdrive import scenarios, sim
 from jaxdrive.errors import ParameterError
+from jaxdrive.sim.metrics import time_to_collision
 
 N, SECS, B = 8, 20, 32
 
@@ -231,3 +232,15 @@ def test_dense_traffic_1000_scenes_60s():
         tot = m if tot is None else jax.tree.map(lambda a, b: np.concatenate([a, b]), tot, m)
     assert seeds[tot.tv_caused > 0].tolist() == []
     assert seeds[tot.hv_caused > 0].tolist() == [], "HV-caused collisions"
+
+
+def test_time_to_collision_by_hand():
+    """TTC = bumper gap / closing speed (HV, slot 0, behind its leader slot 1); 0 once the boxes touch or
+    overlap (never negative); undefined (invalid) when not closing in or without a leader."""
+    v = jnp.array([25.0, 20.0])
+    leader = jnp.array([1, -1])
+    for gap, want in ((10.0, 2.0), (0.0, 0.0), (-1.5, 0.0)):
+        ttc, ok = time_to_collision(jnp.float32(gap), jnp.bool_(True), v, leader)
+        assert bool(ok) and float(ttc) == pytest.approx(want, abs=1e-6), gap
+    _, ok = time_to_collision(jnp.float32(10.0), jnp.bool_(True), jnp.array([20.0, 25.0]), leader)
+    assert not bool(ok)  # opening: no TTC

@@ -26,10 +26,11 @@ def leader_gap(s, length, leader, i=HV):
 
 
 def time_to_collision(gap, gap_valid, v, leader, i=HV):
-    """(ttc, valid): gap / closing speed of vehicle i to its leader; valid = a leader and closing in."""
+    """(ttc, valid): bumper gap / closing speed of vehicle i to its leader, 0 once the gap is closed (contact or
+    overlap: never negative); valid = a leader and closing in (undefined otherwise)."""
     closing = v[i] - v[jnp.maximum(leader[i], 0)]
     valid = gap_valid & (closing > CLOSING_EPS)
-    return gap / jnp.maximum(closing, CLOSING_EPS), valid
+    return jnp.maximum(gap, 0.0) / jnp.maximum(closing, CLOSING_EPS), valid
 
 
 def collisions(x, length, width, valid, s, changing, overlap_prev):
