@@ -9,7 +9,6 @@ import pytest
 
 from jaxdrive import cli, sim
 from jaxdrive import road as rd
-from jaxdrive.errors import UsageError
 from jaxdrive.scenarios import export
 
 T = 12
@@ -53,10 +52,8 @@ def test_openscenario_round_trip(tmp_path):
 
 def test_commonroad_round_trip(tmp_path):
     pytest.importorskip("commonroad")
-    try:
-        export._commonroad()
-    except UsageError as e:  # installed, but its protobuf modules cannot load in this process
-        pytest.skip(str(e))
+    if not export.commonroad_available():  # installed, but its protobuf modules cannot load in this process
+        pytest.skip("commonroad-io does not load beside this protobuf runtime")
     rec, road, params = _record()
     res = export.write_commonroad(tmp_path / "s.xml", rec, road, params)
     assert res["vehicles"] == 3
@@ -122,12 +119,13 @@ def test_criticality_agrees_with_commonroad_crime(tmp_path):
     THW and ALongReq on the exported CommonRoad trajectories of an HV closing in on a slower leader (30 vs 20 m/s,
     40 m apart)."""
     pytest.importorskip("commonroad_crime")
+    if not export.commonroad_available():
+        pytest.skip("commonroad-io does not load beside this protobuf runtime")
     try:
-        export._commonroad()
         from commonroad.common.file_reader import CommonRoadFileReader
         from commonroad_crime.data_structure.configuration import CriMeConfiguration
         from commonroad_crime.measure import HW, THW, TTC
-    except (UsageError, ImportError, TypeError) as e:  # installed, but not loadable beside this protobuf runtime
+    except (ImportError, TypeError) as e:  # installed, but not loadable beside this protobuf runtime
         pytest.skip(str(e))
     from jaxdrive.sim import metrics as sm
 

@@ -177,6 +177,15 @@ def _commonroad():
     return _need("commonroad.scenario.scenario", COMMONROAD_HINT)
 
 
+def commonroad_available() -> bool:
+    """True when commonroad-io is installed and its modules load in this process."""
+    try:
+        _commonroad()
+    except UsageError:
+        return False
+    return True
+
+
 def write_commonroad(path, rec, road, params, dt: float = 0.1) -> dict:
     """Write a CommonRoad XML scenario (``commonroad-io``): one lanelet per lane (sampled every 2 m along the
     road), every vehicle a dynamic obstacle with its recorded trajectory (time step = one block, ``dt``);
