@@ -364,15 +364,27 @@ def project_exact(q_lane, n_lanes: int, rtol: float = 1e-6):
 
 # ------------------------------------------------------------------------- certification and curves
 
+def first_greedy(gmask):
+    """First argmax action from a ``greedy_mask`` (its lowest set bit; ``jnp.argmax`` of the same q) → int32."""
+    a = jnp.zeros(jnp.shape(gmask), jnp.int32)
+    for i in reversed(range(T.N_ACTIONS)):
+        a = jnp.where(((gmask >> i) & 1) == 1, i, a)
+    return a
+
+
 def policy_agreement(q, visits, optimal, reachable):
     """Counts for "greedy (first argmax) action ∈ exact optimal set" → (ok visited, visited, ok reachable, reachable).
 
     ``optimal`` (3, 320, 5) bool and ``reachable`` (320,) bool from ``project_exact``; int32 counts over the
     960 (κ, s) entries. ok visited / visited is ``agreement_with_exact`` of ``jaxdrive train``.
     """
-    greedy = jnp.argmax(q, axis=-1)
+    return mask_agreement(greedy_mask(q), jnp.sum(visits, axis=-1) > 0, optimal, reachable)
+
+
+def mask_agreement(gmask, vis, optimal, reachable):
+    """``policy_agreement`` from the greedy mask (3, 320) and the visited entries (3, 320) bool."""
+    greedy = first_greedy(gmask)
     ok = jnp.take_along_axis(optimal, greedy[..., None], -1)[..., 0]
-    vis = jnp.sum(visits, axis=-1) > 0
     reach = jnp.broadcast_to(reachable[None, :], ok.shape)
 
     def count(m):
@@ -381,70 +393,90 @@ def policy_agreement(q, visits, optimal, reachable):
     return count(ok & vis), count(vis), count(ok & reach), count(reach)
 
 
-def greedy_return(q, params, seeds, n_steps: int, n_lanes: int):
+def _episode_start(seed, params, n_lanes: int):
+    """A greedy episode's reset from its seed → (carry (occ, lane, alive, return), phase)."""
+    words = T.rand_words(seed ^ jnp.uint32(0xA511E9B3), 0, T.n_words(n_lanes))
+    occ, lane, phase = T.reset(words, params.init_density, n_lanes, params.kappa_period)
+    return (occ, lane, jnp.bool_(True), jnp.float32(0.0)), phase
+
+
+def _episode_step(g_tab, params, seed, phase, c, t, n_lanes: int):
+    """Step ``t`` of a greedy episode: the return grows by wᵀΦ while the episode is alive."""
+    occ, lane, alive, ret = c
+    w = T.rand_words(seed, t + 1, T.n_words(n_lanes))
+    kappa = T.kappa_mode(t, phase, params.kappa_period)
+    fam = T.family(lane, n_lanes)
+    b = T.neighbour_bits(occ, lane, n_lanes)
+    s = T.encode(b, fam)
+    a = epsilon_greedy(g_tab[kappa * T.N_STATES + s], T.u16(w, 0), T.u16(w, 1), 0.0)
+    r, bad = T.reward_scalar(b, fam, a, kappa, lane, params.weights)
+    occ2, lane2 = T.env_step(occ, lane, a, w, params.tv_probs, n_lanes)
+    ret = ret + jnp.where(alive, r, 0.0)
+    alive = alive & ~bad & (t + 1 < params.episode_len)
+    return occ2, lane2, alive, ret
+
+
+def greedy_return(q, params, seeds, n_steps: int, n_lanes: int, learners: bool = False, gmask=None):
     """Undiscounted returns Σ wᵀΦ (one per seed) of the greedy policy of ``q`` on fixed episodes.
 
     Each episode starts from the reset of its seed and runs until an accident, ``params.episode_len`` or
     ``n_steps`` steps (static). Greedy ties are broken uniformly by the seed's words; same seeds ⇒ same episodes
-    for every learner, so returns compare across a sweep.
+    for every learner, so returns compare across a sweep. ``learners``: ``q`` and ``params`` carry a leading
+    axis L (→ (L, M) returns). ``gmask``: ``greedy_mask`` of q flattened to (..., 960), given instead of q. One
+    scan over the steps whose body is batched over learners and seeds (a scan under vmap is traced again by
+    its batching rule: a slower compile, same bits).
     """
-    qf = q.reshape(-1, T.N_ACTIONS)
-    g_tab = greedy_mask(qf)
-    nw = T.n_words(n_lanes)
+    g_tab = greedy_mask(q.reshape(q.shape[:-3] + (-1, T.N_ACTIONS))) if gmask is None else gmask.astype(jnp.int32)
+    start = jax.vmap(_episode_start, in_axes=(0, None, None))
+    step = jax.vmap(_episode_step, in_axes=(None, None, 0, 0, 0, None, None))
+    if learners:
+        start = jax.vmap(start, in_axes=(None, 0, None))
+        step = jax.vmap(step, in_axes=(0, 0, None, 0, 0, None, None))
+    c0, phase = start(seeds, params, n_lanes)
 
-    def episode(seed):
-        words = T.rand_words(seed ^ jnp.uint32(0xA511E9B3), 0, nw)
-        occ, lane, phase = T.reset(words, params.init_density, n_lanes, params.kappa_period)
+    def body(c, t):
+        return step(g_tab, params, seeds, phase, c, t, n_lanes), None
 
-        def body(c, t):
-            occ, lane, alive, ret = c
-            w = T.rand_words(seed, t + 1, nw)
-            kappa = T.kappa_mode(t, phase, params.kappa_period)
-            fam = T.family(lane, n_lanes)
-            b = T.neighbour_bits(occ, lane, n_lanes)
-            s = T.encode(b, fam)
-            a = epsilon_greedy(g_tab[kappa * T.N_STATES + s], T.u16(w, 0), T.u16(w, 1), 0.0)
-            r, bad = T.reward_scalar(b, fam, a, kappa, lane, params.weights)
-            occ2, lane2 = T.env_step(occ, lane, a, w, params.tv_probs, n_lanes)
-            ret = ret + jnp.where(alive, r, 0.0)
-            alive = alive & ~bad & (t + 1 < params.episode_len)
-            return (occ2, lane2, alive, ret), None
-
-        c0 = (occ, lane, jnp.bool_(True), jnp.float32(0.0))
-        return jax.lax.scan(body, c0, jnp.arange(n_steps, dtype=jnp.int32))[0][3]
-
-    return jax.vmap(episode)(seeds)
+    return jax.lax.scan(body, c0, jnp.arange(n_steps, dtype=jnp.int32))[0][3]
 
 
-def train_learners(keys, params, optimal, reachable, eval_seeds, n_envs: int, segments: tuple, n_lanes: int,
-                   bootstrap: str = "expected", eval_steps: int = 200):
-    """L learners (leading axis on ``keys``, ``params``, ``optimal``): ``init_learner`` each from its key, then
-    training in segments with a learning-curve point after each.
+def train_curve(keys, params, n_envs: int, segments: tuple, n_lanes: int, bootstrap: str = "expected"):
+    """L learners (leading axis on ``keys`` and ``params``): ``init_learner`` each from its key, then training in
+    segments, the greedy mask and visited entries kept after each for its learning-curve point (``curve_points``).
 
-    ``segments`` (static) = (k, n_full, rem): n_full segments of k steps then one of rem (0: none); a curve
-    point follows every segment: the ``policy_agreement`` counts (L, n_points, 4) int32 and the greedy returns
-    on the ``eval_seeds`` episodes (L, n_points, M) float32 (ratios and means are left to the host, so no float
-    reduction depends on the batch). Each learner equals ``init_learner`` + ``train_steps`` of the same total
-    bit for bit, whatever its batch mates. Returns (LearnerState, counts, returns).
+    ``segments`` (static) = (k, n_full, rem): n_full segments of k steps then one of rem (0: none). Each learner
+    equals ``init_learner`` + ``train_steps`` of the same total bit for bit, whatever its batch mates.
+    Returns (LearnerState, gmask (L, points, 960) int8, visited (L, points, 960) bool).
     """
     k, n_full, rem = segments
     st = jax.vmap(lambda kk, p: init_learner(kk, n_envs, p, n_lanes))(keys, params)
 
-    def one_point(q, visits, p, opt):
-        counts = jnp.stack(policy_agreement(q, visits, opt, reachable))
-        return counts, greedy_return(q, p, eval_seeds, eval_steps, n_lanes)
-
-    def point(st):
-        return jax.vmap(one_point)(st.q, st.visits, params, optimal)
+    def snap(st):
+        q = st.q.reshape(st.q.shape[0], -1, T.N_ACTIONS)
+        return greedy_mask(q).astype(jnp.int8), jnp.sum(st.visits.reshape(q.shape), axis=-1) > 0
 
     def seg(st, _):
         st = train_steps_batched(st, params, k, n_lanes, bootstrap)
-        return st, point(st)
+        return st, snap(st)
 
-    st, (counts, rets) = jax.lax.scan(seg, st, None, length=n_full)  # (n_full, L, ...)
-    counts, rets = jnp.swapaxes(counts, 0, 1), jnp.swapaxes(rets, 0, 1)
+    st, (gm, vis) = jax.lax.scan(seg, st, None, length=n_full)  # (n_full, L, 960)
+    gm, vis = jnp.swapaxes(gm, 0, 1), jnp.swapaxes(vis, 0, 1)
     if rem:
         st = train_steps_batched(st, params, rem, n_lanes, bootstrap)
-        c, r = point(st)
-        counts, rets = jnp.concatenate([counts, c[:, None]], 1), jnp.concatenate([rets, r[:, None]], 1)
-    return st, counts, rets
+        g, v = snap(st)
+        gm, vis = jnp.concatenate([gm, g[:, None]], 1), jnp.concatenate([vis, v[:, None]], 1)
+    return st, gm, vis
+
+
+def curve_points(gmask, visited, params, optimal, reachable, eval_seeds, n_lanes: int, eval_steps: int = 200):
+    """Learning-curve points of ``train_curve``'s snapshots (L, P, 960): the ``policy_agreement`` counts
+    (L, P, 4) int32 and the greedy returns on the ``eval_seeds`` episodes (L, P, M) float32 (ratios and means
+    are left to the host, so no float reduction depends on the batch)."""
+    L, P = gmask.shape[:2]
+    shape = (L, 3, T.N_STATES)
+    counts = jax.vmap(jax.vmap(lambda g, v, o: jnp.stack(mask_agreement(g.reshape(shape[1:]), v.reshape(shape[1:]),
+                                                                         o, reachable)), (0, 0, None)))(
+        gmask, visited, optimal)
+    rep = jax.tree.map(lambda x: jnp.repeat(x, P, axis=0), params)  # one (learner, point) per row
+    rets = greedy_return(None, rep, eval_seeds, eval_steps, n_lanes, learners=True, gmask=gmask.reshape(L * P, -1))
+    return counts, rets.reshape(L, P, -1)

@@ -300,9 +300,9 @@ spec = sweep.load_spec(json.loads(sys.argv[1]))
 static = (5, 32, "expected")
 fn = sweep_run.chunk_program(spec, static, sweep.local_mesh())
 args = sweep_run.prepare_chunk(spec, static, sweep.learner_configs(spec, np.arange(2)))
-fn.precompile(*args)
+fn.precompile(*args, n_points=len(spec.curve_steps))
 after_precompile = sweep.TRACES["train"]
-rows = len(sweep_run.finish_chunk(fn(*args))["policy"])
+rows = len(fn(*args)["policy"])
 print(json.dumps({"after_precompile": after_precompile, "traces": sweep.TRACES["train"],
                   "executables": fn.cache_size(), "rows": rows}))
 """
@@ -310,13 +310,13 @@ print(json.dumps({"after_precompile": after_precompile, "traces": sweep.TRACES["
 
 @pytest.mark.slow
 def test_mesh_chunk_program_compiles_in_precompile(tmp_path):
-    """Over two host devices the chunk program is traced and compiled by ``precompile`` (``time_split`` books
-    it as compile) and the chunk's call reuses that executable."""
+    """Over two host devices the chunk's two programs (training, evaluation) are traced and compiled by
+    ``precompile`` (``time_split`` books it as compile) and the chunk's call reuses those executables."""
     env = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"}
     p = subprocess.run([sys.executable, "-c", _MESH_CHILD, json.dumps(EXAMPLE)], env=env, capture_output=True,
                        text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-2000:]
-    assert json.loads(p.stdout.strip().splitlines()[-1]) == {"after_precompile": 1, "traces": 1, "executables": 1,
+    assert json.loads(p.stdout.strip().splitlines()[-1]) == {"after_precompile": 2, "traces": 2, "executables": 2,
                                                             "rows": 2}
 
 

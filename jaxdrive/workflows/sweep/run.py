@@ -2,7 +2,8 @@
 
 ``run`` splits the learners into groups of equal static choices (``spec.groups``: n_lanes, envs, bootstrap;
 one compile each) and each group into chunks of ``chunk_size`` learners; ``run_chunk`` is the pure per-chunk
-step (learner configs → per-learner arrays), one vmapped call over the chunk's learners (docs/model.md §1).
+step (learner configs → per-learner arrays): two vmapped compiled calls over the chunk's learners, training and
+then its evaluation (docs/model.md §1).
 Each finished chunk is checkpointed by the ``SweepWriter`` (store.py), so a killed sweep resumes.
 """
 
@@ -46,26 +47,76 @@ def local_mesh():
 
 
 def _train_fn(n_lanes, envs, bootstrap, segments, n_eval_steps, mesh):
-    """The compiled chunk program of one static group: train, greedy policy, predicate failure counts."""
+    """The compiled programs of one static group's chunks: training (with the learning-curve snapshots), then
+    the curve points, greedy policy and predicate failure counts (``ChunkProgram``)."""
     key = (n_lanes, envs, bootstrap, segments, n_eval_steps, mesh)
     if key not in _FNS:
-        def block(keys, params, optimal, reachable, eval_seeds):
+        def train(keys, params):
             TRACES["train"] += 1
-            st, counts, rets = QL.train_learners(keys, params, optimal, reachable, eval_seeds, envs, segments,
-                                                 n_lanes, bootstrap, n_eval_steps)
-            policy = QL.greedy_policy(st.q, st.visits)
+            st, gmask, visited = QL.train_curve(keys, params, envs, segments, n_lanes, bootstrap)
+            return {"q": st.q, "episodes": st.episodes, "steps": st.step, "gmask": gmask, "visited": visited}
+
+        def evaluate(gmask, visited, params, optimal, reachable, eval_seeds):
+            TRACES["train"] += 1
+            counts, rets = QL.curve_points(gmask, visited, params, optimal, reachable, eval_seeds, n_lanes,
+                                           n_eval_steps)
+            policy = jnp.where(visited[:, -1], QL.first_greedy(gmask[:, -1].astype(jnp.int32)), -1)
+            policy = policy.reshape(-1, 3, T.N_STATES)
             fails = jax.vmap(T.behaviour_failures)(policy)
             nfail = jnp.stack([jnp.sum(fails[k].astype(jnp.int32), axis=(1, 2)) for k in PREDICATES], 1)
-            return {"q": st.q, "policy": policy, "fails": nfail, "episodes": st.episodes, "steps": st.step,
-                    "counts": counts, "returns": rets}
+            return {"policy": policy, "fails": nfail, "counts": counts, "returns": rets}
 
         if mesh is not None:  # learners split over the devices; no communication (each block independent)
-            block = jax.shard_map(block, mesh=mesh, in_specs=(P("learners"), P("learners"), P("learners"), P(), P()),
-                                  out_specs=P("learners"), check_vma=False)
-            _FNS[key] = _Compiled(jax.jit(block))
+            lrn = P("learners")
+            progs = (_Compiled(jax.jit(jax.shard_map(train, mesh=mesh, in_specs=(lrn, lrn), out_specs=lrn,
+                                                     check_vma=False))),
+                     _Compiled(jax.jit(jax.shard_map(evaluate, mesh=mesh, in_specs=(lrn, lrn, lrn, lrn, P(), P()),
+                                                     out_specs=lrn, check_vma=False))))
         else:  # one device: the learners split over concurrent calls from host threads
-            _FNS[key] = SplitBatch(jax.jit(block), n_batched=3, min_slice=1)
+            progs = SplitBatch(jax.jit(train), n_batched=2, min_slice=1), SplitBatch(jax.jit(evaluate), n_batched=4,
+                                                                                     min_slice=1)
+        _FNS[key] = ChunkProgram(*progs)
     return _FNS[key]
+
+
+class ChunkProgram:
+    """A chunk's two compiled programs: ``train`` (keys, params) and ``evaluate`` (its snapshots, params, exact
+    solutions, eval seeds). Two programs compile on two threads at once (XLA releases the GIL), and a chunk's
+    evaluation can run beside the next chunk's training."""
+
+    def __init__(self, train, evaluate):
+        self.train, self.evaluate = train, evaluate
+
+    @staticmethod
+    def eval_args(out, args) -> tuple:
+        keys, params, optimal, reachable, eval_seeds = args
+        return np.asarray(out["gmask"]), np.asarray(out["visited"]), params, optimal, reachable, eval_seeds
+
+    def placeholder_eval_args(self, args, n_points: int) -> tuple:
+        """``evaluate``'s arguments of the right shapes before any training ran (to compile it)."""
+        n = len(args[0])
+        out = {"gmask": np.zeros((n, n_points, 3 * T.N_STATES), np.int8),
+               "visited": np.zeros((n, n_points, 3 * T.N_STATES), bool)}
+        return self.eval_args(out, args)
+
+    def precompile(self, *args, n_points: int):
+        """Compile both programs for these arguments (the evaluation on a second thread); returns self."""
+        with ThreadPoolExecutor(1) as pool:
+            done = pool.submit(self.evaluate.precompile, *self.placeholder_eval_args(args, n_points))
+            self.train.precompile(*args[:2])
+            done.result()
+        return self
+
+    def cache_size(self) -> int:
+        return self.train.cache_size() + self.evaluate.cache_size()
+
+    def finish(self, out, args) -> dict:
+        """The evaluation of a trained chunk, both programs' outputs on the host (``finish_chunk``)."""
+        ev = self.evaluate(*self.eval_args(out, args))
+        return finish_chunk({"q": out["q"], "episodes": out["episodes"], "steps": out["steps"], **ev})
+
+    def __call__(self, *args) -> dict:
+        return self.finish(self.train(*args[:2]), args)
 
 
 class _Compiled:
@@ -114,8 +165,9 @@ def _inputs(spec: Spec, cfg: dict, optimal, reachable) -> tuple:
     return keys, params, jnp.asarray(optimal), jnp.asarray(reachable), eval_seeds
 
 
-def chunk_program(spec: Spec, static: tuple, mesh=None):
-    """The compiled program of a chunk of ``static``'s group (``precompile(*prepare_chunk(...))`` compiles it)."""
+def chunk_program(spec: Spec, static: tuple, mesh=None) -> ChunkProgram:
+    """The compiled programs of a chunk of ``static``'s group (``precompile(*prepare_chunk(...),
+    n_points=len(spec.curve_steps))`` compiles them; calling it returns ``finish_chunk``'s dict)."""
     n_lanes, envs, bootstrap = static
     return _train_fn(n_lanes, envs, bootstrap, spec.segments, eval_steps(spec), mesh)
 
@@ -135,7 +187,7 @@ def run_chunk(spec: Spec, static: tuple, cfg: dict, mesh=None) -> dict:
     exact policy (one batched float64 value iteration), certifies it. With ``mesh`` (1-D, axis "learners")
     the learners are split over its devices. A learner's row depends only on its own config.
     """
-    return finish_chunk(chunk_program(spec, static, mesh)(*prepare_chunk(spec, static, cfg)))
+    return chunk_program(spec, static, mesh)(*prepare_chunk(spec, static, cfg))
 
 
 def _plan(spec: Spec, n_dev: int) -> list:
@@ -153,46 +205,58 @@ def _keep(res: dict) -> dict:
 
 
 def _compute(spec, writer, todo, mesh, parts, timer, bar, n_plan) -> list:
-    """Compute the chunks ``todo`` in order, as a pipeline on the critical path of the chunk programs: the next
-    chunk's inputs (configs, exact solves) are prepared and each finished chunk's checkpoint is written by
-    worker threads while the following chunk trains. ``timer`` gets the seconds the main thread spent compiling,
-    in the chunk programs ("learning": training and learning-curve points), waiting for exact solves
-    ("certification") and for checkpoint writes ("writing"). Returns each chunk program's wall seconds."""
+    """Compute the chunks ``todo`` in order, as a pipeline on the critical path of the training programs: the
+    next chunk's inputs (configs, exact solves) are prepared, and each trained chunk's evaluation (curve points,
+    policies, predicates) and checkpoint run, on worker threads while the following chunk trains; the
+    evaluation program compiles on a worker thread too. ``timer`` gets the seconds the main thread spent
+    compiling, in the training programs ("learning"), waiting for exact solves and evaluations
+    ("certification") and for checkpoint writes ("writing"). Returns each training program's wall seconds."""
     def configs(job):
         _, _, _, idx, c = job
         return learner_configs(spec, np.concatenate([idx, np.repeat(idx[-1:], c - len(idx))]))  # fixed shape
 
-    chunk_seconds, compiled, writes = [], set(), []
-    with ThreadPoolExecutor(1) as prep_pool, ThreadPoolExecutor(1) as write_pool:
+    n_points = len(spec.curve_steps)
+
+    def post(fn, out, args, job):  # on the post thread: evaluate, write the chunk file
+        g, _, ci, idx, _ = job
+        res = {name: v[:len(idx)] for name, v in fn.finish(out, args).items()}
+        res["index"] = idx
+        writer.save_chunk(writer.chunk_path(g, ci), res)
+        return res
+
+    chunk_seconds, compiled, posts = [], {}, []
+    with ThreadPoolExecutor(1) as prep_pool, ThreadPoolExecutor(1) as post_pool:
         nxt = prep_pool.submit(lambda: prepare_chunk(spec, todo[0][1], configs(todo[0]))) if todo else None
         for j, job in enumerate(todo):
             g, static, ci, idx, c = job
             fn = chunk_program(spec, static, mesh)
             if static not in compiled:  # compiled from placeholder solutions while the prep thread solves
                 tc = time.perf_counter()
-                fn.precompile(*_inputs(spec, configs(job), np.zeros((c, 3, 320, 5), bool), np.zeros(320, bool)))
+                args0 = _inputs(spec, configs(job), np.zeros((c, 3, 320, 5), bool), np.zeros(320, bool))
+                compiled[static] = post_pool.submit(fn.evaluate.precompile, *fn.placeholder_eval_args(args0, n_points))
+                fn.train.precompile(*args0[:2])
                 timer["compile"] += time.perf_counter() - tc
-                compiled.add(static)
             tw = time.perf_counter()
             args = nxt.result()
             timer["certification"] += time.perf_counter() - tw
             if j + 1 < len(todo):
                 nxt = prep_pool.submit(lambda job=todo[j + 1]: prepare_chunk(spec, job[1], configs(job)))
             tc = time.perf_counter()
-            res = finish_chunk(fn(*args))
+            out = jax.block_until_ready(fn.train(*args[:2]))
             chunk_seconds.append(time.perf_counter() - tc)
             timer["learning"] += chunk_seconds[-1]
-            res = {name: v[:len(idx)] for name, v in res.items()}
-            res["index"] = idx
-            writes.append(write_pool.submit(writer.save_chunk, writer.chunk_path(g, ci), res))
-            parts[(g, ci)] = _keep(res)
+            posts.append((g, ci, post_pool.submit(post, fn, out, args, job)))
             if bar is not None:
                 bar.update(len(idx))
-                bar.set_postfix(chunk=f"{len(parts)}/{n_plan}")
+                bar.set_postfix(chunk=f"{len(parts) + j + 1}/{n_plan}")
+        tc = time.perf_counter()
+        for f in compiled.values():
+            f.result()
+        timer["compile"] += time.perf_counter() - tc
         tw = time.perf_counter()
-        for w in writes:
-            w.result()  # a failed write raises here
-        timer["writing"] += time.perf_counter() - tw
+        for g, ci, f in posts:
+            parts[(g, ci)] = _keep(f.result())  # a failed evaluation or write raises here
+        timer["certification"] += time.perf_counter() - tw
     return chunk_seconds
 
 
