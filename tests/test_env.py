@@ -28,16 +28,27 @@ def ref_obs(occ, lane, t, phase, n_lanes, period=5):
     return np.array(bits + [lane / (n_lanes - 1)] + [float(k == kappa) for k in range(3)], np.float32)
 
 
+# The grid tests share one environment, one batch of 64 keys and four compiled functions (params are traced).
+ENV5 = GridEnv(5)
+KEYS = jax.random.split(jax.random.PRNGKey(0), 64)
+_vreset = jax.jit(jax.vmap(ENV5.reset, in_axes=(0, None)))
+_vstep_env = jax.jit(jax.vmap(ENV5.step_env, in_axes=(0, 0, None, None)))  # one action for every row
+_vstep = jax.jit(jax.vmap(chex.assert_max_traces(ENV5.step, n=1), in_axes=(0, 0, 0, None)))  # one per row
+_step_env_one = jax.jit(ENV5.step_env)
+
+
+def _row(tree, i):
+    return jax.tree.map(lambda a: a[i], tree)
+
+
 def test_grid_reset_step_match_reference_and_table3():
-    env = GridEnv(5)
+    env, keys = ENV5, KEYS
     p = env.default_params
-    keys = jax.random.split(jax.random.PRNGKey(0), 64)
-    obs, st = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(keys, p)
+    obs, st = _vreset(keys, p)
     assert obs.shape == (64, 12) and obs.dtype == jnp.float32
     for i in (0, 5, 63):
         np.testing.assert_array_equal(np.asarray(obs[i]), ref_obs(st.occ[i], st.lane[i], st.t[i], st.phase[i], 5))
-    step_env = jax.jit(jax.vmap(env.step_env, in_axes=(0, 0, None, None)))
-    obs2, st2, r, term, info = step_env(keys, st, jnp.int32(1), p)  # accelerate
+    obs2, st2, r, term, info = _vstep_env(keys, st, jnp.int32(1), p)  # accelerate
     fc = np.asarray(obs[:, 1]) == 1
     # accelerate: w_accelerate, plus the accident weight when FC is occupied (Table III, docs/model.md §1)
     np.testing.assert_allclose(np.asarray(r), np.where(fc, W1["accelerate"] + W1["accident"], W1["accelerate"]),
@@ -48,44 +59,45 @@ def test_grid_reset_step_match_reference_and_table3():
         np.testing.assert_array_equal(np.asarray(obs2[i]),
                                       ref_obs(st2.occ[i], st2.lane[i], st2.t[i], st2.phase[i], 5))
     # batched rows equal single-environment steps (bitwise)
-    one = jax.jit(env.step_env)
     for i in (0, 17):
-        o1, _, r1, d1, _ = one(keys[i], jax.tree.map(lambda a, i=i: a[i], st), jnp.int32(1), p)
+        o1, _, r1, d1, _ = _step_env_one(keys[i], _row(st, i), jnp.int32(1), p)
         assert np.array_equal(np.asarray(o1), np.asarray(obs2[i])) and float(r1) == float(r[i])
     # brake: w_brake (+ accident when BC occupied)
-    _, _, rb, tb, _ = step_env(keys, st, jnp.int32(2), p)
+    _, _, rb, tb, _ = _vstep_env(keys, st, jnp.int32(2), p)
     bc = np.asarray(obs[:, 6]) == 1
     np.testing.assert_allclose(np.asarray(rb), np.where(bc, W1["brake"] + W1["accident"], W1["brake"]), atol=1e-7)
     assert np.array_equal(np.asarray(tb), bc)
 
 
 def test_grid_time_limit_truncates_and_step_auto_resets():
-    env = GridEnv(4)
+    env = ENV5
     p = env.make_params(max_steps=3)
-    obs, st = env.reset(jax.random.PRNGKey(2), p)
-    step_env, step = jax.jit(env.step_env), jax.jit(env.step)
+    obs, st = _vreset(jax.random.split(jax.random.PRNGKey(2), 64), p)
     for k in range(3):  # maintain is always safe: the episode ends by the time limit only
-        obs, st, r, term, info = step_env(jax.random.PRNGKey(10 + k), st, 0, p)
-        assert not bool(term) and bool(info["truncated"]) == (k == 2)
-    assert int(st.t) == 3
-    np.testing.assert_array_equal(np.asarray(obs), ref_obs(st.occ, st.lane, st.t, st.phase, 4))
+        obs, st, r, term, info = _vstep_env(jax.random.split(jax.random.PRNGKey(10 + k), 64), st, jnp.int32(0), p)
+        assert not np.any(np.asarray(term)) and np.all(np.asarray(info["truncated"]) == (k == 2))
+    assert np.all(np.asarray(st.t) == 3)
+    for i in range(64):
+        np.testing.assert_array_equal(np.asarray(obs[i]), ref_obs(st.occ[i], st.lane[i], st.t[i], st.phase[i], 5))
     # the auto-resetting step: done = terminated | truncated, the new episode's state, discount 1 (not terminal)
-    _, st0 = env.reset(jax.random.PRNGKey(3), p)
-    st0 = st0._replace(t=jnp.int32(2))
-    obs_n, st_n, _, done, info = step(jax.random.PRNGKey(4), st0, 0, p)
-    assert bool(done) and bool(info["truncated"]) and float(info["discount"]) == 1.0
-    assert int(st_n.t) == 0
-    np.testing.assert_array_equal(np.asarray(obs_n), ref_obs(st_n.occ, st_n.lane, st_n.t, st_n.phase, 4))
+    _, st0 = _vreset(jax.random.split(jax.random.PRNGKey(3), 64), p)
+    st0 = st0._replace(t=jnp.full_like(st0.t, 2))
+    obs_n, st_n, _, done, info = _vstep(jax.random.split(jax.random.PRNGKey(4), 64), st0, jnp.zeros(64, jnp.int32), p)
+    assert np.all(np.asarray(done)) and np.all(np.asarray(info["truncated"]))
+    assert np.all(np.asarray(info["discount"]) == 1.0) and np.all(np.asarray(st_n.t) == 0)
+    for i in range(64):
+        np.testing.assert_array_equal(np.asarray(obs_n[i]),
+                                      ref_obs(st_n.occ[i], st_n.lane[i], st_n.t[i], st_n.phase[i], 5))
 
 
 def test_grid_accident_terminates_with_discount_zero():
-    env = GridEnv(5)
+    env = ENV5
     p = env.default_params
-    keys = jax.random.split(jax.random.PRNGKey(7), 256)
-    obs, st = jax.vmap(env.reset, in_axes=(0, None))(keys, p)
+    keys = jax.random.split(jax.random.PRNGKey(7), 64)
+    obs, st = _vreset(keys, p)
     left_edge = np.asarray(st.lane) == 0
     assert left_edge.any()
-    _, st2, r, done, info = jax.jit(jax.vmap(env.step, in_axes=(0, 0, None, None)))(keys, st, jnp.int32(3), p)
+    _, st2, r, done, info = _vstep(keys, st, jnp.full(64, 3, jnp.int32), p)
     # a left turn from lane 0 leaves the road: accident, terminated (discount 0), reset state
     assert np.all(np.asarray(done)[left_edge]) and np.all(np.asarray(info["discount"])[left_edge] == 0.0)
     np.testing.assert_allclose(np.asarray(r)[left_edge], W1["left"] + W1["accident"], atol=1e-7)
@@ -93,15 +105,13 @@ def test_grid_accident_terminates_with_discount_zero():
 
 
 def test_grid_no_retrace_and_spaces():
-    env = GridEnv(5)
-    step = jax.jit(jax.vmap(chex.assert_max_traces(env.step, n=1), in_axes=(0, 0, 0, None)))
-    keys = jax.random.split(jax.random.PRNGKey(1), 8)
-    obs, st = jax.vmap(env.reset, in_axes=(0, None))(keys, env.default_params)
+    env = ENV5
+    obs, st = _vreset(jax.random.split(jax.random.PRNGKey(1), 64), env.default_params)
     space = env.observation_space(env.default_params)
     for p in (env.default_params, env.make_params("tailgating", max_steps=7, init_density=0.5)):
         for k in range(3):
-            a = jax.vmap(env.action_space(p).sample)(jax.random.split(jax.random.PRNGKey(k), 8))
-            obs, st, r, done, info = step(jax.random.split(jax.random.PRNGKey(k + 5), 8), st, a, p)
+            a = jax.vmap(env.action_space(p).sample)(jax.random.split(jax.random.PRNGKey(k), 64))
+            obs, st, r, done, info = _vstep(jax.random.split(jax.random.PRNGKey(k + 5), 64), st, a, p)
             assert all(space.contains(o) for o in np.asarray(obs))
     assert env.action_space(None).n == 5 and space.shape == (12,) and (space.low, space.high) == (0.0, 1.0)
 

@@ -222,15 +222,20 @@ def test_jit_and_jit_vmap_agree_and_batch_size_bit_identical(mode, dt):
     b7 = np.asarray(roll_final_batch(x0[:7], us[:7], dt, mode))
     assert np.all(np.isfinite(b64))
     np.testing.assert_array_equal(b7, b64[:7])  # row i of a batch of 7 == row i of a batch of 64
-    single = jax.jit(lambda x, u: V.rollout_final(x, u, dt, VEH, TYRE, mode=mode))
-    one = np.stack([np.asarray(single(x0[i], us[i])) for i in range(3)])
+    single = _final_rolling if mode == "rolling" else jax.jit(lambda x, u, veh, ty: V.rollout_final(
+        x, u, dt, veh, ty, mode=mode))
+    one = np.stack([np.asarray(single(x0[i], us[i], VEH, TYRE)) for i in range(3)])
     # unbatched (scalar) code may round differently in the last bit (XLA:CPU scalar vs vector codegen)
     np.testing.assert_allclose(one, b64[:3], rtol=1e-5, atol=1e-5)
 
 
+# one unbatched rolling run at dt 0.005 with the parameters as arguments: traced once for all the calls below
+_final_rolling = jax.jit(chex.assert_max_traces(lambda x0, us, veh, ty: V.rollout_final(x0, us, 0.005, veh, ty,
+                                                                                        mode="rolling"), n=1))
+
+
 def test_no_retrace_when_only_values_change():
-    f = jax.jit(chex.assert_max_traces(lambda x0, us, veh, ty: V.rollout_final(x0, us, 0.005, veh, ty,
-                                                                               mode="rolling"), n=1))
+    f = _final_rolling
     x0, us = _batch(4)
     f(x0[0], us[0], VEH, TYRE)
     f(x0[1], us[1] * 0.5, VEH, TYRE)
@@ -238,7 +243,8 @@ def test_no_retrace_when_only_values_change():
     chex.clear_trace_counter()
 
 
-@pytest.mark.parametrize(("mode", "dt"), [("full", 0.001), ("rolling", 0.005)])
+# full: make test-all (the rolling level keeps the claim in make test)
+@pytest.mark.parametrize(("mode", "dt"), [pytest.param("full", 0.001, marks=pytest.mark.slow), ("rolling", 0.005)])
 def test_float32_and_float64_agree(mode, dt):
     x0, us = _batch(7)
     r32 = np.asarray(roll_final_batch(x0, us, dt, mode))
@@ -315,24 +321,37 @@ def _with(params, name, value):
 _roll = jax.jit(V.rollout, static_argnames=("mode", "beyond_peak", "load_transfer", "brakes"))
 
 
-def _brake_run(v0, mu, dt, mode, brakes, t_react=1.0, t_end=20.0, torque=-6000.0):
-    """Coast (T_R = 0) for the reaction time, then a brake torque beyond the friction limit; mu may be a
-    batch (one compiled rollout, vmapped over the road friction)."""
-    n, n_r = int(round(t_end / dt)), int(round(t_react / dt))
-    us = jnp.zeros((n, 2)).at[n_r:, 1].set(torque)
+# The braking tests share one compiled rollout per (mode, brakes): two road frictions, 20 s at the mode's dt.
+T_BRAKE = 20.0
+
+
+@partial(jax.jit, static_argnames=("mode", "brakes"))
+def _friction_pair(v0, us, dt, mus, mode, brakes):
+    """Rollouts from straight driving at v0 under inputs us, one per road friction mu in mus (vmapped)."""
+    x0 = V.initial_state(v0, vehicle=VEH)
+    return jax.vmap(lambda m: V.rollout(x0, us, dt, VEH, TYRE.replace(mu_scale=m / TYRE.D), mode=mode,
+                                        brakes=brakes))(mus)
+
+
+def _pair(v0, us, dt, mus, mode, brakes):
+    assert len(mus) == 2 and us.shape[0] == int(round(T_BRAKE / dt))
     with jax.enable_x64(True):
-        mu = jnp.atleast_1d(jnp.asarray(mu, jnp.float64))
-        run = jax.vmap(lambda m: _roll(V.initial_state(v0, vehicle=VEH), us, dt, VEH, TYRE.replace(mu_scale=m / TYRE.D),
-                                       mode=mode, brakes=brakes))
-        return np.asarray(run(mu))
+        # float32 inputs (not weak-typed): every caller hits the same compiled program
+        return np.asarray(_friction_pair(v0, jnp.asarray(us).astype(jnp.float32), dt, jnp.asarray(mus, jnp.float64),
+                                         mode, brakes))
 
 
-@pytest.mark.parametrize(("mode", "dt"), [("rolling", 0.01), ("kinematic", 0.01),
+def _brake_run(v0, mus, dt, mode, brakes, t_react=1.0, torque=-6000.0):
+    """Coast (T_R = 0) for the reaction time, then a brake torque beyond the friction limit, T_BRAKE s."""
+    n, n_r = int(round(T_BRAKE / dt)), int(round(t_react / dt))
+    return _pair(v0, jnp.zeros((n, 2)).at[n_r:, 1].set(torque), dt, mus, mode, brakes)
+
+
+@pytest.mark.parametrize(("mode", "dt"), [("rolling", 0.01), ("kinematic", 0.05),
                                           pytest.param("full", 0.0005, marks=pytest.mark.slow)])
 def test_stopping_distance_both_axles_equals_closed_form_to_0_01pct(mode, dt):
     v0, t_r, mus = 30.0, 1.0, np.array([0.9, 0.4])
-    t_end = t_r + v0 / (0.4 * G) + 2.0
-    xs = _brake_run(v0, mus, dt, mode, "both", t_react=t_r, t_end=t_end)
+    xs = _brake_run(v0, mus, dt, mode, "both", t_react=t_r)
     want = v0 * t_r + v0**2 / (2 * mus * G)  # reaction distance + v^2 / (2 mu g)
     np.testing.assert_array_equal(xs[:, -1, V.VX], 0.0)
     if mode == "full":  # README limitation: the full level's ABS path stops 5.5-6.6% beyond v^2/(2 mu g)
@@ -341,15 +360,16 @@ def test_stopping_distance_both_axles_equals_closed_form_to_0_01pct(mode, dt):
     else:
         np.testing.assert_allclose(xs[:, -1, V.X], want, rtol=1e-4)  # the stated 0.01% (measured error 3e-7)
     if mode == "rolling":  # the paper's rear-only model stops much later (decel capped near mu g l_f/(L + h mu))
-        rear = _brake_run(v0, mus, dt, mode, "rear", t_react=t_r, t_end=t_end)
+        rear = _brake_run(v0, mus, dt, mode, "rear", t_react=t_r)
         assert np.all((rear[:, -1, V.X] > 1.2 * want) | (rear[:, -1, V.VX] > 0))
 
 
-@pytest.mark.parametrize(("mode", "dt"), [("rolling", 0.005), pytest.param("full", 0.0005, marks=pytest.mark.slow),
+@pytest.mark.parametrize(("mode", "dt"), [("rolling", 0.01), pytest.param("full", 0.0005, marks=pytest.mark.slow),
                                           ("kinematic", 0.05)])
 @pytest.mark.parametrize("brakes", ["rear", "both"])
-def test_no_reversing_20s_braking_from_30(mode, dt, brakes):
-    xs = _brake_run(30.0, 0.7, dt, mode, brakes, t_react=0.0, t_end=20.0, torque=-8000.0)[0]
+@pytest.mark.parametrize("row", [0, 1])  # mu 0.7, 0.9
+def test_no_reversing_20s_braking_from_30(mode, dt, brakes, row):
+    xs = _brake_run(30.0, (0.7, 0.9), dt, mode, brakes, t_react=0.0, torque=-8000.0)[row]
     assert np.all(np.isfinite(xs))
     assert np.all(xs[:, V.VX] >= 0.0) and xs[-1, V.VX] == 0.0
     assert np.all(xs[:, V.OMEGA] >= 0.0)
@@ -400,24 +420,23 @@ def test_default_braking_is_rear_only_at_the_closed_form_limit(mu):
     """Default brakes: the paper's rear wheel alone, saturated at eq. (30b) at beta = 0, i.e. a deceleration of
     g l_f mu* / (L + h mu*) (3.746 m/s^2 for Table II's D = 0.7: "about 3.7 m/s^2"), written out from
     docs/model.md §3/§5; mu=None is the paper's tyre (mu_scale 1, mu* = D)."""
-    dt, v0, n = 0.005, 20.0, 800
-    tyre = TYRE if mu is None else TYRE.replace(mu_scale=mu / TYRE.D)
+    dt, v0 = 0.01, 20.0
     mu_star = TYRE.D if mu is None else mu
     decel = G * VEH.lf * mu_star / (VEH.wheelbase + VEH.cg_height * mu_star)
     if mu is None:
         assert decel == pytest.approx(3.746, abs=5e-4)
-    us = jnp.zeros((n, 2)).at[:, 1].set(-6000.0)  # far beyond the friction limit
-    with jax.enable_x64(True):
-        xs = np.asarray(_roll(V.initial_state(v0, vehicle=VEH), us, dt, VEH, tyre, mode="rolling"))
-    t = dt * np.arange(n + 1)
+    # far beyond the friction limit; mu_scale = mu* / D, 1 for the paper's tyre (a traced 1: the same forces,
+    # test_road_friction_scales_tyre_and_controller_bounds); row 1 is a second road friction
+    row, mus = (0, (mu_star, 0.9)) if mu is None else (1, (TYRE.D, mu_star))
+    xs = _brake_run(v0, mus, dt, "rolling", "rear", t_react=0.0)[row]
+    t = dt * np.arange(len(xs))
     moving = v0 - decel * t > 0.5
     np.testing.assert_allclose(xs[moving, V.VX], (v0 - decel * t)[moving], rtol=1e-9, atol=1e-9)
     # "both" changes only braking: with a driving torque it is the rear-only model
-    t = jnp.arange(400) * 0.005
+    t = jnp.arange(int(round(T_BRAKE / dt))) * dt
     up = jnp.stack([0.1 * jnp.sin(2 * t), jnp.abs(300.0 * jnp.cos(1.3 * t) - 100)], -1)
-    x0 = V.initial_state(15.0, vehicle=VEH)
-    np.testing.assert_allclose(np.asarray(_roll(x0, up, 0.005, VEH, tyre, mode="rolling", brakes="both")),
-                               np.asarray(_roll(x0, up, 0.005, VEH, tyre, mode="rolling")), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(_pair(15.0, up, dt, mus, "rolling", "both"), _pair(15.0, up, dt, mus, "rolling", "rear"),
+                               rtol=1e-6, atol=1e-6)
 
 
 def _np_brake_brute(f_cmd, mu, veh, phi, n=20001):
