@@ -10,6 +10,12 @@ _RUN = os.environ.get("PYTEST_XDIST_TESTRUNUID") or f"pid{os.getpid()}"
 _CACHE = os.path.join(tempfile.gettempdir(), f"jaxdrive-test-xla-{_RUN}")
 os.environ.setdefault("JAXDRIVE_COMPILATION_CACHE", _CACHE)
 
+from jaxdrive.cache import enable_compilation_cache  # noqa: E402  (does not import jax)
+
+# on in the test processes too, before jax is imported: a program one worker (or command) compiled is read back by
+# the others, whichever test runs first
+enable_compilation_cache()
+
 
 def pytest_sessionfinish(session, exitstatus):
     if not os.environ.get("PYTEST_XDIST_WORKER"):  # the controller (or a plain run) removes the run's folder
