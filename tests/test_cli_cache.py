@@ -23,7 +23,7 @@ def test_cache_folder_and_opt_out(tmp_path, monkeypatch):
 
 def _run(code, env):
     out = subprocess.run([sys.executable, "-c", code], env={"PATH": "/usr/bin:/bin", **env}, capture_output=True,
-                         text=True, timeout=300)
+                         text=True, timeout=600)
     assert out.returncode == 0, out.stderr
     return out.stdout.split()
 

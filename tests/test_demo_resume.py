@@ -3,6 +3,7 @@ message on stderr naming the file, and the rewritten result.json is a complete J
 suite expects exit 2 from damaged run folders, so demo's run_dir family is left out there; this is its test.)"""
 
 import json
+import shutil
 
 import pytest
 
@@ -10,10 +11,18 @@ from jaxdrive import cli
 
 
 # b"{}" included: jaxdrive.workflows.demo.read_result takes an empty object as an unfinished step
-@pytest.mark.parametrize("damage", [b"\x00\xff\x13 not json", b"", b"{}", b'{"W": 4.0, "kappa_max": [0.05'])
-def test_damaged_step_result_is_run_again_naming_the_file(tmp_path, capsys, damage):
-    out = tmp_path / "demo"
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    """One finished `demo --only paths` folder; every test damages a copy of it."""
+    out = tmp_path_factory.mktemp("demo") / "demo"
     assert cli.main(["demo", "--only", "paths", "--out", str(out)]) == 0
+    return out
+
+
+@pytest.mark.parametrize("damage", [b"\x00\xff\x13 not json", b"", b"{}", b'{"W": 4.0, "kappa_max": [0.05'])
+def test_damaged_step_result_is_run_again_naming_the_file(finished, tmp_path, capsys, damage):
+    out = tmp_path / "demo"
+    shutil.copytree(finished, out)
     done = out / "paths" / "result.json"
     good = json.loads(done.read_text())
     capsys.readouterr()

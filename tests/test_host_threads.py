@@ -62,6 +62,7 @@ def test_prng_key_arrays_split_and_join():
     assert np.array_equal(np.asarray(jax.random.key_data(ref[1])), np.asarray(jax.random.key_data(got[1])))
 
 
+@pytest.mark.slow  # make test-all: test_split_equals_one_call_with_padding_and_shared_args keeps the claim
 def test_tracking_runner_split_over_threads_gives_one_calls_bits():
     """130 lane changes (two slices of 65, the last padded) against the same batch as one execution."""
     cfg = tracking.make_config(0.6, 8.0, "rolling", 5e-3, record=True, record_every=10)

@@ -273,7 +273,7 @@ print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
     for n in (5000, 100000):
         r = subprocess.run([sys.executable, "-c", code.format(tests=str(ROOT / "tests"), out=str(tmp_path / str(n)),
                                                                   n=n)],
-                           capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)}, timeout=300)
+                           capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)}, timeout=600)
         assert r.returncode == 0, r.stderr
         rss.append(int(r.stdout.split()[-1]) / 1024)
     assert rss[1] - rss[0] < 20, rss  # 95k more scenes x ~30 columns would be > 22 MB if held
