@@ -1,11 +1,15 @@
 import json
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy import stats
 
 from jaxdrive.errors import ParameterError, UsageError
+from jaxdrive.scenarios import catalog
 from jaxdrive.scenarios import dist as sd
+from jaxdrive.sim import random_scene, random_scenes
 
 SPEC = {"name": "t", "parameters": {
     "n_tvs": {"dist": "uniform", "low": 3, "high": 9},
@@ -162,3 +166,27 @@ def test_spec_without_description_round_trips():
     assert again.to_json() == d.to_json() and again.description == ""
     with pytest.raises(ParameterError, match="'description' must be a non-empty string"):
         sd.from_dict({"description": " ", "parameters": {"density": 10.0}}, "x.json")
+
+
+def _host_vs_traced_scenes(road, n, batch, tries, seed):
+    sc = catalog.get(road, n_vehicles=n)
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(batch) + seed)
+    m = np.random.default_rng(seed).integers(0, n, batch).astype(np.int32)
+    old = jax.jit(jax.vmap(lambda k, t: random_scene(k, n, sc.params, sc.road, n_tvs=t, tries=tries)))(keys, m)
+    new = random_scenes(keys, n, sc.params, sc.road, m, tries=tries)
+    for a, b in zip(old, new):
+        a, b = np.asarray(a), np.asarray(b)
+        assert a.dtype == b.dtype and a.shape == b.shape
+        np.testing.assert_array_equal(a, b)
+    assert 0 < np.asarray(new.valid).sum() < batch * n  # some slots placed, some left empty (crowded or not asked)
+
+
+def test_host_scene_batch_has_the_bits_of_the_traced_scene():
+    # the host placement (sim.random_scenes) against jax.vmap of the traced one (sim.random_scene): same bits
+    _host_vs_traced_scenes("dense", 12, 96, 2, 5)
+
+
+@pytest.mark.slow
+def test_host_scene_batch_has_the_bits_of_the_traced_scene_large():
+    for road, n, batch, seed in (("dense", 32, 2048, 0), ("sparse", 16, 512, 9), ("dense", 64, 256, 3)):
+        _host_vs_traced_scenes(road, n, batch, 8, seed)

@@ -8,7 +8,6 @@ road's default: dense roads fill every slot, others a third (``default_n_tvs``, 
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -17,7 +16,7 @@ from jaxdrive.kernels import idm, tire
 from jaxdrive.params import TyreParams
 from jaxdrive.scenarios import dist as sd
 from jaxdrive.sim.events import EVENTS, ScenarioValues
-from jaxdrive.sim.scenes import random_scene
+from jaxdrive.sim.scenes import random_scenes
 
 _NORMAL = idm.PRESETS["normal"]
 # value of a scenario parameter a batch leaves out (mu None: the tyre's own peak friction)
@@ -79,8 +78,9 @@ def uses_scenario(dist) -> bool:
 
 
 def scene_maker(sc, n_vehicles: int):
-    """jit(vmap): (keys, TV counts) -> random scenes of ``n_vehicles`` slots on catalog scenario ``sc``."""
-    return jax.jit(jax.vmap(lambda k, m: random_scene(k, n_vehicles, sc.params, sc.road, n_tvs=m)))
+    """(keys, TV counts) -> random scenes of ``n_vehicles`` slots on catalog scenario ``sc`` (sim.random_scenes:
+    the bits of jax.vmap(sim.random_scene), built on the host in one pass)."""
+    return lambda keys, m: random_scenes(keys, n_vehicles, sc.params, sc.road, m)
 
 
 def dist_batch(dist, keys, index, seed: int, sc, stream: int = 0):

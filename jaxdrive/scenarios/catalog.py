@@ -28,6 +28,7 @@ class Scenario:
     seconds: float
     n_vehicles: int
     notes: dict = field(default_factory=dict)
+    make_scenes: Callable | None = None  # host: keys -> the batch jax.vmap(make_scene)(keys) (random traffic)
 
 
 def _fixed(n, entries):
@@ -71,4 +72,5 @@ def get(name: str, n_vehicles: int = 16, seconds: float | None = None) -> Scenar
     desc = {"dense": "random dense traffic on a straight 5-lane highway, TVs enter and leave",
             "sparse": "random sparse traffic on a straight 5-lane highway",
             "dense-curvy": "random dense traffic on a 5-lane highway of straights and left/right arcs"}[name]
-    return Scenario(name, desc, road, params, scene, seconds or 60.0, n)
+    scenes = lambda keys: sim.random_scenes(keys, n, params, road, n_tvs)
+    return Scenario(name, desc, road, params, scene, seconds or 60.0, n, make_scenes=scenes)

@@ -168,13 +168,15 @@ class Marginal:
 
     def ppf(self, u):
         """Inverse CDF at u in (0, 1): values (categoricals: the category values)."""
-        from scipy import stats  # slow to import: only when a Beta marginal is sampled
-
         if self.dist == "fixed":
             return np.full(np.shape(u), self.value, dtype=object if isinstance(self.value, str) else np.float64)
         if self.dist == "categorical":
             return np.asarray(self.values, dtype=object)[self.code_ppf(u)]
-        z = u if self.dist != "beta" else stats.beta.ppf(u, self.a, self.b)
+        if self.dist != "beta":
+            return self.from_unit(np.clip(u, 0.0, 1.0))
+        from scipy import stats  # slow to import (~2 s): only when a Beta marginal is sampled
+
+        z = stats.beta.ppf(u, self.a, self.b)
         return self.from_unit(np.clip(z, 0.0, 1.0))
 
     def code_ppf(self, u):

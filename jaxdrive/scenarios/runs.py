@@ -105,7 +105,8 @@ def simulate(spec: RunSpec, q=None, controller=None, record: bool = False, progr
         print(f"simulating {spec.scenes} scene(s) x {secs} s of {spec.scenario!r} ({spec.mode}, dt={dt:g} s, "
               f"brakes={spec.brakes})...", file=sys.stderr)
     if dist is None:
-        scenes = jax.block_until_ready(jax.jit(jax.vmap(sc.make_scene))(keys))
+        make = sc.make_scenes or jax.jit(jax.vmap(sc.make_scene))
+        scenes = jax.block_until_ready(make(keys))
         fn, args = sim.compiled(cfg, secs, True), (keys, scenes, sc.params, sc.road, q)
     else:
         if dist.n_vehicles != spec.n_vehicles:
@@ -129,11 +130,13 @@ def simulate(spec: RunSpec, q=None, controller=None, record: bool = False, progr
     summ["brakes"] = spec.brakes
     summ["vehicle_model"] = f"{spec.mode} single-track, {cfg.integrator.upper()}, dt={dt:g} s"
     summ["controller"] = None if controller is None else controller.path
-    vehicles = spec.scenes * spec.n_vehicles  # vehicle slots simulated (HV and TVs of every scene)
+    vehicles = int(np.asarray(scenes.valid).sum())  # vehicles at the start (HV and TVs of every scene)
     summ["vehicles"] = vehicles
     summ["wall_seconds"] = t_end - t_start  # set-up, compile and run
     summ["compile_seconds"] = t_run - t_compile
     summ["vehicle_seconds_per_s"] = vehicles * secs / max(t_end - t_run, 1e-9)  # simulated / run time
+    summ["vehicle_slots"] = spec.scenes * spec.n_vehicles  # simulated slots, empty ones included
+    summ["setup_seconds"] = t_compile - t_start  # params, policy, scene sampling and placement (host)
     return summ, rec, sc
 
 

@@ -7,7 +7,7 @@ A package of small modules, each composing the kernels:
 - ``design``: vehicle types (one VehicleParams batched along a type axis), gain schedules
   (tracking.design_gains) and lane-change path tables; ``make_params``
 - ``state``: Scene, SimState, Metrics, Record, ``init_state``
-- ``scenes``: the safe-spawn rule, ``random_scene``, ``fixed_scene``
+- ``scenes``: the safe-spawn rule, ``random_scene`` (``random_scenes``: a batch on the host), ``fixed_scene``
 - ``decide``: the decision instant (kernels.cells occupancy, the MDP's safety veto, maneuvers)
 - ``physics``: one block of control + vehicle steps (kernels.control, kernels.vehicle)
 - ``metrics``: collisions (kernels.geometry SAT), gaps, TTC, onsets; ``summarize``
@@ -60,5 +60,5 @@ from jaxdrive.sim.rollout import (  # noqa: F401
     step_with_action,
 )
 from jaxdrive.sim.scenario import compiled_scenarios, simulate_scenario, summarize_events  # noqa: F401
-from jaxdrive.sim.scenes import fixed_scene, random_scene, spawn_clear  # noqa: F401
+from jaxdrive.sim.scenes import fixed_scene, random_scene, random_scenes, spawn_clear  # noqa: F401
 from jaxdrive.sim.state import Metrics, Record, Scene, SimState, init_state  # noqa: F401
