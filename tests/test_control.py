@@ -167,7 +167,7 @@ def test_project_near_matches_brute_force_and_curves_project():
     seg = xy[:-1][None] + t * (xy[1:] - xy[:-1])[None]
     d = np.array([np.linalg.norm(seg - p, axis=-1).min() for p in pts])
     np.testing.assert_allclose(np.abs(e), d, atol=2e-4)
-    ref = jax.vmap(lambda p: curves.project(tab, p))(jnp.asarray(pts, jnp.float32))
+    ref = jax.jit(jax.vmap(lambda p: curves.project(tab, p)))(jnp.asarray(pts, jnp.float32))
     for a, b in ((s, ref.s), (e, ref.lateral_error), (h, ref.heading), (c, ref.curvature)):
         np.testing.assert_allclose(a, b, atol=2e-4)
 
