@@ -1,5 +1,6 @@
-"""Learners trained and certified per second: `jaxdrive sweep` (one vmapped compiled call per chunk) vs a
-Python loop over `mdp.train` on the same configurations, in the same run.
+"""Learners trained and certified per second: `jaxdrive sweep` (per chunk one vmapped training call, then its
+evaluation beside the next chunk's training) vs a Python loop over `mdp.train` on the same configurations, in
+the same run.
 
 * ``jax`` n = 256: 256 learners (8 style mixes × 8 α × 4 seeds) × 1500 steps × 1024 rollouts
   (3.9·10^8 transitions), wall time including compile, batched value iteration, certification, learning curves
@@ -7,10 +8,12 @@ Python loop over `mdp.train` on the same configurations, in the same run.
   (N = 16384 rollouts on one device, compile excluded): ``rate_vs_one_learner`` (the sweep's transitions over
   its whole wall time, compile included), ``rate_vs_one_learner_excluding_compile`` and
   ``rate_vs_one_learner_per_cpu_second`` (transitions per process CPU second, less sensitive to a shared CPU).
-  ``time_split``: shares of the sweep's wall time spent compiling, in the chunk programs ("learning": training
-  and learning-curve points), waiting for the exact solves and the closed loop ("certification"; solves
-  overlap training except the first), writing (chunk checkpoints overlapped, then policies and tables) and
-  the rest ("other").
+  ``time_split``: shares of the sweep's wall time spent compiling (the training program; the evaluation
+  program compiles beside it and beside the first chunk's training, waiting for it is booked as compile), in
+  the training programs ("learning"), waiting for the exact solves, the evaluations (learning-curve points,
+  agreement, predicates) and the closed loop ("certification"; all overlap training except the first solve
+  and the last evaluation), writing (chunk checkpoints overlapped, then policies and tables) and the rest
+  ("other").
 * ``jax`` n = 64 and ``train-loop`` n = 64: the same 64 configurations (8 mixes × 8 α, 1500 × 1024 each), the
   loop calling ``mdp.train`` (training + exact solve + evaluation) once per configuration. Both compile-free
   (the sweep reuses the n = 256 run's compiled chunk, the loop is warmed by one untimed call); the compile

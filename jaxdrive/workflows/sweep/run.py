@@ -10,6 +10,7 @@ Each finished chunk is checkpointed by the ``SweepWriter`` (store.py), so a kill
 from __future__ import annotations
 
 import math
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -51,9 +52,12 @@ def _train_fn(n_lanes, envs, bootstrap, segments, n_eval_steps, mesh):
     the curve points, greedy policy and predicate failure counts (``ChunkProgram``)."""
     key = (n_lanes, envs, bootstrap, segments, n_eval_steps, mesh)
     if key not in _FNS:
+        traced = threading.Event()
+
         def train(keys, params):
             TRACES["train"] += 1
             st, gmask, visited = QL.train_curve(keys, params, envs, segments, n_lanes, bootstrap)
+            traced.set()  # the rest of ``precompile`` releases the GIL (lowering, XLA)
             return {"q": st.q, "episodes": st.episodes, "steps": st.step, "gmask": gmask, "visited": visited}
 
         def evaluate(gmask, visited, params, optimal, reachable, eval_seeds):
@@ -75,17 +79,17 @@ def _train_fn(n_lanes, envs, bootstrap, segments, n_eval_steps, mesh):
         else:  # one device: the learners split over concurrent calls from host threads
             progs = SplitBatch(jax.jit(train), n_batched=2, min_slice=1), SplitBatch(jax.jit(evaluate), n_batched=4,
                                                                                      min_slice=1)
-        _FNS[key] = ChunkProgram(*progs)
+        _FNS[key] = ChunkProgram(*progs, traced)
     return _FNS[key]
 
 
 class ChunkProgram:
     """A chunk's two compiled programs: ``train`` (keys, params) and ``evaluate`` (its snapshots, params, exact
-    solutions, eval seeds). Two programs compile on two threads at once (XLA releases the GIL), and a chunk's
-    evaluation can run beside the next chunk's training."""
+    solutions, eval seeds). The evaluation is traced and compiled on a second thread while XLA compiles the
+    training (XLA releases the GIL), and a chunk's evaluation can run beside the next chunk's training."""
 
-    def __init__(self, train, evaluate):
-        self.train, self.evaluate = train, evaluate
+    def __init__(self, train, evaluate, traced):
+        self.train, self.evaluate, self.traced = train, evaluate, traced
 
     @staticmethod
     def eval_args(out, args) -> tuple:
@@ -99,12 +103,21 @@ class ChunkProgram:
                "visited": np.zeros((n, n_points, 3 * T.N_STATES), bool)}
         return self.eval_args(out, args)
 
-    def precompile(self, *args, n_points: int):
-        """Compile both programs for these arguments (the evaluation on a second thread); returns self."""
-        with ThreadPoolExecutor(1) as pool:
-            done = pool.submit(self.evaluate.precompile, *self.placeholder_eval_args(args, n_points))
-            self.train.precompile(*args[:2])
+    def compile_train(self, args, pool, n_points: int):
+        """Compile ``train`` for these arguments (returns when it is compiled); ``evaluate``'s compile is
+        submitted to ``pool`` once the training's trace is done → the future of the evaluation's compile."""
+        with ThreadPoolExecutor(1) as own:
+            done = own.submit(self.train.precompile, *args[:2])
+            done.add_done_callback(lambda _: self.traced.set())  # set already when compiled before
+            self.traced.wait()
+            ev = pool.submit(self.evaluate.precompile, *self.placeholder_eval_args(args, n_points))
             done.result()
+        return ev
+
+    def precompile(self, *args, n_points: int):
+        """Compile both programs for these arguments; returns self."""
+        with ThreadPoolExecutor(1) as pool:
+            self.compile_train(args, pool, n_points).result()
         return self
 
     def cache_size(self) -> int:
@@ -233,8 +246,7 @@ def _compute(spec, writer, todo, mesh, parts, timer, bar, n_plan) -> list:
             if static not in compiled:  # compiled from placeholder solutions while the prep thread solves
                 tc = time.perf_counter()
                 args0 = _inputs(spec, configs(job), np.zeros((c, 3, 320, 5), bool), np.zeros(320, bool))
-                compiled[static] = post_pool.submit(fn.evaluate.precompile, *fn.placeholder_eval_args(args0, n_points))
-                fn.train.precompile(*args0[:2])
+                compiled[static] = fn.compile_train(args0, post_pool, n_points)
                 timer["compile"] += time.perf_counter() - tc
             tw = time.perf_counter()
             args = nxt.result()
