@@ -3,6 +3,10 @@ float64, refusal of destabilising starts, exact resume, no retracing, controller
 
 import dataclasses
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -66,7 +70,7 @@ def test_rk4_scan_is_rk4_soa_steps():
         np.testing.assert_allclose(np.array(got), np.array(ref), rtol=1e-6, atol=1e-6)
 
 
-def _fd_check(parametrisation, **cfg_kw):
+def _fd_check(parametrisation, devices=1, **cfg_kw):
     spec = tune.spec_from_dict({**TINY, "parametrisation": parametrisation, "tune_speed_gain": True})
     batch, _ = tune.make_batch(spec.train, spec)
     with jax.enable_x64(True):
@@ -74,7 +78,8 @@ def _fd_check(parametrisation, **cfg_kw):
         th = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), tune.initial_theta(spec))
         cfg = tune.loop_config(spec, **cfg_kw)  # default: checkpoints per controller step and RK4 stage
         # one compile serves the gradient and the values of the differences
-        vg = jax.jit(jax.value_and_grad(lambda t: tune.batch_cost(t, b64, tune.nominal_params(), spec, cfg)[0]))
+        vg = jax.jit(jax.value_and_grad(lambda t: tune.batch_cost(t, b64, tune.nominal_params(), spec, cfg,
+                                                                  devices=devices)[0]))
         f = lambda t: vg(t)[0]
         g = vg(th)[1]
         rng = np.random.default_rng(1)
@@ -103,6 +108,19 @@ def test_gradient_matches_central_differences(parametrisation):
                                     dict(remat=False, step_remat=False, stage_remat=False)])
 def test_gradient_matches_central_differences_other_checkpointing(cfg_kw):
     _fd_check("lqr", **cfg_kw)
+
+
+@pytest.mark.slow
+def test_gradient_split_over_two_host_devices_matches_central_differences():
+    """The batch sharded over 2 host devices (theta replicated, cotangents summed): same check in a child process
+    started with 2 XLA host devices."""
+    code = ("import jax, test_tune; assert len(jax.local_devices()) == 2; test_tune._fd_check('lqr', devices=2); "
+            "print('ok')")
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent),
+                                                                                  os.environ.get("PYTHONPATH", "")]),
+           "XLA_FLAGS": os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"}
+    p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=1800)
+    assert p.returncode == 0 and p.stdout.strip().endswith("ok"), p.stderr[-3000:]
 
 
 @pytest.mark.slow

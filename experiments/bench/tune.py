@@ -7,15 +7,20 @@ gradient run's final training cost over CMA-ES's on the same budget. ``--modes``
 reverse mode with checkpoints per controller step and RK4 stage (the default), per segment, per segment, step and
 stage, without checkpoints, and by forward mode (a jvp per parameter, vmapped over the parameter basis), each over
 the forward pass (``gradient_modes``).
+``--host-devices K``: the host split into K XLA devices (re-runs itself with XLA_FLAGS set); the tuning batches are
+then split over them (tune.batch_cost), so forward and gradient run on K cores, and the same two programs on one
+device are timed beside them (``one_device``).
 Usage: python experiments/bench/tune.py [--json] [--quick] [--n N] [--steps S] [--parametrisation P] [--out DIR]
-       [--modes]
+       [--modes] [--host-devices K]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
+import subprocess
 import sys
 import tempfile
 import time
@@ -90,7 +95,15 @@ def main(argv=None):
     ap.add_argument("--no-race", action="store_true", help="skip the gradient vs CMA-ES tuning race")
     ap.add_argument("--out", default=None, help="folder for the race's outputs (default: a temporary folder)")
     ap.add_argument("--modes", action="store_true", help="also time the other checkpoint placements and forward mode")
+    ap.add_argument("--host-devices", type=int, default=1,
+                    help="split the host into K XLA devices and the batches over them (default 1)")
     a = ap.parse_args(argv)
+    if a.host_devices < 1:
+        ap.error(f"--host-devices: must be >= 1, got {a.host_devices}")
+    if a.host_devices > 1 and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+        env = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", "")
+               + f" --xla_force_host_platform_device_count={a.host_devices}"}
+        return subprocess.run([sys.executable, os.path.abspath(__file__), *(argv or sys.argv[1:])], env=env).returncode
     log = sys.stderr if a.json else sys.stdout
     n = a.n or (8 if a.quick else 64)
     steps = a.steps or (6 if a.quick else 30)
@@ -99,7 +112,10 @@ def main(argv=None):
                                 "checkpoint_every": 10, "eval_every": 5})
     batch, _ = tune.make_batch(spec.train, spec)
     theta = tune.initial_theta(spec)
-    fn = tune.compiled(spec)
+    devices = min(a.host_devices, len(jax.local_devices()))
+    if n % devices:
+        ap.error(f"--n: a multiple of --host-devices {devices}, got {n}")
+    fn = tune.compiled(spec, devices=devices)
     rss0 = peak_rss_mb()
     t0 = time.perf_counter()
     jax.block_until_ready(fn.value(theta, batch))
@@ -116,6 +132,20 @@ def main(argv=None):
     for _ in range(3):  # in turn, so a change of load hits both
         fwd_cpu = min(fwd_cpu, cpu_time_call(fn.value, theta, batch, repeats=1))
         grad_cpu = min(grad_cpu, cpu_time_call(fn.value_and_grad, theta, batch, repeats=1))
+    one = None
+    if devices > 1:  # the same programs on one device, timed in turn with the sharded ones
+        f1 = tune.compiled(spec, devices=1)
+        jax.block_until_ready(f1.value(theta, batch))
+        jax.block_until_ready(f1.value_and_grad(theta, batch))
+        one = {k: float("inf") for k in ("forward_s", "gradient_s", "forward_cpu_s", "gradient_cpu_s")}
+        for _ in range(3):
+            for key, f in (("forward", f1.value), ("gradient", f1.value_and_grad)):
+                one[key + "_s"] = min(one[key + "_s"], time_call(f, theta, batch, repeats=1, warmup=0))
+                one[key + "_cpu_s"] = min(one[key + "_cpu_s"], cpu_time_call(f, theta, batch, repeats=1))
+        one["gradient_over_forward"] = one["gradient_s"] / one["forward_s"]
+        one["gradient_over_forward_cpu"] = one["gradient_cpu_s"] / one["forward_cpu_s"]
+        print(f"one device: forward {one['forward_s']:.3f} s, gradient {one['gradient_s']:.3f} s "
+              f"({one['gradient_over_forward']:.2f}x; CPU {one['gradient_over_forward_cpu']:.2f}x)", file=log)
     cfg = tune.loop_config(spec)
     print(f"{n} lane changes x {spec.duration:g} s at dt {cfg.dt * 1e3:g} ms ({cfg.n_ctrl} controller steps, "
           f"checkpoints per step and RK4 stage): compile forward {compile_fwd:.1f} s, first gradient "
@@ -129,7 +159,9 @@ def main(argv=None):
             "forward_cpu_s": fwd_cpu, "gradient_cpu_s": grad_cpu, "gradient_over_forward_cpu": grad_cpu / fwd_cpu,
             "peak_rss_forward_mb": round(rss_fwd, 1), "peak_rss_gradient_mb": round(rss_grad, 1),
             "n": n, "duration_s": spec.duration, "dt": cfg.dt, "mode": spec.mode,
-            "parametrisation": spec.parametrisation}
+            "parametrisation": spec.parametrisation, "host_devices": devices}
+    if one is not None:
+        keys["one_device"] = one
     if a.modes:
         keys["gradient_modes"] = _modes(spec, theta, batch, fwd_cpu)
         gm = keys["gradient_modes"]

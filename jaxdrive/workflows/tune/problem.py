@@ -14,6 +14,8 @@ vehicle), so the controller does not know the sampled mass, friction or tyre sti
 The closed loop (``rollout_cost``) is checkpointed per controller step and per RK4 stage (jax.checkpoint): the
 reverse pass stores only the loop carries and recomputes each step, the fastest gradient measured on XLA:CPU
 (docs/performance.md, Gain tuning); per-segment checkpoints (spec.segment) remain an option of loop_config.
+With several local devices (host CPUs: ``XLA_FLAGS=--xla_force_host_platform_device_count=K``) the runs of a batch
+are split over them (``batch_cost`` devices, shard_map), so the reverse pass runs on K cores.
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh
+from jax.sharding import PartitionSpec as P
 
 from jaxdrive import tracking
 from jaxdrive.errors import ParameterError
@@ -267,19 +271,31 @@ def rollout_cost(x0, packed, end, v_ref, gains, vehicle, tyre, ctrl, w: Objectiv
     return cost, info
 
 
-def batch_cost(theta, batch: Batch, nominal, spec: TuneSpec, cfg: LoopConfig, with_barrier=True):
-    """Mean cost over a batch (+ the stability barrier for 'gain'/'schedule'); returns (cost, info)."""
+def batch_cost(theta, batch: Batch, nominal, spec: TuneSpec, cfg: LoopConfig, with_barrier=True, devices=1):
+    """Mean cost over a batch (+ the stability barrier for 'gain'/'schedule'); returns (cost, info).
+
+    devices > 1 (and dividing the batch): the runs are split over the first ``devices`` local devices
+    (shard_map; host CPUs need ``XLA_FLAGS=--xla_force_host_platform_device_count``), so a gradient runs on as
+    many cores; theta is replicated and its cotangents summed over the devices."""
     vehicle, tyre, ctrl = nominal
-    gains = gain_table(theta, spec, vehicle, tyre)
-    ctrl = ctrl_of(theta, ctrl)
 
-    def f(x0, pk, en, v, ms, mu_s, ss):
-        vb, tb = plant(vehicle, tyre, ms, mu_s, ss)
-        return rollout_cost(x0, pk, en, v, gains, vb, tb, ctrl, spec.objective, cfg)
+    def runs(th, *cols):
+        gains, c = gain_table(th, spec, vehicle, tyre), ctrl_of(th, ctrl)
 
-    costs, info = jax.vmap(f)(batch.x0, batch.packed, batch.end, batch.v_ref, batch.mass_scale, batch.mu_scale,
-                              batch.stiffness_scale)
+        def f(x0, pk, en, v, ms, mu_s, ss):
+            vb, tb = plant(vehicle, tyre, ms, mu_s, ss)
+            return rollout_cost(x0, pk, en, v, gains, vb, tb, c, spec.objective, cfg)
+
+        return jax.vmap(f)(*cols)
+
+    cols = (batch.x0, batch.packed, batch.end, batch.v_ref, batch.mass_scale, batch.mu_scale, batch.stiffness_scale)
+    if devices > 1 and batch.x0.shape[0] % devices == 0:
+        mesh = Mesh(np.asarray(jax.local_devices()[:devices]), ("batch",))
+        runs = jax.shard_map(runs, mesh=mesh, in_specs=(P(),) + (P("batch"),) * len(cols), out_specs=P("batch"),
+                             check_vma=False)
+    costs, info = runs(theta, *cols)
     total = jnp.mean(costs)
+    gains = gain_table(theta, spec, vehicle, tyre)
     alpha = abscissae(gains, check_speeds(spec), vehicle, tyre)
     if with_barrier and spec.parametrisation != "lqr":
         total = total + barrier(alpha, spec.sigma, spec.barrier_weight)
@@ -311,13 +327,14 @@ def graph_key(spec: TuneSpec) -> TuneSpec:
                                    "cma_popsize", "cma_std", "baseline_seconds", "table_points")})
 
 
-def compiled(spec: TuneSpec, remat: bool = False, nominal=None):
-    """Cached ``_compiled`` for the spec's graph (specs differing only in budget or data share it)."""
-    return _compiled(graph_key(spec), remat, nominal)
+def compiled(spec: TuneSpec, remat: bool = False, nominal=None, devices=None):
+    """Cached ``_compiled`` for the spec's graph (specs differing only in budget or data share it). devices:
+    those the batches are split over when their size divides by it (batch_cost; default: every local device)."""
+    return _compiled(graph_key(spec), remat, nominal, len(jax.local_devices()) if devices is None else int(devices))
 
 
 @functools.lru_cache(maxsize=8)
-def _compiled(spec: TuneSpec, remat: bool = False, nominal=None):
+def _compiled(spec: TuneSpec, remat: bool = False, nominal=None, devices=1):
     """Jitted (value_and_grad, value, abscissae) of the batch cost over (theta, batch); the nominal params are
     compile-time constants (hashable); ``value`` also records the lateral error at every controller instant.
     traces["grad"] / traces["value"] count (re)traces."""
@@ -328,11 +345,11 @@ def _compiled(spec: TuneSpec, remat: bool = False, nominal=None):
 
     def loss(theta, batch):
         traces["grad"] += 1
-        return batch_cost(theta, batch, nominal, spec, cfg)[0]
+        return batch_cost(theta, batch, nominal, spec, cfg, devices=devices)[0]
 
     def value(theta, batch):
         traces["value"] += 1
-        return batch_cost(theta, batch, nominal, spec, cfg_rec)
+        return batch_cost(theta, batch, nominal, spec, cfg_rec, devices=devices)
 
     def alpha(theta):
         vehicle, tyre, _ = nominal
