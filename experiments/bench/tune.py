@@ -107,14 +107,14 @@ def main(argv=None):
     log = sys.stderr if a.json else sys.stdout
     n = a.n or (8 if a.quick else 64)
     steps = a.steps or (6 if a.quick else 30)
+    devices = min(a.host_devices, len(jax.local_devices()))
+    if n % devices:
+        ap.error(f"--n: a multiple of --host-devices {devices}, got {n}")
     spec = tune.spec_from_dict({"train": {"n": n}, "heldout": {"n": n}, "duration": 4.0 if a.quick else 8.5,
                                 "dt": 5e-3, "mode": "rolling", "parametrisation": a.parametrisation, "steps": steps,
                                 "checkpoint_every": 10, "eval_every": 5})
     batch, _ = tune.make_batch(spec.train, spec)
     theta = tune.initial_theta(spec)
-    devices = min(a.host_devices, len(jax.local_devices()))
-    if n % devices:
-        ap.error(f"--n: a multiple of --host-devices {devices}, got {n}")
     fn = tune.compiled(spec, devices=devices)
     rss0 = peak_rss_mb()
     t0 = time.perf_counter()
