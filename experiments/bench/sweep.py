@@ -49,7 +49,7 @@ def _cpu():
     return r.ru_utime + r.ru_stime
 
 
-def _spec(n_mix, n_alpha, n_seed, steps, envs, chunk):
+def bench_spec(n_mix, n_alpha, n_seed, steps, envs, chunk):
     axes = {"mix": {"styles": ["overtaking", "tailgating"], "grid": [0, 1], "num": n_mix},
             "alpha": {"grid": [0.3, 0.9], "num": n_alpha}}
     if n_seed > 1:
@@ -93,7 +93,7 @@ def main(argv=None):
     out = []
     with tempfile.TemporaryDirectory() as tmp:
         # the 256-learner run first and cold: its wall time includes every compile
-        big = _spec(*n_big, steps, envs, CHUNK[args.quick])
+        big = bench_spec(*n_big, steps, envs, CHUNK[args.quick])
         wall, cpu, s = _timed(lambda: sweep.run(big, os.path.join(tmp, "big"), progress=False))
         n = s["n_learners"]
         agg = s["transitions"] / wall
@@ -104,7 +104,7 @@ def main(argv=None):
                           chunks=s["chunks"], includes_compile=True, time_split=s["time_split"]))
         print(f"sweep of {n} learners: {wall:.1f} s incl. compile ({cpu:.1f} CPU s), {agg:.3g} transitions/s",
               file=say)
-        spec = sweep.load_spec(_spec(*n_cmp, 1, steps, envs, CHUNK[args.quick]))
+        spec = sweep.load_spec(bench_spec(*n_cmp, 1, steps, envs, CHUNK[args.quick]))
         wall_j, cpu_j, s2 = _timed(lambda: sweep.run(spec, os.path.join(tmp, "cmp"), progress=False))
         m = s2["n_learners"]
         out.append(result("jax", m, m / wall_j, compile_s=compile_sweep, wall_seconds=round(wall_j, 2),
