@@ -25,6 +25,7 @@ from importlib import metadata
 
 import numpy as np
 
+from jaxdrive.errors import ParameterError, check_int, flag_int
 from jaxdrive.scenarios import dist as sd
 from jaxdrive.scenarios import runs
 from jaxdrive.sim import design
@@ -126,8 +127,12 @@ def _sumo_net(d, circumference, n_lanes, home):
                    capture_output=True, timeout=300)
 
 
-def sumo_row(density, seconds, warmup, dt, circumference=2000.0, n_lanes=5, seed=1, measure=True):
-    """SUMO on the ring: the validation row, or with measure=False only the timed stepping (vehicles, run_s)."""
+def sumo_row(density, seconds, warmup, dt, circumference=2000.0, n_lanes=5, seed=1, measure=True, drivers=None,
+             insert_all=False):
+    """SUMO on the ring: the validation row, or with measure=False only the timed stepping (vehicles running at
+    the window's start and end, collisions, run_s). ``drivers``: IDM parameter sets (dicts like DRIVER, one
+    vehicle-type mix each, equally likely) instead of DRIVER; ``insert_all``: every vehicle inserted at its
+    departPos at t = 0 without SUMO's insertion checks (else vehicles wait for a safe gap)."""
     home = sumo_home()
     try:
         import libsumo as traci  # noqa: PLC0415
@@ -136,11 +141,13 @@ def sumo_row(density, seconds, warmup, dt, circumference=2000.0, n_lanes=5, seed
     d = tempfile.mkdtemp()
     _sumo_net(d, circumference, n_lanes, home)
     tt = design.TYPE_TABLE
+    drivers = [DRIVER] if drivers is None else list(drivers)
     types = "".join(
-        f'<vType id="t{k}" carFollowModel="IDM" laneChangeModel="LC2013" accel="{DRIVER["a"]}" decel="{DRIVER["b"]}"'
-        f' emergencyDecel="9" tau="{DRIVER["T"]}" minGap="{DRIVER["s0"]}" length="{tt["length"][k]}"'
-        f' maxSpeed="{min(DRIVER["v0"], tt["v_max"][k])}" speedFactor="normc(1,0.0577,0.9,1.1)" delta="4"'
-        f' probability="{design.TYPE_PROBS[k]}"/>' for k in range(3))
+        f'<vType id="t{k}d{j}" carFollowModel="IDM" laneChangeModel="LC2013" accel="{dv["a"]}" decel="{dv["b"]}"'
+        f' emergencyDecel="9" tau="{dv["T"]}" minGap="{dv["s0"]}" length="{tt["length"][k]}"'
+        f' maxSpeed="{min(dv["v0"], tt["v_max"][k])}" speedFactor="normc(1,0.0577,0.9,1.1)" delta="4"'
+        f' probability="{design.TYPE_PROBS[k] / len(drivers)}"/>' for j, dv in enumerate(drivers) for k in range(3))
+    checks = ' insertionChecks="none"' if insert_all else ""
     n = int(round(density * circumference / 1000.0 * n_lanes))
     rng = np.random.default_rng(seed)
     veh = []
@@ -150,7 +157,7 @@ def sumo_row(density, seconds, warmup, dt, circumference=2000.0, n_lanes=5, seed
         pos = (slot + 0.5 * rng.uniform()) * circumference / per_lane
         edge, p = ("ab", pos) if pos < circumference / 2 else ("ba", pos - circumference / 2)
         veh.append(f'<vehicle id="v{j}" type="mix" route="r_{edge}" depart="0" departLane="{lane}"'
-                   f' departPos="{min(p, circumference / 2 - 1):.1f}" departSpeed="avg"/>')
+                   f' departPos="{min(p, circumference / 2 - 1):.1f}" departSpeed="avg"{checks}/>')
     with open(f"{d}/r.rou.xml", "w") as f:
         f.write(f'<routes><vTypeDistribution id="mix">{types}</vTypeDistribution>'
                 '<route id="r_ab" edges="ab ba" repeat="1000"/><route id="r_ba" edges="ba ab" repeat="1000"/>'
@@ -164,10 +171,14 @@ def sumo_row(density, seconds, warmup, dt, circumference=2000.0, n_lanes=5, seed
             traci.simulationStep()
         ids = traci.vehicle.getIDList()
         if not measure:
+            collisions = 0
             t1 = time.perf_counter()
             for _ in range(int(seconds / dt)):
                 traci.simulationStep()
-            return dict(vehicles=len(ids), run_s=time.perf_counter() - t1)
+                collisions += traci.simulation.getCollidingVehiclesNumber()
+            run_s = time.perf_counter() - t1
+            return dict(vehicles=len(ids), vehicles_end=traci.vehicle.getIDCount(), requested=n,
+                        collisions=int(collisions), run_s=run_s)
         last = {i: (traci.vehicle.getRoadID(i), traci.vehicle.getLaneIndex(i)) for i in ids}
         changes = right = 0
         dist = speed_sum = samples = 0.0
@@ -198,16 +209,16 @@ def sumo_row(density, seconds, warmup, dt, circumference=2000.0, n_lanes=5, seed
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--densities", default="8,14,20", help="densities to compare [veh/km/lane], comma list")
-    ap.add_argument("--scenes", type=int, default=32, help="jaxdrive scenes per density (1-4096)")
-    ap.add_argument("--seconds", type=int, default=60,
+    ap.add_argument("--scenes", type=flag_int(1, 4096), default=32, help="jaxdrive scenes per density (1-4096)")
+    ap.add_argument("--seconds", type=flag_int(30, 3600), default=60,
                     help="simulated seconds per scene (the first 20 left out) / SUMO measurement (30-3600)")
     ap.add_argument("--dt", type=float, default=0.1, help="step of both simulators [s] (0.05 or 0.1)")
     ap.add_argument("--json", action="store_true", help="one JSON line on stdout")
     a = ap.parse_args(argv)
-    if not 1 <= a.scenes <= 4096:
-        ap.error(f"--scenes must be in [1, 4096], got {a.scenes}")
-    if not 30 <= a.seconds <= 3600:
-        ap.error(f"--seconds must be in [30, 3600], got {a.seconds}")
+    try:
+        check_int("--scenes", a.scenes, 1, 4096), check_int("--seconds", a.seconds, 30, 3600)
+    except ParameterError as e:
+        ap.error(str(e))
     if a.dt not in (0.05, 0.1):
         ap.error(f"--dt must be 0.05 or 0.1, got {a.dt}")
     try:

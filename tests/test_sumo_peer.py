@@ -3,6 +3,8 @@ leader that brakes at -4 m/s^2 from 25 to 10 m/s and accelerates back, SUMO's Eu
 
 import os
 import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -69,3 +71,18 @@ def test_idm_matches_sumo_behind_a_braking_leader(tmp_path):
                 x = x + v * DT
                 err_v, err_x = max(err_v, abs(v - vf[k + 1])), max(err_x, abs(x - xf[k + 1]))
             assert err_v < tol_v and err_x < tol_x, (dtype, err_v, err_x)
+
+
+def test_benchmark_ring_runs_every_requested_vehicle():
+    # experiments/bench/sumo.py's SUMO side: all vehicles on the ring from t = 0 (equal work to jaxdrive's count)
+    pytest.importorskip("libsumo")
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import validate_sumo  # noqa: PLC0415  (an experiments script, not a package module)
+
+    density, lanes, circumference = 15.0, 5, 8000.0
+    want = round(density * circumference / 1000.0 * lanes)  # 600 vehicles at 15 veh/km/lane on an 8 km ring
+    drivers = [dict(v0=25.0, T=1.2, s0=2.5, a=1.2, b=2.0), dict(v0=32.0, T=1.8, s0=3.0, a=1.8, b=2.5)]
+    row = validate_sumo.sumo_row(density, 2.0, 1.0, 0.1, circumference=circumference, n_lanes=lanes,
+                                 measure=False, drivers=drivers, insert_all=True)
+    assert row["requested"] == want and row["vehicles"] == want and row["vehicles_end"] == want
+    assert row["collisions"] == 0
