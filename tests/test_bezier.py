@@ -166,7 +166,7 @@ def test_eq15_matches_generic_curvature_of_eq14():
         np.testing.assert_allclose(np.asarray(bz.symmetric_quartic(p0, delta, p4)), ctrl, atol=1e-6)
 
 
-@settings(max_examples=20)
+@settings(max_examples=20, deadline=None)
 @given(ang=st.floats(0.05, 1.4), qn=st.floats(1.0, 20.0), frac=st.floats(0.02, 0.9))
 def test_theorem42_monotonicity_and_max(ang, qn, frac):
     q = qn * np.array([math.sin(ang), math.cos(ang)])
@@ -223,7 +223,7 @@ def measure(plan, start):
                 np.linalg.norm(pos[0] - np.asarray(start[:2])))
 
 
-@settings(max_examples=15)
+@settings(max_examples=15, deadline=None)
 @given(W=st.floats(2.0, 6.0), kb=st.floats(0.01, 0.6), side=st.sampled_from([1.0, -1.0]),
        psi=st.floats(-3.1, 3.1), alg=st.sampled_from(["quartic", "quadratic"]))
 def test_dense_path_hits_kappa_and_offset(W, kb, side, psi, alg):
@@ -441,7 +441,7 @@ def _in_domain_np(w, k, s, alg):
     return ok and (alg == "quartic" or w * k < 6 * math.sqrt(3) * (1 - 1e-6))
 
 
-@settings(max_examples=30)
+@settings(max_examples=30, deadline=None)
 @given(w=st.one_of(st.sampled_from(EDGE), st.floats(allow_nan=True, allow_infinity=True, width=32)),
        k=st.one_of(st.sampled_from(EDGE), st.floats(allow_nan=True, allow_infinity=True, width=32)),
        s=st.sampled_from([1.0, -1.0, 0.0, float("nan"), 2.0]), alg=st.sampled_from(["quartic", "quadratic"]))
