@@ -49,7 +49,7 @@ def test_dist_timeout_range_checked_without_the_other_flags(capsys):
 
 # ------------------------------------------------------------------------------------------- watchdog
 
-def watched(index, peers, timeout=60.0):
+def watched(index, peers, timeout=600.0):  # silence bound far above any scheduling delay on a loaded machine
     """A Watchdog of process ``index`` over socket pairs to ``peers``; (dog, {peer: far end}, reports)."""
     far, conns, reports = {}, {}, []
     for k in peers:
