@@ -88,6 +88,11 @@ def test_grid_time_limit_truncates_and_step_auto_resets():
     for i in range(64):
         np.testing.assert_array_equal(np.asarray(obs_n[i]),
                                       ref_obs(st_n.occ[i], st_n.lane[i], st_n.t[i], st_n.phase[i], 5))
+    # another lane count: the observation layout by hand (bit r * n_lanes + c, lane / (n - 1))
+    env4 = GridEnv(4)
+    obs4, st4 = jax.jit(jax.vmap(env4.reset, in_axes=(0, None)))(KEYS, env4.make_params(max_steps=3))
+    for i in range(64):
+        np.testing.assert_array_equal(np.asarray(obs4[i]), ref_obs(st4.occ[i], st4.lane[i], st4.t[i], st4.phase[i], 4))
 
 
 def test_grid_accident_terminates_with_discount_zero():
