@@ -3,10 +3,11 @@
 
 import json
 
+import jax
 import numpy as np
 import pytest
 
-from jaxdrive import cli, sim, tracking
+from jaxdrive import cli, scenarios, sim, tracking
 from jaxdrive.controller import CONTROLLER_FORMAT
 from jaxdrive.errors import ParameterError
 from jaxdrive.params import ControllerParams, TyreParams, VehicleParams
@@ -82,9 +83,12 @@ def test_simulate_with_controller_runs(tmp_path, capsys):
     assert out["controller"] == str(f)
     assert all(np.isfinite(v) for v in out["aggregate"].values() if isinstance(v, float))
     # timing keys: 1 scene x 4 vehicle slots x 2 s; the run (wall - compile - set-up) gives the reported rate
-    assert out["vehicles"] == 4 and 0 < out["compile_seconds"] < out["wall_seconds"]
+    sc = scenarios.catalog.get("dense", n_vehicles=4)  # vehicles present: the traced scene's valid slots
+    present = int(np.asarray(sim.random_scene(jax.random.PRNGKey(0), 4, sc.params, sc.road).valid).sum())
+    assert out["vehicles"] == present and out["vehicle_slots"] == 4
+    assert 0 < out["setup_seconds"] and 0 < out["compile_seconds"]
     run_s = out["vehicles"] * out["seconds"] / out["vehicle_seconds_per_s"]
-    assert 0 < run_s <= out["wall_seconds"] - out["compile_seconds"]
+    assert 0 < run_s <= out["wall_seconds"] - out["compile_seconds"] - out["setup_seconds"]
 
 
 @pytest.mark.parametrize("argv,needle", [
