@@ -7,9 +7,9 @@ gradient run's final training cost over CMA-ES's on the same budget. ``--modes``
 reverse mode with checkpoints per controller step and RK4 stage (the default), per segment, per segment, step and
 stage, without checkpoints, and by forward mode (a jvp per parameter, vmapped over the parameter basis), each over
 the forward pass (``gradient_modes``).
-``--host-devices K``: the host split into K XLA devices (re-runs itself with XLA_FLAGS set); the tuning batches are
-then split over them (tune.batch_cost), so forward and gradient run on K cores, and the same two programs on one
-device are timed beside them (``one_device``).
+``--host-devices K``: the host split into K XLA devices (re-runs itself with XLA_FLAGS set); the timed forward and
+gradient then split the batch over them (tune.compiled devices=K), and the same two programs on one device are
+timed beside them (``one_device``); the race runs on one device.
 Usage: python experiments/bench/tune.py [--json] [--quick] [--n N] [--steps S] [--parametrisation P] [--out DIR]
        [--modes] [--host-devices K]
 """

@@ -14,8 +14,9 @@ vehicle), so the controller does not know the sampled mass, friction or tyre sti
 The closed loop (``rollout_cost``) is checkpointed per controller step and per RK4 stage (jax.checkpoint): the
 reverse pass stores only the loop carries and recomputes each step, the fastest gradient measured on XLA:CPU
 (docs/performance.md, Gain tuning); per-segment checkpoints (spec.segment) remain an option of loop_config.
-With several local devices (host CPUs: ``XLA_FLAGS=--xla_force_host_platform_device_count=K``) the runs of a batch
-are split over them (``batch_cost`` devices, shard_map), so the reverse pass runs on K cores.
+``compiled(spec, devices=K)`` splits the runs of a batch over K local devices (``batch_cost``, shard_map; host CPUs:
+``XLA_FLAGS=--xla_force_host_platform_device_count=K``). One device: XLA:CPU already spreads the program over both
+cores of a 2-core host, and the split costs more CPU time there (docs/performance.md, Gain tuning).
 """
 
 from __future__ import annotations
@@ -327,10 +328,10 @@ def graph_key(spec: TuneSpec) -> TuneSpec:
                                    "cma_popsize", "cma_std", "baseline_seconds", "table_points")})
 
 
-def compiled(spec: TuneSpec, remat: bool = False, nominal=None, devices=None):
-    """Cached ``_compiled`` for the spec's graph (specs differing only in budget or data share it). devices:
-    those the batches are split over when their size divides by it (batch_cost; default: every local device)."""
-    return _compiled(graph_key(spec), remat, nominal, len(jax.local_devices()) if devices is None else int(devices))
+def compiled(spec: TuneSpec, remat: bool = False, nominal=None, devices=1):
+    """Cached ``_compiled`` for the spec's graph (specs differing only in budget or data share it). devices: local
+    devices the batches are split over when their size divides by it (batch_cost)."""
+    return _compiled(graph_key(spec), remat, nominal, int(devices))
 
 
 @functools.lru_cache(maxsize=8)
