@@ -292,3 +292,12 @@ def test_lane_neighbours_match_brute_force():
         assert np.asarray(take(a, j)).tobytes() == np.asarray(a[j]).tobytes()
         assert bool(take(jnp.asarray([True, False, True, False]), j)) == (j % 2 == 0)
         assert int(take(jnp.asarray([4, -7, 0, 9], jnp.int32), j)) == [4, -7, 0, 9][j]
+
+
+def test_init_state_starts_every_scene_without_lane_change_wish(setup):
+    # the lane-change wish (sim.lanechange hysteresis) exists outside scenario scenes too: zero per slot
+    sc = setup["fig_b"]
+    st0 = sim.init_state(sc.make_scene(None), sc.params, setup["road"])
+    n = st0.x.shape[0]
+    assert st0.lc_wish is not None and st0.lc_wish.shape == (n,) and st0.lc_wish.dtype == jnp.float32
+    np.testing.assert_array_equal(np.asarray(st0.lc_wish), np.zeros(n, np.float32))

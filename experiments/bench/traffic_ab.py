@@ -1,16 +1,31 @@
-"""Benchmark: the kinematic highway-idm rollout (sim.scenario.compiled_scenarios' program) with the block's
-fusion barriers (sim.rollout.block: jax.lax.optimization_barrier) against the same program without them
-(the barrier traced as the identity), CPU time (time.process_time) of alternating calls in one process, final
-states compared bit for bit. Compile times of both are reported separately.
+"""Benchmark: CPU-time A/B of the kinematic highway-idm simulator in one process (time.process_time of
+alternating calls), outputs compared bit for bit; compile times (wall and CPU) reported separately.
 
-    python experiments/bench/traffic_ab.py --json [--scenes 64] [--seconds 10] [--dt 0.1] [--repeats 3]
+Variants (``impl``):
+- default: the block's fusion barriers (sim.rollout.block: jax.lax.optimization_barrier) against the same
+  program without them (the barrier traced as the identity), "jax" / "jax-no-barrier";
+- ``--against REV``: the work tree ("jax") against git revision REV ("jax@REV"), that revision's package
+  loaded from ``git archive`` into a temporary folder and compiled in the same process;
+- ``--xla KEY=VALUE``: the work tree with the extra XLA:CPU compiler option ("jax+KEY=VALUE") against it
+  without ("jax"; options as xla_options.SIMULATOR);
+- every ``--dt`` given (comma list): each variant at each physics step (same simulated time: equal work).
+
+Pieces: ``rollout`` (sim.scenario.compiled_scenarios' program, decisions included) or ``block`` (one
+vmapped sim.rollout.block from a state 2 s into the run, the scene's scenario drawn inside; its XLA cost
+analysis as flops and bytes per vehicle-block).
+
+    python experiments/bench/traffic_ab.py --json [--against REV] [--piece rollout|block] [--scenes 64]
+        [--seconds 10] [--dt 0.05,0.1] [--repeats 3] [--xla KEY=VALUE]
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
+import subprocess
 import sys
+import tempfile
 import time
 
 import harness as benchmark
@@ -18,68 +33,188 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdrive import scenarios, sim
-from jaxdrive.scenarios import dist as sd
-from jaxdrive.sim.scenario import compiled_scenarios
-
 PRESET = "highway-idm"
+REPO = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
+WARM_BLOCKS = 20  # blocks run before the timed block call (lane changes under way)
 
 
-def build(scenes, seconds, dt):
-    dist = sd.preset(PRESET)
-    sc = scenarios.get(dist.road, n_vehicles=dist.n_vehicles)
-    cfg = sim.SimConfig(n_vehicles=dist.n_vehicles, dt=dt, mode="kinematic", brakes="both")
+def _purge():
+    for name in [m for m in sys.modules if m == "jaxdrive" or m.startswith("jaxdrive.")]:
+        del sys.modules[name]
+
+
+def load(root=None):
+    """jaxdrive's modules from ``root`` (a source tree; None: the installed work tree), freshly imported."""
+    _purge()
+    if root is not None:
+        sys.path.insert(0, root)
+    try:
+        mods = {n: importlib.import_module(f"jaxdrive.{n}") for n in ("scenarios", "sim", "sim.scenario",
+                                                                        "sim.rollout", "sim.events", "sim.state",
+                                                                        "scenarios.dist")}
+    finally:
+        if root is not None:
+            sys.path.remove(root)
+    return mods
+
+
+def checkout(rev, where):
+    """``git archive`` of REV under ``where`` (jaxdrive.kernels lives in kernels/: linked into the package)."""
+    out = subprocess.run(["git", "-C", REPO, "archive", rev], check=True, capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", where], input=out, check=True)
+    os.symlink(os.path.join(where, "kernels"), os.path.join(where, "jaxdrive", "kernels"))
+    return where
+
+
+def build(m, scenes, dt):
+    dist = m["scenarios.dist"].preset(PRESET)
+    sc = m["scenarios"].get(dist.road, n_vehicles=dist.n_vehicles)
+    cfg = m["sim"].SimConfig(n_vehicles=dist.n_vehicles, dt=dt, mode="kinematic", brakes="both")
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(scenes))
-    sc_, values = scenarios.dist_batch(dist, keys, np.arange(scenes), 0, sc)
-    args = (keys, sc_, values, sc.params, sc.road, sim.overtaking_q(sc.road.n_lanes))
+    sc_, values = m["scenarios"].dist_batch(dist, keys, np.arange(scenes), 0, sc)
+    args = (keys, sc_, values, sc.params, sc.road, m["sim"].overtaking_q(sc.road.n_lanes))
     return cfg, args, dist.n_vehicles
+
+
+def _timed_compile(lowered):
+    t0, c0 = time.perf_counter(), time.process_time()
+    exe = lowered.compile()
+    return exe, time.perf_counter() - t0, time.process_time() - c0
+
+
+def program(m, piece, scenes, seconds, dt, xla=None):
+    """(call(), compile wall s, compile CPU s, cost dict | None, vehicles) of one variant; ``xla``: extra compiler
+    options (added to xla_options.SIMULATOR while it compiles)."""
+    opts = m["sim.rollout"].xla_options.SIMULATOR
+    saved = dict(opts)
+    opts.update(xla or {})
+    try:
+        return _program(m, piece, scenes, seconds, dt)
+    finally:
+        opts.clear()
+        opts.update(saved)
+
+
+def _program(m, piece, scenes, seconds, dt):
+    cfg, args, n_veh = build(m, scenes, dt)
+    if piece == "rollout":
+        f = m["sim.scenario"].compiled_scenarios(cfg, seconds, threads=1)
+        exe, cw, cc = _timed_compile(f.jitted.lower(*args))
+        m["sim.scenario"].compiled_scenarios.cache_clear()
+        return (lambda: exe(*args)), cw, cc, None, n_veh
+    ev, st_mod, ro = m["sim.events"], m["sim.state"], m["sim.rollout"]
+    keys, scs, values, params, road, _ = args
+
+    def params_of(key, scene, vals):
+        p = ev.with_scenario(params, ev.scenario_params(key, vals, scene.s.shape[0]))
+        return p.replace(keep_tvs=(jnp.sum(scene.valid) - 1).astype(jnp.float32))
+
+    def init(key, scene, vals):
+        st = st_mod.init_state(scene, params_of(key, scene, vals), road)
+        return st._replace(event=ev.event_log0(), lc_wish=jnp.zeros(scene.s.shape[0], jnp.float32))
+
+    def one(key, st, scene, vals):
+        return ro.block(st, params_of(key, scene, vals), road, cfg)[0]
+
+    st = jax.jit(jax.vmap(init))(keys, scs, values)
+    exe, cw, cc = _timed_compile(jax.jit(jax.vmap(one), **m["sim.rollout"].xla_options.jit_kwargs(
+        m["sim.rollout"].xla_options.SIMULATOR)).lower(keys, st, scs, values))
+    for _ in range(WARM_BLOCKS):
+        st = exe(keys, st, scs, values)
+    ca = exe.cost_analysis()
+    ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+    per = scenes * n_veh
+    cost = {"flops_per_vehicle_block": float(ca.get("flops", 0.0)) / per,
+            "bytes_per_vehicle_block": float(ca.get("bytes accessed", 0.0)) / per}
+    return (lambda: exe(keys, st, scs, values)), cw, cc, cost, n_veh
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenes", type=int, default=64, help="scenes (1-4096)")
-    ap.add_argument("--seconds", type=int, default=10, help="simulated seconds (1-600)")
-    ap.add_argument("--dt", type=float, default=0.1, help="physics step [s]: 0.05 or 0.1")
-    ap.add_argument("--repeats", type=int, default=3, help="alternating timed calls per variant (1-20)")
+    ap.add_argument("--seconds", type=int, default=10, help="simulated seconds of the rollout piece (1-600)")
+    ap.add_argument("--dt", default="0.1", help="physics step(s) [s], comma list of 0.05 and 0.1")
+    ap.add_argument("--repeats", type=int, default=3, help="alternating timed calls per variant (1-50)")
+    ap.add_argument("--piece", default="rollout", help="rollout or block")
+    ap.add_argument("--against", default=None, help="git revision compared with the work tree (default: the "
+                                                    "barrier A/B)")
+    ap.add_argument("--xla", default=None, help="KEY=VALUE: an XLA:CPU compiler option compared with none")
     ap.add_argument("--json", action="store_true", help="one JSON line on stdout")
     a = ap.parse_args(argv)
     if not 1 <= a.scenes <= 4096:
         ap.error(f"--scenes must be in [1, 4096], got {a.scenes}")
     if not 1 <= a.seconds <= 600:
         ap.error(f"--seconds must be in [1, 600], got {a.seconds}")
-    if a.dt not in (0.05, 0.1):
-        ap.error(f"--dt must be 0.05 or 0.1, got {a.dt:g}")
-    if not 1 <= a.repeats <= 20:
-        ap.error(f"--repeats must be in [1, 20], got {a.repeats}")
-    cfg, args, n_veh = build(a.scenes, a.seconds, a.dt)
+    try:
+        dts = [float(x) for x in a.dt.split(",")]
+    except ValueError:
+        dts = []
+    if not dts or any(x not in (0.05, 0.1) for x in dts):
+        ap.error(f"--dt must be 0.05, 0.1 or both comma-separated, got {a.dt}")
+    if not 1 <= a.repeats <= 50:
+        ap.error(f"--repeats must be in [1, 50], got {a.repeats}")
+    if a.piece not in ("rollout", "block"):
+        ap.error(f"--piece must be rollout or block, got {a.piece}")
+    tmp, extra = None, {}
+    if a.xla is not None:
+        key, sep, val = a.xla.partition("=")
+        if not sep or not key:
+            ap.error(f"--xla must be KEY=VALUE, got {a.xla}")
+        extra = {key: {"true": True, "false": False}.get(val.lower(), int(val) if val.lstrip("-").isdigit() else val)}
+    if a.against is not None and a.xla is not None:
+        ap.error("--against and --xla cannot be combined")
+    if a.xla is not None:
+        roots = {"jax": None, f"jax+{a.xla}": None}
+    elif a.against is not None:
+        ok = subprocess.run(["git", "-C", REPO, "rev-parse", "--verify", "--quiet", a.against + "^{commit}"],
+                            capture_output=True).returncode == 0
+        if not ok:
+            ap.error(f"--against must name a git revision of {REPO}, got {a.against}")
+        tmp = tempfile.TemporaryDirectory(prefix="traffic_ab_")
+        roots = {f"jax@{a.against}": checkout(a.against, tmp.name), "jax": None}
+    else:
+        roots = {"jax-no-barrier": None, "jax": None}
     barrier = jax.lax.optimization_barrier
-    fns, comp = {}, {}
-    for impl in ("jax-no-barrier", "jax"):
-        print(f"compiling {impl} ...", file=sys.stderr)
-        jax.lax.optimization_barrier = (lambda x: x) if impl == "jax-no-barrier" else barrier
-        try:
-            f = compiled_scenarios(cfg, a.seconds, threads=1)
-            t0 = time.perf_counter()
-            fns[impl] = f.jitted.lower(*args).compile()
-            comp[impl] = time.perf_counter() - t0
-        finally:
-            jax.lax.optimization_barrier = barrier
-        compiled_scenarios.cache_clear()
-    outs = {k: jax.block_until_ready(f(*args)) for k, f in fns.items()}
-    same = all(np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
-               for x, y in zip(jax.tree.leaves(outs["jax-no-barrier"][0]), jax.tree.leaves(outs["jax"][0])))
+    fns, comp, comp_cpu, cost, n_veh = {}, {}, {}, {}, None
+    for impl, root in roots.items():
+        m = load(root)
+        for dt in dts:
+            name = impl if len(dts) == 1 else f"{impl} dt={dt:g}"
+            print(f"compiling {name} ...", file=sys.stderr)
+            jax.lax.optimization_barrier = (lambda x: x) if impl == "jax-no-barrier" else barrier
+            try:
+                fns[name], comp[name], comp_cpu[name], cost[name], n_veh = program(
+                    m, a.piece, a.scenes, a.seconds, dt, extra if impl.startswith("jax+") else None)
+            finally:
+                jax.lax.optimization_barrier = barrier
+    load(None)
+    if tmp is not None:
+        tmp.cleanup()
+    outs = {k: jax.tree.leaves(jax.block_until_ready(f())[0] if a.piece == "rollout" else f()) for k, f in
+            fns.items()}
+    names = list(fns)
+    same = {}
+    for dt in dts:
+        grp = [k for k in names if len(dts) == 1 or k.endswith(f"dt={dt:g}")]
+        same[f"{dt:g}"] = all(np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
+                              for x, y in zip(outs[grp[0]], outs[grp[-1]]))
     cpu = {k: [] for k in fns}
     for _ in range(a.repeats):
         for k, f in fns.items():
             t0 = time.process_time()
-            jax.block_until_ready(f(*args))
+            jax.block_until_ready(f())
             cpu[k].append(time.process_time() - t0)
-    work = a.scenes * n_veh * a.seconds
-    rows = [benchmark.result(k, a.scenes * n_veh, work / min(cpu[k]), comp[k], cpu_s=[round(x, 3) for x in cpu[k]],
-                             unit="vehicle-seconds per CPU-second") for k in fns]
-    benchmark.emit("vehicle-seconds per CPU-second", rows, a.json, preset=PRESET, scenes=a.scenes, seconds=a.seconds,
-                   dt=a.dt, same_bits=bool(same), load=os.getloadavg()[0],
-                   speedup=min(cpu["jax-no-barrier"]) / min(cpu["jax"]))
+    if a.piece == "rollout":
+        work, unit = a.scenes * n_veh * a.seconds, "vehicle-seconds per CPU-second"
+    else:  # one block = 0.1 s for every vehicle
+        work, unit = a.scenes * n_veh * 0.1, "vehicle-seconds per CPU-second (one block)"
+    rows = [benchmark.result(k, a.scenes * n_veh, work / min(cpu[k]), comp[k], compile_cpu_s=round(comp_cpu[k], 2),
+                             cpu_s=[round(x, 4) for x in cpu[k]], unit=unit,
+                             **({} if cost[k] is None else cost[k])) for k in fns]
+    base, new = names[0], names[-1] if len(dts) == 1 else names[len(dts)]
+    benchmark.emit(unit, rows, a.json, preset=PRESET, piece=a.piece, scenes=a.scenes, seconds=a.seconds,
+                   dt=a.dt, against=a.against, same_bits=bool(all(same.values())), same_bits_by_dt=same,
+                   load=os.getloadavg()[0], speedup=min(cpu[base]) / min(cpu[new]))
 
 
 if __name__ == "__main__":

@@ -136,7 +136,9 @@ def decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimCo
         cell_i = jnp.where(i == HV, params.cell_dt, params.tv_cell_dt)
         view = lambda dt: occupancy(i, c["s"], c["v"], c["length"], headway, c["lanes"], c["acc"], c["valid"],
                                     n_lanes, lane_i, dt, params.brake_light)
-        bits_view, bits_strict = view(cell_i), view(params.tv_cell_dt)
+        # both views as one vmapped occupancy (one copy of the cell test in the program)
+        bits_view, bits_strict = jax.vmap(view)(jnp.stack([jnp.asarray(cell_i, jnp.float32),
+                                                           jnp.asarray(params.tv_cell_dt, jnp.float32)]))
         safe = safe_actions(bits_view, lane_i, n_lanes) & safe_actions(bits_strict, lane_i, n_lanes)
         idx = traffic.encode(bits_view, traffic.family(lane_i, n_lanes))
         a_hv = (jnp.argmax(q[kappa, idx]) if hv_action is None else jnp.asarray(hv_action)).astype(jnp.int32)
@@ -188,7 +190,7 @@ def decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimCo
                    unsafe_actions=m.unsafe_actions + c["n_unsafe"])
     fresh = c["valid"] != state.valid  # a vehicle that just left or (re)spawned cannot be in an old overlap
     overlap = state.overlap & ~fresh[:, None] & ~fresh[None, :]
-    lc_wish = None if state.lc_wish is None else jnp.where(fresh | c["born"], 0.0, state.lc_wish)  # new: no wish
+    lc_wish = jnp.where(fresh | c["born"], 0.0, state.lc_wish)  # a new vehicle: no wish
     return state._replace(x=c["x"], valid=c["valid"], vtype=c["vtype"], lane=c["lane"], target=c["target"],
                           maneuver=c["maneuver"], timer=c["timer"], v_set=c["v_set"], lc_k=c["lc_k"],
                           lc_s0=c["lc_s0"], lc_d0=c["lc_d0"], acc=c["acc"], overlap=overlap,

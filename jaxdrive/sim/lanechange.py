@@ -21,6 +21,7 @@ from jaxdrive import road as rd
 from jaxdrive.kernels import idm
 from jaxdrive.kernels import vehicle as veh
 from jaxdrive.kernels.traffic import LEFT, MAINTAIN, RIGHT
+from jaxdrive.sim import events
 from jaxdrive.sim.config import SimParams
 from jaxdrive.sim.events import CELL, HOLD, lane_neighbours, tv_path_index, with_type_speeds
 from jaxdrive.sim.state import SimState, lane_sets
@@ -42,9 +43,8 @@ def manoeuvre_time(i, v, params: SimParams):
 
 def lane_leaders(i, s, v, length, lanes, valid, n_lanes: int):
     """((gap, speed) ahead, (gap, speed) behind, slot behind) of vehicle i in every lane 0..n_lanes-1, stacked
-    along a leading lane axis (events.lane_neighbours per lane)."""
-    nbs = [lane_neighbours(i, s, v, length, lanes, valid, ln) for ln in range(n_lanes)]
-    return jax.tree.map(lambda *a: jnp.stack(a), *nbs)
+    along a leading lane axis (events.lane_neighbours vmapped over the lanes: one copy in the program)."""
+    return jax.vmap(lambda ln: lane_neighbours(i, s, v, length, lanes, valid, ln))(jnp.arange(n_lanes))
 
 
 def keep_right_accels(vi, ahead, p, n_lanes: int):
@@ -63,6 +63,11 @@ def keep_right_accels(vi, ahead, p, n_lanes: int):
 def mobil_choice(i, s, v, length, lanes, valid, lane, n_lanes: int, params: SimParams):
     """(action LEFT / RIGHT / MAINTAIN, margin over the threshold) of IDM slot i in ``lane``: keep-right MOBIL,
     safe for the manoeuvre's duration; of two acceptable sides the larger margin (the right one on a tie)."""
+    return _mobil(i, s, v, length, lanes, valid, lane, n_lanes, params)[:2]
+
+
+def _mobil(i, s, v, length, lanes, valid, lane, n_lanes: int, params: SimParams):
+    """mobil_choice's (action, margin) and the (gap, speed) ahead in every lane (lane_leaders)."""
     drivers = params.scenario.driver
     drv = lambda j: jax.tree.map(lambda a: a[j], drivers)
     p = drv(i)
@@ -83,7 +88,7 @@ def mobil_choice(i, s, v, length, lanes, valid, lane, n_lanes: int, params: SimP
     ok_l, m_l = side(-1)
     ok_r, m_r = side(1)
     act = jnp.where(ok_r & (m_r >= m_l), RIGHT, jnp.where(ok_l, LEFT, MAINTAIN))
-    return act.astype(jnp.int32), jnp.maximum(m_l, m_r)
+    return act.astype(jnp.int32), jnp.maximum(m_l, m_r), ahead
 
 
 def keep_right_rate(i, s, v, length, lanes, valid, lane, params: SimParams):
@@ -91,9 +96,13 @@ def keep_right_rate(i, s, v, length, lanes, valid, lane, params: SimParams):
     to the right lets the vehicle drive at its top speed v_max (its driver's v0) before it reaches that lane's
     slower leader, (gap - s0 - v_max T) / (v_max - v_leader), over the acceptance time KEEP_RIGHT_ACCEPTANCE
     max(1, v); a leader as fast or none: 1."""
-    p = jax.tree.map(lambda a: a[i], params.scenario.driver)
     (g, vl), _, _ = lane_neighbours(i, s, v, length, lanes, valid, lane + 1)
-    accept = KEEP_RIGHT_ACCEPTANCE * jnp.maximum(v[i], 1.0)
+    return _keep_right_rate(g, vl, v[i], jax.tree.map(lambda a: a[i], params.scenario.driver))
+
+
+def _keep_right_rate(g, vl, vi, p):
+    """keep_right_rate from the (gap, speed) of the right lane's leader, the speed vi and driver p."""
+    accept = KEEP_RIGHT_ACCEPTANCE * jnp.maximum(vi, 1.0)
     free_s = jnp.maximum(g - p.s0 - p.v0 * p.T, 0.0) / jnp.maximum(p.v0 - vl, 1e-3)
     free_s = jnp.where(jnp.isfinite(g) & (vl < p.v0), free_s, accept)
     return jnp.clip(free_s / accept, 0.0, 1.0)
@@ -111,14 +120,18 @@ def left_leaders(s, v, length, lanes, valid, n_lanes: int, params: SimParams, ex
     def one(i):
         p = jax.tree.map(lambda a: a[i], drivers)
         own = jnp.min(lanes[i])
-        best, a_best = jnp.int32(-1), jnp.inf
-        for ln in range(n_lanes - 1):
+
+        def lane(ln):  # nearest vehicle ahead in lane ln, its IDM acceleration, whether it limits i
             inl = jnp.any(lanes == ln, -1) & valid & (idx != i) & (s > s[i])
             j = jnp.argmin(jnp.where(inl, s, jnp.inf))
             gap = s[j] - s[i] - 0.5 * (length[i] + length[j])
-            a = idm.idm_accel(v[i], v[j], gap, p)
-            use = jnp.any(inl) & (ln < own) & (v[j] < v[i]) & (a < a_best)
-            best, a_best = jnp.where(use, j, best), jnp.where(use, a, a_best)
+            return j, idm.idm_accel(v[i], v[j], gap, p), jnp.any(inl) & (ln < own) & (v[j] < v[i])
+
+        js, accs, uses = jax.vmap(lane)(jnp.arange(n_lanes - 1))  # one copy in the program
+        best, a_best = jnp.int32(-1), jnp.inf
+        for ln in range(n_lanes - 1):
+            use = uses[ln] & (accs[ln] < a_best)
+            best, a_best = jnp.where(use, js[ln], best), jnp.where(use, accs[ln], a_best)
         mine = params.scenario.model[i] != CELL
         return jnp.where(mine if exclude is None else mine & ~exclude[i], best, -1).astype(jnp.int32)
 
@@ -156,18 +169,22 @@ def mobil_step(state: SimState, params: SimParams, road: rd.Road, block_period=0
     is_ev = ev.active & (idx == ev.slot) | (state.timer > 0.5 * HOLD)
     mine = (scn.model != CELL) & state.valid & ~is_ev
     changing = state.target != state.lane
-    act, _ = jax.vmap(lambda i: mobil_choice(i, s, v, length, lanes, state.valid, state.lane[i], road.n_lanes,
-                                             params))(idx)
+    def choice(i):  # the action and the keep-right rate from the same lane leaders (the right lane's: clipped,
+        # read only when RIGHT is chosen, i.e. when lane + 1 exists)
+        act, _, (g, vl) = _mobil(i, s, v, length, lanes, state.valid, state.lane[i], road.n_lanes, params)
+        right = jnp.clip(state.lane[i] + 1, 0, road.n_lanes - 1)
+        rate = _keep_right_rate(events.take(g, right), events.take(vl, right), v[i],
+                                jax.tree.map(lambda a: a[i], params.scenario.driver))
+        return act, rate
+
+    act, rate = jax.vmap(choice)(idx)
     lc = (act == LEFT) | (act == RIGHT)
     free = mine & ~changing & (state.timer <= 0.0)
     wish = jnp.where(free & (act == RIGHT), 1.0, jnp.where(free & (act == LEFT), -1.0, 0.0))
-    if state.lc_wish is None:  # no persistence state: a wish starts the change at once
-        lc_wish, held = None, jnp.ones(N, bool)
-    else:  # seconds the same wish has held, signed: + right, - left
-        same = (wish != 0.0) & (jnp.sign(state.lc_wish) == wish)
-        rate = jax.vmap(lambda i: keep_right_rate(i, s, v, length, lanes, state.valid, state.lane[i], params))(idx)
-        lc_wish = jnp.where(same, state.lc_wish, 0.0) + wish * block_period * jnp.where(wish > 0, rate, 1.0)
-        held = jnp.abs(lc_wish) >= jnp.where(act == RIGHT, PERSIST_RIGHT, PERSIST_LEFT) - 0.5 * block_period
+    # seconds the same wish has held, signed: + right, - left
+    same = (wish != 0.0) & (jnp.sign(state.lc_wish) == wish)
+    lc_wish = jnp.where(same, state.lc_wish, 0.0) + wish * block_period * jnp.where(wish > 0, rate, 1.0)
+    held = jnp.abs(lc_wish) >= jnp.where(act == RIGHT, PERSIST_RIGHT, PERSIST_LEFT) - 0.5 * block_period
     want = free & lc & held
     tgt = state.lane + jnp.where(act == LEFT, -1, jnp.where(act == RIGHT, 1, 0))
     near = jnp.abs(s[:, None] - s[None, :]) < 0.5 * (length[:, None] + length[None, :]) + CLAIM_HEADWAY * jnp.maximum(
@@ -207,5 +224,5 @@ def mobil_step(state: SimState, params: SimParams, road: rd.Road, block_period=0
         lc_s0=jnp.where(go, s, jnp.where(abort, s - u_rev * lc_len, state.lc_s0)),
         lc_d0=jnp.where(go, rd.lane_center(road, state.lane), jnp.where(abort, rd.lane_center(road, state.target),
                                                                          state.lc_d0)),
-        lc_wish=None if lc_wish is None else jnp.where(go, 0.0, lc_wish),
+        lc_wish=jnp.where(go, 0.0, lc_wish),
         metrics=m._replace(tv_lane_changes=m.tv_lane_changes + jnp.sum(go)))

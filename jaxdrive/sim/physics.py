@@ -104,7 +104,7 @@ def physics(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, l
 
     # the state is carried as its 7 columns (split_state): an (N, 7) carry made XLA:CPU fuse the whole RK4 step
     # into the interleaving select/stack, evaluated element by element (a quarter of the step's time)
-    def step(carry, _):
+    def step(_, carry):
         x, acc = carry
         s, d, th = rd.global_to_frenet(road, x[veh.X], x[veh.Y])
         vx = x[veh.VX]
@@ -146,7 +146,10 @@ def physics(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, l
         ui = jax.vmap(veh.input_terms)(jnp.stack([delta, torque], -1), vp)
         xn = jax.vmap(lambda xi, uii, mci, vpi: integrate(xi, uii, mci, vpi, params.tyre, cfg))(x, ui, mc, vp)
         xn = tuple(jnp.where(state.valid, a, b) for a, b in zip(xn, x))
-        return (xn, a_sat), None
+        return xn, a_sat
 
-    (x, acc), _ = jax.lax.scan(step, (veh.split_state(state.x), state.acc), None, length=n_steps)
+    # the trip count passes an optimization barrier: XLA inlines a one-trip loop and then fuses the step into
+    # (recomputes it in) each of its consumer loops; a loop at every step count (dt 0.1 no costlier than 0.05)
+    n = jax.lax.optimization_barrier(jnp.int32(n_steps))
+    x, acc = jax.lax.fori_loop(0, n, step, (veh.split_state(state.x), state.acc))
     return veh.stack_state(x), acc

@@ -1,5 +1,5 @@
-"""Time structure of a run (all lax.scan): a decision every decision_period, then blocks of block_period
-(leaders, physics steps of dt, lane-change closing, metrics); one scene per call, vmapped over scenes,
+"""Time structure of a run (lax.scan; physics' steps a fori_loop): a decision every decision_period, then blocks
+of block_period (leaders, physics steps of dt, lane-change closing, metrics); one scene per call, vmapped over scenes,
 chunked with lax.map for large batches, optionally sharded over devices."""
 
 from __future__ import annotations

@@ -90,7 +90,8 @@ class SimState(NamedTuple):
     lane_meas: jax.Array  # (N,) lane of the CG at the last block
     metrics: Metrics
     event: Any = None  # scenario.EventLog of the scene's adversarial event (None without a scenario)
-    lc_wish: Any = None  # (N,) seconds an IDM TV's lane-change wish has held, + right / - left (sim.lanechange)
+    lc_wish: Any = None  # (N,) seconds an IDM TV's lane-change wish has held, + right / - left (sim.lanechange;
+    # init_state: zeros)
 
 
 class Record(NamedTuple):
@@ -150,4 +151,4 @@ def init_state(scene: Scene, params: SimParams, road: rd.Road) -> SimState:
                     flags=jnp.zeros(3, bool), v_prev=v[0], s_start=s[0], t=jnp.zeros((), jnp.float32),
                     hv_bits=jnp.zeros((), jnp.int32), hv_index=jnp.zeros((), jnp.int32),
                     hv_action=jnp.zeros((), jnp.int32), wreck=jnp.zeros(N, bool),
-                    lc_end_t=jnp.full(N, -jnp.inf, jnp.float32), lane_meas=lane, metrics=metrics0())
+                    lc_end_t=jnp.full(N, -jnp.inf, jnp.float32), lane_meas=lane, metrics=metrics0(), lc_wish=z)
