@@ -9,9 +9,10 @@ stage, without checkpoints, and by forward mode (a jvp per parameter, vmapped ov
 the forward pass (``gradient_modes``).
 ``--host-devices K``: the host split into K XLA devices (re-runs itself with XLA_FLAGS set); the timed forward and
 gradient then split the batch over them (tune.compiled devices=K), and the same two programs on one device are
-timed beside them (``one_device``); the race runs on one device.
+timed beside them (``one_device``); the race runs on one device. ``--cores K``: the process restricted to K of its
+CPUs (os.sched_setaffinity, before JAX starts), as ``taskset`` would.
 Usage: python experiments/bench/tune.py [--json] [--quick] [--n N] [--steps S] [--parametrisation P] [--out DIR]
-       [--modes] [--host-devices K]
+       [--modes] [--host-devices K] [--cores K]
 """
 
 from __future__ import annotations
@@ -97,9 +98,16 @@ def main(argv=None):
     ap.add_argument("--modes", action="store_true", help="also time the other checkpoint placements and forward mode")
     ap.add_argument("--host-devices", type=int, default=1,
                     help="split the host into K XLA devices and the batches over them (default 1)")
+    ap.add_argument("--cores", type=int, default=None,
+                    help="restrict the process to K of its CPUs before JAX starts (default: all)")
     a = ap.parse_args(argv)
     if a.host_devices < 1:
         ap.error(f"--host-devices: must be >= 1, got {a.host_devices}")
+    if a.cores is not None:
+        cpus = sorted(os.sched_getaffinity(0))
+        if not 1 <= a.cores <= len(cpus):
+            ap.error(f"--cores: in [1, {len(cpus)}], got {a.cores}")
+        os.sched_setaffinity(0, cpus[:a.cores])
     if a.host_devices > 1 and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
         env = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", "")
                + f" --xla_force_host_platform_device_count={a.host_devices}"}
@@ -159,7 +167,8 @@ def main(argv=None):
             "forward_cpu_s": fwd_cpu, "gradient_cpu_s": grad_cpu, "gradient_over_forward_cpu": grad_cpu / fwd_cpu,
             "peak_rss_forward_mb": round(rss_fwd, 1), "peak_rss_gradient_mb": round(rss_grad, 1),
             "n": n, "duration_s": spec.duration, "dt": cfg.dt, "mode": spec.mode,
-            "parametrisation": spec.parametrisation, "host_devices": devices}
+            "parametrisation": spec.parametrisation, "host_devices": devices,
+            "cores": len(os.sched_getaffinity(0))}
     if one is not None:
         keys["one_device"] = one
     if a.modes:
