@@ -133,6 +133,7 @@ def run_safety(out, n):
 
 
 
+@pytest.mark.slow  # make test-all: 2-process bit identity: test-all with the sweep and train ones
 def test_safety_two_processes_bit_identical(tmp_path):
     """naive, importance (2 CE rounds) and the --rel-halfwidth stop rule; then --resume of the whole run."""
     one, two = run_safety(tmp_path / "one", 1), run_safety(tmp_path / "two", 2)

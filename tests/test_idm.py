@@ -195,6 +195,7 @@ def _ring_run(key, steps=600, dt=0.1, lanes=2, ring=600.0, length=5.0, n=12):
     return g_min, jnp.sum(n_lc), jnp.mean(v)
 
 
+@pytest.mark.slow  # make test-all: 1024 scenes x 600 steps
 def test_idm_mobil_ring_never_collides_over_1000_random_60s_scenes():
     keys = jax.random.split(jax.random.key(11), 1024)
     g_min, n_lc, v_mean = jax.jit(jax.vmap(_ring_run))(keys)

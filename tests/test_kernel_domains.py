@@ -5,6 +5,7 @@ braking, no speed gain without torque). Each kernel is jitted once (batches of 1
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
@@ -100,6 +101,7 @@ def states(draw):
     return x, u
 
 
+@pytest.mark.slow  # make test-all: test_vehicle's standstill test stays in the default suite
 @SETTINGS
 @given(st.sampled_from(MODES), states(), st.sampled_from([0.1, 0.4, 0.9, 1.4]))
 def test_vehicle_derivatives_and_steps_finite_incl_standstill(mode, xu, mu):

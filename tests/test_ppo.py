@@ -13,6 +13,7 @@ SMALL = dict(lr=3e-3, num_envs=32, num_steps=32, total_timesteps=32 * 32 * 12, u
              num_minibatches=2, hidden=32, anneal_lr=False)
 
 
+@pytest.mark.slow  # make test-all: a PPO training run
 def test_small_ppo_run_improves_return():
     env = GridEnv(5)
     p = env.default_params

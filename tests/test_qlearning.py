@@ -168,7 +168,8 @@ def test_learner_alone_equals_learner_inside_vmap():
     assert int(alone[0].visits.sum()) == envs * steps
 
 
-@pytest.mark.parametrize("bootstrap", ["expected", pytest.param("sampled", marks=pytest.mark.slow)])
+@pytest.mark.slow  # make test-all: one compiled rollout per learner
+@pytest.mark.parametrize("bootstrap", ["expected", "sampled"])
 def test_materialized_steps_equal_rollouts_one_at_a_time(bootstrap):
     """learner_step (decisions and bootstrap values materialized once, V gathered on its own) and
     learner_step_batched equal each rollout's own rollout_step combined by combine_updates (brute-forced above)."""
@@ -235,6 +236,7 @@ def test_sharded_train_steps_on_one_device_equals_train_steps():
     assert int(got.visits.sum()) == envs * steps and int(got.episodes) > 0
 
 
+@pytest.mark.slow  # make test-all: a child process with 2 host devices
 def test_sharded_train_steps_on_two_devices_equals_train_steps_bit_for_bit():
     """Rollouts split over 2 host devices (a child process: the device count is fixed at JAX start-up)."""
     code = """

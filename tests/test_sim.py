@@ -104,6 +104,7 @@ def test_dense_traffic_no_tv_caused_collisions(setup, dense_run):
     assert np.all(np.isfinite(np.asarray(dense_run.x)))
 
 
+@pytest.mark.slow  # make test-all: its own compiled program; batch-position independence stays below
 def test_jit_and_jit_vmap_agree_and_no_retrace(setup, dense_run):
     g = sim.compiled(setup["cfg"], SECS, False)
     i = 3
@@ -144,6 +145,7 @@ def test_occupancy_by_hand():
     assert (b2 >> 3) & 1 == 1  # R
 
 
+@pytest.mark.slow  # make test-all: its own compiled program; the envs' tests step through it
 def test_step_with_action_executes_or_vetoes(setup):
     # Fig. 14 row 2: slow TV ahead in lane 1, a truck beside in lane 2 (right blocked), left lane free
     sc = setup["fig_b"]
@@ -163,6 +165,7 @@ def test_step_with_action_executes_or_vetoes(setup):
     assert step._cache_size() == 1  # the action is traced: one compile for every action
 
 
+@pytest.mark.slow  # make test-all: its own compiled program
 def test_per_scene_params_match_separate_runs(setup, fig_runs):
     sc = setup["fig_a"]
     p_lo = sc.params.replace(hv_v_max=24.0)

@@ -40,6 +40,7 @@ def _tvs_after_decisions(keep, n_decisions=4):
     return counts
 
 
+@pytest.mark.slow  # make test-all: its own compiled program
 def test_respawn_keeps_the_scene_tv_count():
     held = _tvs_after_decisions(7)
     assert max(held) <= 7 and held[-1] == 7  # the 4 far TVs leave, 4 respawn: back to the scene's 7
