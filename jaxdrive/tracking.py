@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
+from threadpoolctl import threadpool_limits
 
 from jaxdrive import xla_options
 from jaxdrive.errors import ParameterError, check_finite, check_int, check_range
@@ -119,12 +120,13 @@ def design_gains(speeds, vehicle=None, tyre=None, ctrl=None, cf=None, cr=None, G
     if speeds.ndim != 1 or speeds.size == 0 or np.any(np.diff(speeds) <= 0):
         raise ParameterError("speeds", "a non-empty increasing grid", speeds.tolist())
     Gs, Hs = [], []
-    for v in speeds:
-        check_speed(v)
-        g = ort_feedback_gain(v, vehicle, tyre, ctrl, cf, cr) if G is None else np.asarray(G, float).ravel()
-        check_gain(g, v, vehicle, tyre, cf, cr)
-        Gs.append(g)
-        Hs.append(feedforward(g, v, vehicle, tyre, cf, cr)[0])
+    with threadpool_limits(1, user_api="blas"):  # tiny LAPACK calls: one thread (same bits, no idle-thread cost)
+        for v in speeds:
+            check_speed(v)
+            g = ort_feedback_gain(v, vehicle, tyre, ctrl, cf, cr) if G is None else np.asarray(G, float).ravel()
+            check_gain(g, v, vehicle, tyre, cf, cr)
+            Gs.append(g)
+            Hs.append(feedforward(g, v, vehicle, tyre, cf, cr)[0])
     return control.Gains(jnp.asarray(speeds, jnp.float32), jnp.asarray(np.array(Gs), jnp.float32),
                          jnp.asarray(np.array(Hs), jnp.float32))
 
