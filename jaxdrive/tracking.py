@@ -81,12 +81,13 @@ def lqr_gain(A, B, Q, R):
     return G
 
 
-def check_gain(G, v, vehicle=None, tyre=None, cf=None, cr=None, margin=1e-6):
-    """Raise ParameterError unless A + B G of eq. (32) is Hurwitz at speed v; returns its spectral abscissa."""
+def check_gain(G, v, vehicle=None, tyre=None, cf=None, cr=None, margin=1e-6, mats=None):
+    """Raise ParameterError unless A + B G of eq. (32) is Hurwitz at speed v; returns its spectral abscissa.
+    ``mats``: lateral_matrices(v, ...) when the caller has them."""
     G = np.asarray(G, float).ravel()
     if G.shape != (4,) or not np.all(np.isfinite(G)):
         raise ParameterError("G", "4 finite numbers [beta, r, dy, dpsi]", G.tolist())
-    A, B, _, _ = lateral_matrices(v, vehicle, tyre, cf, cr)
+    A, B, _, _ = mats if mats is not None else lateral_matrices(v, vehicle, tyre, cf, cr)
     ab = float(np.max(np.linalg.eigvals(A + np.outer(B, G)).real))
     if not ab < -margin:
         raise ParameterError("G", f"such that A + B G is Hurwitz at V = {v:g} m/s (max Re eig = {ab:.4g})",
@@ -94,23 +95,24 @@ def check_gain(G, v, vehicle=None, tyre=None, cf=None, cr=None, margin=1e-6):
     return ab
 
 
-def feedforward(G, v, vehicle=None, tyre=None, cf=None, cr=None):
-    """H, Pi, Gamma of the regulator equations (33) at speed v (host, float64)."""
-    A, B, E, C = lateral_matrices(v, vehicle, tyre, cf, cr)
+def feedforward(G, v, vehicle=None, tyre=None, cf=None, cr=None, mats=None):
+    """H, Pi, Gamma of the regulator equations (33) at speed v (host, float64); ``mats`` as in check_gain."""
+    A, B, E, C = mats if mats is not None else lateral_matrices(v, vehicle, tyre, cf, cr)
     with jax.enable_x64(True):
         ff = xla_options.host_jit(control.ort_feedforward)
         H, Pi, Gam = ff(*(jnp.asarray(m) for m in (A, B, E, C)), jnp.asarray(np.asarray(G, float)))
         return float(H), np.asarray(Pi), float(Gam)
 
 
-def ort_feedback_gain(v, vehicle=None, tyre=None, ctrl=None, cf=None, cr=None):
-    """LQR feedback G (32) at speed v with the ControllerParams weights, validated Hurwitz."""
+def ort_feedback_gain(v, vehicle=None, tyre=None, ctrl=None, cf=None, cr=None, mats=None):
+    """LQR feedback G (32) at speed v with the ControllerParams weights, validated Hurwitz; ``mats`` as in
+    check_gain."""
     vehicle, tyre, ctrl = _defaults(vehicle, tyre, ctrl)
     v = check_speed(v)
-    A, B, _, _ = lateral_matrices(v, vehicle, tyre, cf, cr)
+    mats = mats if mats is not None else lateral_matrices(v, vehicle, tyre, cf, cr)
     Q = np.diag([ctrl.lqr_q_beta, ctrl.lqr_q_r, ctrl.lqr_q_dy, ctrl.lqr_q_dpsi]).astype(float)
-    G = lqr_gain(A, B, Q, ctrl.lqr_r)
-    check_gain(G, v, vehicle, tyre, cf, cr)
+    G = lqr_gain(mats[0], mats[1], Q, ctrl.lqr_r)
+    check_gain(G, v, vehicle, tyre, cf, cr, mats=mats)
     return G
 
 
@@ -122,11 +124,11 @@ def design_gains(speeds, vehicle=None, tyre=None, ctrl=None, cf=None, cr=None, G
     Gs, Hs = [], []
     with threadpool_limits(1, user_api="blas"):  # tiny LAPACK calls: one thread (same bits, no idle-thread cost)
         for v in speeds:
-            check_speed(v)
-            g = ort_feedback_gain(v, vehicle, tyre, ctrl, cf, cr) if G is None else np.asarray(G, float).ravel()
-            check_gain(g, v, vehicle, tyre, cf, cr)
+            mats = lateral_matrices(check_speed(v), vehicle, tyre, cf, cr)  # once per speed
+            g = ort_feedback_gain(v, vehicle, tyre, ctrl, cf, cr, mats) if G is None else np.asarray(G, float).ravel()
+            check_gain(g, v, vehicle, tyre, cf, cr, mats=mats)
             Gs.append(g)
-            Hs.append(feedforward(g, v, vehicle, tyre, cf, cr)[0])
+            Hs.append(feedforward(g, v, vehicle, tyre, cf, cr, mats=mats)[0])
     return control.Gains(jnp.asarray(speeds, jnp.float32), jnp.asarray(np.array(Gs), jnp.float32),
                          jnp.asarray(np.array(Hs), jnp.float32))
 
