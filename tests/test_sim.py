@@ -11,6 +11,7 @@ from jaxdrive import scenarios, sim
 from jaxdrive.errors import ParameterError
 from jaxdrive.sim.events import lane_neighbours, take
 from jaxdrive.sim.metrics import time_to_collision
+from jaxdrive.sim.physics import physics
 
 N, SECS, B = 8, 20, 32
 
@@ -304,3 +305,25 @@ def test_init_state_starts_every_scene_without_lane_change_wish(setup):
     n = st0.x.shape[0]
     assert st0.lc_wish is not None and st0.lc_wish.shape == (n,) and st0.lc_wish.dtype == jnp.float32
     np.testing.assert_array_equal(np.asarray(st0.lc_wish), np.zeros(n, np.float32))
+
+
+@pytest.mark.parametrize("beyond_peak", ["saturate", "literal"])
+def test_lane_keeping_off_centre_converges_past_the_front_tyre_zero_force(beyond_peak):
+    # ORT's dy gain is 1, so 0.538 m off the lane centre at 22 m/s commands |delta| = 0.538 rad: front slip
+    # tan(0.538) = 0.597, eq. (7)'s second zero (C atan(B s) = 2 pi, B = 3.9, C = 5.4). The literal formula has
+    # no force there and the car drives straight off centre; the simulator's default ("saturate") steers back.
+    sc = scenarios.get("fig14-overtake", n_vehicles=3)
+    scene = sc.make_scene(None)._replace(valid=jnp.array([True, False, False]), v=jnp.full(3, 22.0))
+    cfg = sim.SimConfig(n_vehicles=3, mode="rolling", dt=sim.DT_MAX["rolling"], beyond_peak=beyond_peak)
+    st = sim.init_state(scene, sc.params, sc.road)
+    s0, d0, _ = rd.global_to_frenet(sc.road, st.x[0, 4], st.x[0, 5])
+    X, Y, _ = rd.frenet_to_global(sc.road, s0, d0 + 0.538)
+    st = st._replace(x=st.x.at[0, 4].set(X).at[0, 5].set(Y))
+    run = jax.jit(lambda st: physics(st, sc.params, sc.road, cfg, jnp.full(3, -1), 250))  # 5 s
+    x, _ = run(st)
+    s, d, th = rd.global_to_frenet(sc.road, x[0, 4], x[0, 5])
+    err, psi = abs(float(d - d0)), abs(float(x[0, 6] - th))
+    if beyond_peak == "saturate":
+        assert err < sc.params.lc_done_dist and psi < sc.params.lc_done_angle, (err, psi)
+    else:
+        assert err > 0.5, err  # still held off centre by the zero of eq. (7)

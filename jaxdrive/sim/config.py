@@ -62,7 +62,10 @@ class SimConfig:
     block_period: float = 0.1  # leader / collision / metric period [s]
     mode: str = "rolling"  # vehicle model (fidelity), "kinematic" | "rolling" | "full"
     brakes: str = "rear"  # "rear" (the paper's rear-wheel-only braking) | "both" (both axles, up to mu g)
-    beyond_peak: str = "literal"  # magic formula beyond the peak slip (kernels.tire)
+    # magic formula beyond the peak slip (kernels.tire): "saturate", since eq. (7)'s "literal" force with C = 5.4
+    # falls to zero at tan(alpha) = 0.1686 and 0.6, where a steered front tyre can hold a car straight off its
+    # lane centre (docs/model.md §3)
+    beyond_peak: str = "saturate"
     record: bool = False  # keep per-block snapshots for rendering
     integrator: str = "rk4"  # "rk4" (kernels.vehicle.rk4_soa) | "heun" (2-stage, half the cost)
 
