@@ -307,7 +307,7 @@ def test_init_state_starts_every_scene_without_lane_change_wish(setup):
     np.testing.assert_array_equal(np.asarray(st0.lc_wish), np.zeros(n, np.float32))
 
 
-@pytest.mark.parametrize("beyond_peak", ["saturate", "literal"])
+@pytest.mark.parametrize("beyond_peak", ["saturate", pytest.param("literal", marks=pytest.mark.slow)])
 def test_lane_keeping_off_centre_converges_past_the_front_tyre_zero_force(beyond_peak):
     # ORT's dy gain is 1, so 0.538 m off the lane centre at 22 m/s commands |delta| = 0.538 rad: front slip
     # tan(0.538) = 0.597, eq. (7)'s second zero (C atan(B s) = 2 pi, B = 3.9, C = 5.4). The literal formula has
