@@ -275,14 +275,14 @@ def rollout_cost(x0, packed, end, v_ref, gains, vehicle, tyre, ctrl, w: Objectiv
 def batch_cost(theta, batch: Batch, nominal, spec: TuneSpec, cfg: LoopConfig, with_barrier=True, devices=1):
     """Mean cost over a batch (+ the stability barrier for 'gain'/'schedule'); returns (cost, info).
 
-    devices > 1 (and dividing the batch): the runs are split over the first ``devices`` local devices
-    (shard_map; host CPUs need ``XLA_FLAGS=--xla_force_host_platform_device_count``), so a gradient runs on as
-    many cores; theta is replicated and its cotangents summed over the devices."""
+    devices > 1 (a divisor of the batch size, else ParameterError): the runs are split over the first ``devices``
+    local devices (shard_map; host CPUs need ``XLA_FLAGS=--xla_force_host_platform_device_count``), so a gradient
+    runs on as many cores; the gain table (computed once) is replicated and its cotangents summed over the
+    devices."""
     vehicle, tyre, ctrl = nominal
+    gains = gain_table(theta, spec, vehicle, tyre)
 
-    def runs(th, *cols):
-        gains, c = gain_table(th, spec, vehicle, tyre), ctrl_of(th, ctrl)
-
+    def runs(gains, c, *cols):
         def f(x0, pk, en, v, ms, mu_s, ss):
             vb, tb = plant(vehicle, tyre, ms, mu_s, ss)
             return rollout_cost(x0, pk, en, v, gains, vb, tb, c, spec.objective, cfg)
@@ -290,13 +290,14 @@ def batch_cost(theta, batch: Batch, nominal, spec: TuneSpec, cfg: LoopConfig, wi
         return jax.vmap(f)(*cols)
 
     cols = (batch.x0, batch.packed, batch.end, batch.v_ref, batch.mass_scale, batch.mu_scale, batch.stiffness_scale)
-    if devices > 1 and batch.x0.shape[0] % devices == 0:
+    if devices > 1:
+        if batch.x0.shape[0] % devices:
+            raise ParameterError("devices", f"a divisor of the batch size {batch.x0.shape[0]}", devices)
         mesh = Mesh(np.asarray(jax.local_devices()[:devices]), ("batch",))
-        runs = jax.shard_map(runs, mesh=mesh, in_specs=(P(),) + (P("batch"),) * len(cols), out_specs=P("batch"),
+        runs = jax.shard_map(runs, mesh=mesh, in_specs=(P(), P()) + (P("batch"),) * len(cols), out_specs=P("batch"),
                              check_vma=False)
-    costs, info = runs(theta, *cols)
+    costs, info = runs(gains, ctrl_of(theta, ctrl), *cols)
     total = jnp.mean(costs)
-    gains = gain_table(theta, spec, vehicle, tyre)
     alpha = abscissae(gains, check_speeds(spec), vehicle, tyre)
     if with_barrier and spec.parametrisation != "lqr":
         total = total + barrier(alpha, spec.sigma, spec.barrier_weight)
