@@ -88,19 +88,29 @@ def simulate(spec: RunSpec, q=None, controller=None, record: bool = False, progr
     (default: the exact overtaking policy); ``controller``: a jaxdrive.controller.ControllerFile whose G(V)
     replaces the LQR gain tables (Hurwitz-checked per vehicle type). The summary is sim.summarize's per-scene
     and aggregate metrics plus, for a distribution, the events (sim.scenario.summarize_events) and the spec."""
-    t_start = time.perf_counter()
+    t_start, c_start = time.perf_counter(), time.process_time()
+    split, lap = {}, [t_start]
+
+    def stage(name):  # set-up stages' wall seconds (summary["setup_split"])
+        now = time.perf_counter()
+        split[name] = now - lap[0]
+        lap[0] = now
+
     dist = spec.dist
     sc = catalog.get(spec.scenario if dist is None else dist.road, n_vehicles=spec.n_vehicles)
     if controller is not None:  # tuned gains (ParameterError unless Hurwitz per type) before any scene
         tuned = sim.make_params(float(sc.params.lane_width), controller=controller)
         sc = dataclasses.replace(sc, params=sc.params.replace(
             ctrl=controller.controller_params(sc.params.ctrl), gains_G=tuned.gains_G, gains_H=tuned.gains_H))
+    stage("params")
     q = q if q is not None else sim.overtaking_q(sc.road.n_lanes)
+    stage("policy")
     dt = spec.dt if spec.dt is not None else sim.default_dt(spec.mode)
     cfg = sim.SimConfig(n_vehicles=spec.n_vehicles, dt=dt, mode=spec.mode, record=record, brakes=spec.brakes)
     secs = int(round(spec.seconds or sc.seconds))
     seeds = np.arange(spec.scenes) + spec.seed
     keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds))
+    stage("keys")
     if progress:
         print(f"simulating {spec.scenes} scene(s) x {secs} s of {spec.scenario!r} ({spec.mode}, dt={dt:g} s, "
               f"brakes={spec.brakes})...", file=sys.stderr)
@@ -113,7 +123,8 @@ def simulate(spec: RunSpec, q=None, controller=None, record: bool = False, progr
             dist = dist.with_vehicles(spec.n_vehicles)
         scenes, values = jax.block_until_ready(dist_batch(dist, keys, np.arange(spec.scenes), spec.seed, sc))
         fn, args = compiled_scenarios(cfg, secs), (keys, scenes, values, sc.params, sc.road, q)
-    t_compile = time.perf_counter()
+    stage("scenes")
+    t_compile, c_compile = time.perf_counter(), time.process_time()
     fn.precompile(*args)  # timed on its own: compile time is the user's time too, but not the simulator's rate
     t_run = time.perf_counter()
     st, rec = jax.block_until_ready(fn(*args))
@@ -137,6 +148,8 @@ def simulate(spec: RunSpec, q=None, controller=None, record: bool = False, progr
     summ["vehicle_seconds_per_s"] = vehicles * secs / max(t_end - t_run, 1e-9)  # simulated / run time
     summ["vehicle_slots"] = spec.scenes * spec.n_vehicles  # simulated slots, empty ones included
     summ["setup_seconds"] = t_compile - t_start  # params, policy, scene sampling and placement (host)
+    summ["setup_cpu_seconds"] = c_compile - c_start  # the same in CPU seconds of this process (all threads)
+    summ["setup_split"] = split  # the same by stage: params (catalog, gain and path design), policy, keys, scenes
     return summ, rec, sc
 
 

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdrive import tracking
+from jaxdrive import cache, tracking
 from jaxdrive.controller import ControllerFile, load_controller
 from jaxdrive.errors import ParameterError, check_range
 from jaxdrive.kernels import bezier, traffic
@@ -84,8 +84,16 @@ def _type_vehicle(table, k) -> VehicleParams:
 
 @functools.lru_cache(maxsize=8)
 def _gain_tables(type_key, ctrl_key, cf_key=None):
-    """ORT gain schedules (G, H) per type over GAIN_SPEEDS (cached): tracking.design_gains, or with ``cf_key`` a
-    tuned controller file's G(V) (interpolated, clamped) with H of eq. (33) per type, each G checked Hurwitz."""
+    """ORT gain schedules (G, H) per type over GAIN_SPEEDS (cached in the process and on disk, cache.cached_arrays):
+    tracking.design_gains, or with ``cf_key`` a tuned controller file's G(V) (interpolated, clamped) with H of
+    eq. (33) per type, each G checked Hurwitz."""
+    inputs = (type_key, ctrl_key, cf_key, repr(TyreParams()), tuple(GAIN_SPEEDS.tolist()))
+    out = cache.cached_arrays("gains", inputs, lambda: dict(zip("GH", _design_gain_tables(type_key, ctrl_key,
+                                                                                             cf_key))))
+    return out["G"], out["H"]
+
+
+def _design_gain_tables(type_key, ctrl_key, cf_key):
     table = dict(type_key)
     ctrl = ControllerParams(**dict(ctrl_key))
     Gs, Hs = [], []
@@ -111,7 +119,13 @@ def _gain_tables(type_key, ctrl_key, cf_key=None):
 @functools.lru_cache(maxsize=8)
 def _path_tables(lane_width):
     """Algorithm-2 lane changes for every LC_KAPPAS, resampled uniformly in the longitudinal coordinate:
-    (n_k, LC_SAMPLES, 3) lateral offset / heading / curvature and (n_k,) lengths."""
+    (n_k, LC_SAMPLES, 3) lateral offset / heading / curvature and (n_k,) lengths (cached as _gain_tables)."""
+    inputs = (float(lane_width), tuple(LC_KAPPAS.tolist()), LC_SAMPLES, LC_DESIGN_SAMPLES)
+    out = cache.cached_arrays("paths", inputs, lambda: dict(zip(("tab", "lens"), _design_path_tables(lane_width))))
+    return out["tab"], out["lens"]
+
+
+def _design_path_tables(lane_width):
     kb = jnp.asarray(LC_KAPPAS, jnp.float32)
     plan = lambda k: bezier.lane_change_table(float(lane_width), k, side=1.0, n=LC_DESIGN_SAMPLES, n_lead=1)
     tab = jax.jit(jax.vmap(plan))(kb)

@@ -8,14 +8,16 @@ import functools
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdrive import mdp
+from jaxdrive import cache, mdp
 from jaxdrive.errors import ParameterError
 from jaxdrive.kernels import traffic
 
 
 @functools.lru_cache(maxsize=8)
 def _overtaking_q_np(n_lanes: int):
-    return np.asarray(mdp.solve("overtaking", n_lanes=n_lanes).q, np.float32)
+    """mdp.solve's Q as float32, cached in the process and on disk (cache.cached_arrays)."""
+    solve = lambda: {"q": np.asarray(mdp.solve("overtaking", n_lanes=n_lanes).q, np.float32)}
+    return cache.cached_arrays("overtaking_q", (n_lanes, mdp.VI_TOL, mdp.VI_MAX_ITERS), solve)["q"]
 
 
 def overtaking_q(n_lanes: int = 5):
