@@ -177,13 +177,19 @@ VI_MAX_ITERS = 100_000
 def solve_batch(weights, gamma, n_lanes: int):
     """Exact solutions of L learners in one float64 call → (q (L,3,320,5), optimal (L,3,320,5), reachable (320,)).
 
-    ``weights`` (L, 9), ``gamma`` (L,) already validated; equals ``solve`` for each row bit for bit.
+    ``weights`` (L, 9), ``gamma`` (L,) already validated; equals ``solve`` for each row bit for bit. Rows with
+    the same bytes of (weights, γ) are solved once (a row's solve does not depend on its batch mates); the
+    distinct rows are padded to a power of two below L, else to L (one compile per size).
     """
+    key = np.ascontiguousarray(np.concatenate([np.asarray(weights, np.float64).reshape(len(gamma), -1),
+                                               np.asarray(gamma, np.float64).reshape(-1, 1)], 1))
+    _, first, inv = np.unique(key.view(f"V{key.shape[1] * 8}").ravel(), return_index=True, return_inverse=True)
+    m = 1 << max(len(first) - 1, 0).bit_length()
+    rows = np.concatenate([first, np.repeat(first[-1:], (m if m < len(key) else len(key)) - len(first))])
     with jax.enable_x64(True):
-        _, q, opt, reach = _solve_batched(n_lanes)(jnp.asarray(weights, jnp.float64),
-                                                   jnp.asarray(gamma, jnp.float64))
+        _, q, opt, reach = _solve_batched(n_lanes)(jnp.asarray(key[rows, :-1]), jnp.asarray(key[rows, -1]))
         q, opt, reach = jax.device_get((q, opt, reach))
-    return np.asarray(q), np.asarray(opt), np.asarray(reach)[0]
+    return np.asarray(q)[inv], np.asarray(opt)[inv], np.asarray(reach)[0]
 
 
 _SOLVERS = {}
