@@ -16,21 +16,22 @@ from jaxdrive.paper.tracking import BREAKDOWN_ERROR as BREAKDOWN
 from jaxdrive.params import ControllerParams, TyreParams, VehicleParams
 
 VP, TP, CP = VehicleParams(), TyreParams(), ControllerParams()
+# the full-level runs at 10 and 7 m/s for the breakdown bisection and the one-compile check: one program
+SPEEDS = np.array([10.0, 7.0])
+DURATION = max(float(tracking.lane_change_path(4.0, 0.01).s_end) / v for v in SPEEDS) + tracking.SETTLE_TIME
 
 
 def test_fig13_breakdown_located_by_bisection_at_10_and_7_ms():
     """Fig. 13 (docs/model.md §7): tracking breaks down (max |e_cg| > 0.25 m) at kappa_max = 0.065 m^-1 at
     10 m/s and 0.119 m^-1 at 7 m/s, +- 0.001 (docs/performance.md), i.e. 0.85-1.0 x the friction limit mu g / V^2,
     located here by bisection at both speeds (one compiled program: same duration for every call)."""
-    speeds = np.array([10.0, 7.0])
+    speeds = SPEEDS
     limit = np.array([tracking.kappa_limit(v) for v in speeds])
     np.testing.assert_allclose(limit, 0.7 * 9.81 / speeds**2, rtol=1e-12)
     lo, hi = np.array([0.03, 0.05]), np.array([0.12, 0.2])
-    duration = max(float(tracking.lane_change_path(4.0, k).s_end) / v for k, v in zip((0.01, 0.01), speeds))
-    duration += tracking.SETTLE_TIME
 
     def run(kappas):
-        res = tracking.track_batch(speeds, kappas, mode="full", record=False, duration=duration)
+        res = tracking.track_batch(speeds, kappas, mode="full", record=False, duration=DURATION)
         assert res["config"].dt <= 1e-3
         return res["metrics"]
 
@@ -107,19 +108,19 @@ def test_grad_of_rms_error_matches_finite_differences():
 
 
 def test_one_compiled_function_serves_batches_of_speeds_kappas_gains():
-    cfg = tracking.make_config(2.0, 7.0, "rolling", 5e-3, record=False)
-    fn = tracking.compiled_runner(cfg)
-    tabs = [tracking.lane_change_path(4.0, k, n=201) for k in (0.02, 0.04, 0.06)]
-    tab = jax.tree.map(lambda *a: jnp.stack(a), *tabs)
-    sp = np.array([7.0, 9.0, 11.0])
-    n0 = fn.cache_size()
-    for scale in (1.0, 1.3):
+    """track_batch's runner (the Fig. 13 bisection's: full level, 10 and 7 m/s, the same duration) holds one
+    executable for every batch of speeds, curvatures and gains, the bisection's calls included."""
+    cfg = tracking.make_config(DURATION, float(SPEEDS.min()), "full", record=False)
+    fn = tracking.compiled_runner(cfg, VP, TP, CP)
+    for scale, kappas in ((1.0, (0.02, 0.04)), (1.3, (0.06, 0.03))):
+        tab = jax.tree.map(lambda *a: jnp.stack(a), *[tracking.lane_change_path(4.0, k) for k in kappas])
+        sp = SPEEDS * scale
         gl = [tracking.design_gains([v]) for v in sp]
         gl = [control.Gains(g.v, g.G * scale, g.H) for g in gl]
-        m, _ = fn(tracking.initial_states(sp * scale, VP), tab, tracking.stack_gains(gl),
-                  jnp.asarray(sp * scale, jnp.float32), VP, TP, CP)
+        m, _ = fn(tracking.initial_states(sp, VP), tab, tracking.stack_gains(gl), jnp.asarray(sp, jnp.float32),
+                  VP, TP, CP)
         assert np.all(np.isfinite(np.asarray(m.rms_lateral_error)))
-    assert fn.cache_size() - n0 == 1
+    assert fn.cache_size() == 1
 
 
 def test_gain_schedule_interpolates_linearly():
