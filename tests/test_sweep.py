@@ -79,9 +79,10 @@ def test_q_tables_equal_train_and_chunk_mates_do_not_matter(tmp_path):
                                                        "values": [0, 0.5]}, "gamma": [0.5, 0.8]}})
     idx = np.arange(spec.n_learners)
     full = sweep.run_chunk(spec, (5, 32, "expected"), sweep.learner_configs(spec, idx))
-    one = sweep.run_chunk(spec, (5, 32, "expected"), sweep.learner_configs(spec, idx[[3]]))
+    # learner 3 first, beside other mates (a chunk of the same size: the same compiled program)
+    moved = sweep.run_chunk(spec, (5, 32, "expected"), sweep.learner_configs(spec, idx[[3, 0, 0, 0]]))
     for k in ("q", "policy", "counts", "returns", "fails", "episodes"):
-        np.testing.assert_array_equal(full[k][3], one[k][0])
+        np.testing.assert_array_equal(full[k][3], moved[k][0])
     cfg = sweep.learner_configs(spec, idx)
     w = 0.5 * np.asarray(W1) + 0.5 * np.asarray(W2)  # mix 0.5, gamma 0.8 (row 1 × 2 + 1)
     np.testing.assert_allclose(cfg["weights"][3], w, rtol=0, atol=1e-15)
@@ -92,9 +93,9 @@ def test_q_tables_equal_train_and_chunk_mates_do_not_matter(tmp_path):
 
 
 def test_resume_and_chunk_size_give_identical_results(tmp_path):
-    spec = {**EXAMPLE, "chunk": 1}
-    part = sweep.run(spec, tmp_path / "a", progress=False, max_chunks=2)
-    assert not part["complete"] and part["chunks_done"] == 2
+    spec = {**EXAMPLE, "chunk": 3}  # two chunks, the second padded
+    part = sweep.run(spec, tmp_path / "a", progress=False, max_chunks=1)
+    assert not part["complete"] and part["chunks_done"] == 1
     assert sweep.run(spec, tmp_path / "a", resume=True, progress=False)["complete"]
     sweep.run(EXAMPLE, tmp_path / "b", progress=False)  # one chunk of 4
     np.testing.assert_array_equal(np.load(tmp_path / "a" / "policies.npy"), np.load(tmp_path / "b" / "policies.npy"))
@@ -182,10 +183,10 @@ def _np_exact(w, gamma, n_lanes):
 
 def test_resume_with_changed_spec_content_is_refused_naming_the_change(tmp_path, capsys):
     f = tmp_path / "s.json"
-    f.write_text(json.dumps({**EXAMPLE, "chunk": 1}))
+    f.write_text(json.dumps({**EXAMPLE, "chunk": 3}))
     assert cli.main(["sweep", str(f), "--out", str(tmp_path / "o"), "--no-figures"]) == 0
     before = sorted(p.name for p in (tmp_path / "o").rglob("*"))
-    f.write_text(json.dumps({**EXAMPLE, "chunk": 1, "steps": 30, "axes": {**EXAMPLE["axes"], "alpha": [0.5]}}))
+    f.write_text(json.dumps({**EXAMPLE, "chunk": 3, "steps": 30, "axes": {**EXAMPLE["axes"], "alpha": [0.5]}}))
     capsys.readouterr()
     assert cli.main(["sweep", str(f), "--out", str(tmp_path / "o"), "--resume", "--no-figures"]) == 2
     err = capsys.readouterr().err
@@ -195,11 +196,12 @@ def test_resume_with_changed_spec_content_is_refused_naming_the_change(tmp_path,
 
 
 def test_batched_value_iteration_equals_numpy_value_iteration():
-    ws = np.asarray([W1, W2, [0.1, -0.3, 0.05, -0.2, 0.1, 0.02, 0.3, -0.1, -1.0]])
-    gs = np.asarray([0.5, 0.9, 0.2])
+    # 4 rows: at 5 lanes the batch size of a 4-learner sweep chunk (one compiled program)
+    ws = np.asarray([W1, W2, [0.1, -0.3, 0.05, -0.2, 0.1, 0.02, 0.3, -0.1, -1.0], W1])
+    gs = np.asarray([0.5, 0.9, 0.2, 0.7])
     for n_lanes in (2, 3, 5):
         q, opt, reach = mdp.solve_batch(ws, gs, n_lanes)
-        for i in range(3):
+        for i in range(4):
             rq, ropt, rreach = _np_exact(ws[i], gs[i], n_lanes)
             np.testing.assert_allclose(q[i][:, reach], rq[:, rreach], rtol=1e-9, atol=1e-10)
             np.testing.assert_array_equal(opt[i][:, reach], ropt[:, rreach])
