@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from jaxdrive import cache
+from jaxdrive import cache, mdp
 from jaxdrive.sim import design, policy
 
 
@@ -102,3 +102,11 @@ def test_cached_path_tables_equal_a_fresh_design(tmp_path, monkeypatch):
         tab, lens = design._path_tables.__wrapped__(4.0)
         _same_bits({"tab": tab, "lens": lens}, {"tab": np.asarray(fresh[0]), "lens": np.asarray(fresh[1])})
     assert [p.name.split("-")[0] for p in _entries(tmp_path)] == ["paths"]
+
+
+def test_the_policy_q_equals_mdp_solve_bit_for_bit(tmp_path, monkeypatch):
+    monkeypatch.setenv("JAXDRIVE_COMPILATION_CACHE", str(tmp_path))
+    ref = np.asarray(mdp.solve("overtaking", n_lanes=3).q, np.float32)
+    for _ in range(2):  # solved and written, then loaded
+        _same_bits({"q": policy._overtaking_q_np.__wrapped__(3)}, {"q": ref})
+    assert [p.name.split("-")[0] for p in _entries(tmp_path)] == ["overtaking_q"]
