@@ -15,6 +15,7 @@ from jaxdrive import cli, mdp
 from jaxdrive.errors import UsageError
 
 
+# every run here: 32 rollouts in chunks of 10 steps (one compiled chunk program for the file)
 def test_resume_equals_uninterrupted(tmp_path):
     kw = dict(style="tailgating", steps=40, envs=32, seed=5, progress=False, evaluate_policy=False)
     a = mdp.train(out=tmp_path / "a", chunk=10, max_chunks=2, **kw)  # interrupted after 20 steps
@@ -28,15 +29,16 @@ def test_resume_equals_uninterrupted(tmp_path):
 
 
 def test_resume_before_the_first_checkpoint_is_a_fresh_run(tmp_path, capsys):
-    kw = dict(style="tailgating", steps=20, envs=16, seed=3, progress=False, evaluate_policy=False, chunk=10)
+    kw = dict(style="tailgating", steps=20, envs=32, seed=3, progress=False, evaluate_policy=False, chunk=10)
     (tmp_path / "killed").mkdir()  # a run killed before it wrote anything
     b = mdp.train(out=tmp_path / "killed", resume=True, **kw)
     c = mdp.train(out=tmp_path / "c", **kw)
     np.testing.assert_array_equal(b.q, c.q)
     np.testing.assert_array_equal(b.visits, c.visits)
-    assert b.transitions == c.transitions == 20 * 16
+    assert b.transitions == c.transitions == 20 * 32
     assert (tmp_path / "killed" / "checkpoint.npz").is_file()
-    assert cli.main(["train", "--resume", "--steps", "10", "--envs", "8", "--out", str(tmp_path / "none")]) == 0
+    assert cli.main(["train", "--resume", "--steps", "10", "--envs", "32", "--chunk", "10", "--out",
+                     str(tmp_path / "none")]) == 0
     assert "starting the run afresh" in capsys.readouterr().err
 
 
@@ -78,7 +80,7 @@ def test_bad_input_exit_2(tmp_path, capsys):
 
 def test_damaged_run_folder_and_bad_numbers_exit_2(tmp_path, capsys):
     out = tmp_path / "run"
-    base = ["train", "--steps", "10", "--envs", "8", "--chunk", "5", "--out", str(out)]
+    base = ["train", "--steps", "10", "--envs", "32", "--chunk", "10", "--out", str(out)]
     assert cli.main(base) == 0
     capsys.readouterr()
     cfg_text = (out / "config.json").read_text()
@@ -131,13 +133,13 @@ def test_load_policy_refuses_nan_and_strings(tmp_path):
 
 def test_resume_with_a_changed_argument_is_refused_naming_stored_and_given(tmp_path, capsys):
     out = tmp_path / "run"
-    base = ["train", "--style", "tailgating", "--steps", "10", "--envs", "8", "--chunk", "5", "--seed", "3",
+    base = ["train", "--style", "tailgating", "--steps", "10", "--envs", "32", "--chunk", "10", "--seed", "3",
             "--alpha", "0.5", "--out", str(out)]
     assert cli.main(base) == 0
     capsys.readouterr()
     cfg = (out / "config.json").read_text()
     ckpt = (out / "checkpoint.npz").read_bytes()
-    changes = [(["--seed", "4"], "--seed: stored 3, given 4"), (["--envs", "16"], "--envs: stored 8, given 16"),
+    changes = [(["--seed", "4"], "--seed: stored 3, given 4"), (["--envs", "16"], "--envs: stored 32, given 16"),
                (["--style", "overtaking"], '--style: stored "tailgating", given "overtaking"'),
                (["--lanes", "4"], "--lanes: stored 5, given 4"),
                (["--alpha", "0.25"], "--alpha: stored 0.5, given 0.25"),

@@ -138,10 +138,16 @@ def test_steady_state_cornering_linear_at_small_steer_and_friction_limited(mode,
 
 @pytest.mark.parametrize("mode", ["full", "rolling"])
 def test_pure_rolling_straight_line_advances_v_t(mode):
-    dt, T = (0.001, 2000) if mode == "full" else (0.005, 400)
+    # the compiled rollouts of the energy test (full) and of the flat-road test (rolling); zero slip: the
+    # beyond-peak choice plays no part
+    dt, T = (0.001, 3000) if mode == "full" else (0.005, 1200)
     with jax.enable_x64(True):
         x0 = V.initial_state(13.0, X0=5.0, Y0=-2.0, psi0=0.3, vehicle=VEH)
-        xs = np.asarray(roll(x0, jnp.zeros((T, 2)), dt, mode))
+        if mode == "full":
+            xs = np.asarray(roll(x0, jnp.zeros((T, 2)), dt, "full", beyond_peak="saturate"))
+        else:
+            xs = np.asarray(_roll(x0, jnp.zeros((T, 2), jnp.float32), dt, VEH, TYRE, mode="rolling", brakes="rear",
+                                  beyond_peak="saturate"))
     t = dt * np.arange(T + 1)
     np.testing.assert_allclose(xs[:, V.X], 5.0 + 13.0 * np.cos(0.3) * t, atol=1e-9)
     np.testing.assert_allclose(xs[:, V.Y], -2.0 + 13.0 * np.sin(0.3) * t, atol=1e-9)
@@ -268,9 +274,8 @@ def test_vmap_over_params_matches_individual_runs():
         one = np.asarray(run(stack(VEH, mass=np.full(3, masses[i])), stack(TYRE, D=np.full(3, ds[i]))))
         np.testing.assert_array_equal(one, np.broadcast_to(one[0], one.shape))
         np.testing.assert_array_equal(batched[i], one[0])
-    # and a plain unbatched run with concrete params agrees to float32 rounding
-    single = np.asarray(V.rollout_final(x0[0], us[0], 0.005, VEH.replace(mass=1200.0), TYRE.replace(D=0.9),
-                                        mode="rolling"))
+    # and an unbatched run (the jit-and-vmap test's, parameters as arguments) agrees to float32 rounding
+    single = np.asarray(_final_rolling(x0[0], us[0], VEH.replace(mass=1200.0), TYRE.replace(D=0.9)))
     np.testing.assert_allclose(batched[2], single, rtol=2e-5, atol=2e-5)
     assert len({round(float(b), 4) for b in batched[:, V.Y]}) == 3  # the params really differ per row
 
