@@ -53,7 +53,8 @@ def test_example_spec_json_toml_rows_and_bit_for_bit_with_train(tmp_path):
     csv = (tmp_path / "out" / "results.csv").read_text().splitlines()[0]
     assert "agreement_with_exact" in csv
     for i, (w, _, seed) in enumerate(rows):
-        r = mdp.train(weights=[W1, W2][w], steps=20, envs=32, seed=seed, progress=False)
+        # chunks of 10 steps: the chunk program of test_train_cli's runs (a train result does not depend on it)
+        r = mdp.train(weights=[W1, W2][w], steps=20, envs=32, seed=seed, progress=False, chunk=10)
         m = r.metrics
         np.testing.assert_array_equal(pol[i], m["policy"])
         assert t["agreement_with_exact"][i] == m["agreement_with_exact"]
@@ -88,7 +89,7 @@ def test_q_tables_equal_train_and_chunk_mates_do_not_matter(tmp_path):
     np.testing.assert_allclose(cfg["weights"][3], w, rtol=0, atol=1e-15)
     assert cfg["gamma"][3] == 0.8
     r = mdp.train(weights=cfg["weights"][3].tolist(), steps=20, envs=32, seed=0, gamma=0.8, progress=False,
-                  evaluate_policy=False)
+                  evaluate_policy=False, chunk=10)
     np.testing.assert_array_equal(full["q"][3], r.q)
 
 
