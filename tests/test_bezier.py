@@ -317,9 +317,12 @@ def test_algorithm1_phi_is_jittable_vmappable_and_differentiable():
     assert not bool(jax.jit(bz.algorithm1)(4.0, 3.0).valid) and bool(jax.jit(bz.algorithm1)(4.0, 0.3).valid)
 
 
+# jit and vmap over every input (start pose included); the kernel-domain test below calls it too
+TABLE = jax.jit(jax.vmap(lambda w, k, s, x0: bz.lane_change_table(w, k, side=s, start=x0, n=401, lead_in=2.0)))
+
+
 def test_lane_change_table_jit_vmap_over_traced_inputs():
-    f = jax.jit(jax.vmap(lambda w, k, s, x0: bz.lane_change_table(w, k, side=s, start=x0, n=401, lead_in=2.0)))
-    tab = f(jnp.array([3.5, 4.0]), jnp.array([0.1, 0.2]), jnp.array([1.0, -1.0]), jnp.zeros((2, 3)))
+    tab = TABLE(jnp.array([3.5, 4.0]), jnp.array([0.1, 0.2]), jnp.array([1.0, -1.0]), jnp.zeros((2, 3)))
     assert tab.x.shape == (2, 401 + 16)
     assert np.asarray(tab.end)[:, 1] == pytest.approx([3.5, -4.0], abs=1e-4)
     assert np.all(np.diff(np.asarray(tab.s), axis=1) >= 0)
@@ -432,7 +435,6 @@ EDGE = [0.0, -0.0, 1e-30, -1e-30, 1e30, -1e30, float("nan"), float("inf"), -floa
         100.0]
 PLAN = {alg: jax.jit(jax.vmap(lambda w, k, s, alg=alg: bz.lane_change(w, k, alg, "corrected", s)))
         for alg in ("quartic", "quadratic")}
-TABLE = jax.jit(jax.vmap(lambda w, k, s: bz.lane_change_table(w, k, side=s, n=201, lead_in=1.0)))
 
 
 def _in_domain_np(w, k, s, alg):
@@ -459,7 +461,7 @@ def test_planners_finite_for_any_input_and_valid_flag_matches_domain(w, k, s, al
         end = np.asarray(plan.pieces)[0, -1, -1]
         assert end[1] == pytest.approx(s * w32, rel=1e-4, abs=1e-4)
     if alg == "quartic":
-        tab = TABLE(*args)
+        tab = TABLE(*args, jnp.zeros((2, 3), jnp.float32))
         for leaf in jax.tree_util.tree_leaves(tab):
             assert np.all(np.isfinite(np.asarray(leaf, dtype=float)))
 
