@@ -5,13 +5,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import sim_runs
 
 from jaxdrive import road as rd
 from jaxdrive import scenarios, sim
 from jaxdrive.sim import metrics as sm
 from jaxdrive.sim.events import path_index
 
-N, DECISIONS = 4, 3
+N = 4
 L, W = 4.5, 1.8  # sedan (sim.design.SEDAN)
 
 
@@ -111,13 +112,10 @@ def test_pet_by_hand():
 
 @pytest.fixture(scope="module")
 def world():
-    sc = scenarios.get("fig14-overtake", n_vehicles=N)
-    road = sc.road
-    params = sim.make_params(road.lane_width, spawn=0.0, tv_random=0.0)
-    q = sim.overtaking_q(road.n_lanes)
-    cfg = sim.SimConfig(n_vehicles=N, record=True)
-    run = jax.jit(lambda st: sim.rollout(jax.random.PRNGKey(0), st, params, road, q, cfg, DECISIONS))
-    return road, params, run
+    # Fig. 14's road and params (no spawning, no random TV actions); the rear-end scenes run in test_sim's
+    # compiled batch (sim_runs.paper_fixed: 20 s, 8 slots)
+    p = sim_runs.paper()
+    return p["road"], p["params"]
 
 
 def _state(road, params, rows, lc=None):
@@ -146,15 +144,15 @@ def _first_overlap(rec, params, a, b):
     return None
 
 
-def _run(world, rows, lc=None):
-    road, params, run = world
-    st, rec = run(_state(road, params, rows, lc))
-    return jax.tree.map(np.asarray, st), jax.tree.map(np.asarray, rec), params
+def _run(world, name):
+    """(final state, records, params) of sim_runs.FIXED's scene ``name``."""
+    st, rec = sim_runs.paper_fixed()[name]
+    return st, rec, world[1]
 
 
 def test_rear_end_scene(world):
     # HV at 30 m/s, 7.5 m behind a stopped car: cannot stop (12 m/s^2 at most), rear-ends it: HV at fault
-    st, rec, params = _run(world, [(50.0, 1, 30.0), (62.0, 1, 0.0), (150.0, 0, 20.0)])
+    st, rec, params = _run(world, "rear-end")
     m = st.metrics
     k = _first_overlap(rec, params, 0, 1)
     assert k is not None and np.isclose(float(m.coll_t), rec.t[k])
@@ -170,13 +168,21 @@ def test_rear_end_scene(world):
     assert np.allclose(rec.pose[k:, :2], rec.pose[k, :2]) and np.all(rec.v[k + 1:, :2] == 0.0)
     assert int(m.n_samples) == k + 1 and float(m.min_ttc) == 0.0
     assert float(m.peak_decel) > 0.0 and float(m.drac_max) >= 30.0**2 / (2 * 7.5) - 1e-3
-    # the third vehicle drives on, untouched
-    assert rec.valid[-1, 2] and rec.s[-1, 2] > 150.0 + 3 * 19.0
+    # the third vehicle drives on, untouched (the record at 3 s)
+    k3 = int(np.argmin(np.abs(rec.t - 3.0)))
+    assert rec.valid[k3, 2] and rec.s[k3, 2] > 150.0 + 3 * 19.0
 
 
+@pytest.mark.slow  # make test-all: its own compiled rollout; a lane-changing TV's fault stays in the default
+# suite through test_side_swipe_scene (one block of sim.metrics.measure) and test_fault_rule_by_hand
 def test_cut_in_scene_is_tv_fault(world):
     # a TV 10 m/s slower changes from lane 0 into the HV's lane 3 m ahead of its bumper (lane 2 is taken)
-    st, rec, params = _run(world, [(50.0, 1, 26.0), (57.5, 0, 16.0), (50.0, 2, 26.0)], lc=(1, 1))
+    road, params = world
+    cfg = sim.SimConfig(n_vehicles=N, record=True)
+    run = jax.jit(lambda st: sim.rollout(jax.random.PRNGKey(0), st, params, road, sim.overtaking_q(road.n_lanes),
+                                         cfg, 3))
+    st, rec = run(_state(road, params, [(50.0, 1, 26.0), (57.5, 0, 16.0), (50.0, 2, 26.0)], lc=(1, 1)))
+    st, rec = jax.tree.map(np.asarray, st), jax.tree.map(np.asarray, rec)
     m = st.metrics
     k = _first_overlap(rec, params, 0, 1)
     assert k is not None and np.isclose(float(m.coll_t), rec.t[k])
@@ -186,7 +192,7 @@ def test_cut_in_scene_is_tv_fault(world):
 
 def test_side_swipe_scene(world):
     # a TV alongside the HV changing into its lane, 0.1 m of lateral overlap, drifting in at 1 m/s: one block
-    road, params, _ = world
+    road, params = world
     st = _state(road, params, [(50.0, 1, 22.0), (51.0, 0, 22.0), (200.0, 2, 20.0)], lc=(1, 1))
     psi = np.deg2rad(-2.6)
     x = st.x.at[1, 5].set(st.x[0, 5] + W - 0.1)
@@ -209,7 +215,7 @@ def test_side_swipe_scene(world):
 
 
 def test_summarize_counts(world):
-    st, _, _ = _run(world, [(50.0, 1, 30.0), (62.0, 1, 0.0)])
+    st, _, _ = _run(world, "rear-end-2")
     summ = sim.summarize(jax.tree.map(lambda a: a[None], st.metrics))
     agg, per = summ["aggregate"], summ["per_scene"]
     assert agg["collisions_by_configuration"] == {"rear-end": 1, "side-swipe": 0, "angle": 0}
@@ -223,8 +229,8 @@ def test_crash_window_frames_and_gif(world, tmp_path):
     from jaxdrive import render
     from jaxdrive.workflows.safety import crash_frames
 
-    road, params, _ = world
-    st, rec, _ = _run(world, [(50.0, 1, 30.0), (62.0, 1, 0.0), (150.0, 0, 20.0)])
+    road, params = world
+    st, rec, _ = _run(world, "rear-end")
     k = _first_overlap(rec, params, 0, 1)
     blocks, frame_dt, marks = crash_frames(rec, st.metrics, None, 0.5)
     assert blocks == [j for j in range(len(rec.t)) if abs(rec.t[j] - rec.t[k]) <= 0.5 + 1e-6]
@@ -269,7 +275,7 @@ def test_outcomes_parquet_names_and_tally(world):
     from jaxdrive.workflows.safety import forensics, metrics_outcomes
     from jaxdrive.workflows.safety.store import table_bytes
 
-    st, rec, _ = _run(world, [(50.0, 1, 30.0), (62.0, 1, 0.0)])
+    st, rec, _ = _run(world, "rear-end-2")
     m = jax.tree.map(lambda a: np.asarray(a)[None], st.metrics)
     out = metrics_outcomes(m, 3.0)
     assert out["configuration"].tolist() == ["rear-end"] and out["fault"].tolist() == ["HV"]

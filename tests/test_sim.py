@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from sim_runs import SECS, B, N, paper, paper_fixed
 
 from jaxdrive import road as rd
 from jaxdrive import scenarios, sim
@@ -13,22 +14,18 @@ from jaxdrive.sim.events import lane_neighbours, take
 from jaxdrive.sim.metrics import time_to_collision
 from jaxdrive.sim.physics import physics
 
-N, SECS, B = 8, 20, 32
-
 
 @pytest.fixture(scope="module")
 def setup():
-    fig_a = scenarios.get("fig14-overtake", n_vehicles=N)
-    fig_b = scenarios.get("fig14-brake", n_vehicles=N)
-    road = fig_a.road  # 3 lanes, straight: one static road for every test here (one compile)
-    q = sim.overtaking_q(road.n_lanes)
-    cfg = sim.SimConfig(n_vehicles=N, record=True)
-    f = sim.compiled(cfg, SECS, True)
+    # Fig. 14's straight 3-lane road: one static road and one compiled batch for every test here, shared with
+    # test_forensics (sim_runs)
+    p = paper()
+    road = p["road"]
     dense_params = sim.make_params(road.lane_width)  # spawning, random TVs
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(B))
     dense = jax.jit(jax.vmap(lambda k: sim.random_scene(k, N, dense_params, road)))(keys)
-    return dict(fig_a=fig_a, fig_b=fig_b, road=road, q=q, cfg=cfg, f=f, dense_params=dense_params, keys=keys,
-                dense=dense)
+    return dict(fig_a=p["fig_a"], fig_b=p["fig_b"], road=road, q=p["q"], cfg=p["cfg"], f=p["f"],
+                dense_params=dense_params, keys=keys, dense=dense)
 
 
 def _tile(scene, n):
@@ -36,13 +33,12 @@ def _tile(scene, n):
 
 
 @pytest.fixture(scope="module")
-def fig_runs(setup):
+def fig_runs():
+    # both Fig. 14 scenes (key 0) in one batch with test_forensics' scenes (sim_runs.paper_fixed)
+    runs = paper_fixed()
     out = {}
-    for name in ("fig_a", "fig_b"):
-        sc = setup[name]
-        st, rec = setup["f"](setup["keys"], _tile(sc.make_scene(None), B), sc.params, setup["road"], setup["q"])
-        out[name] = jax.tree.map(lambda a: np.asarray(a[0]), st)
-        out[name + "_rec"] = jax.tree.map(lambda a: np.asarray(a[0]), rec)
+    for name, scenario in (("fig_a", "fig14-overtake"), ("fig_b", "fig14-brake")):
+        out[name], out[name + "_rec"] = runs[scenario]
     return out
 
 

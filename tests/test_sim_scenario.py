@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import sim_runs
 from jaxdrive.kernels import vehicle as veh
 from scipy.stats import binom
 
@@ -19,10 +20,9 @@ from jaxdrive.sim import events
 from jaxdrive.sim import scenario as scen
 from jaxdrive.workflows.safety import preset_rates
 
-N = 4
-# The hard-brake and cut-in tests share one compiled simulator (same SimConfig, horizon and batch shape: one
-# compile per (cfg, n_decisions, batch shape), and the compile is nearly all of their time).
-SECONDS, SCENES = 40, 2
+# The hard-brake and cut-in scenes run in one batch of one compiled simulator (sim_runs.scenario_runs: one compile
+# per (cfg, n_decisions, batch shape), and the compile is nearly all of their time).
+N = sim_runs.N_S
 
 
 @pytest.fixture(scope="module")
@@ -44,20 +44,18 @@ def _run(setup, entries, batch, seconds, brakes="both", mode="rolling", n=None):
     return st, jax.tree.map(np.asarray, rec)
 
 
-def test_hard_brake_stopping_distance_per_scene_mu_no_reversing(setup):
+def test_hard_brake_stopping_distance_per_scene_mu_no_reversing():
     # HV in lane 2, its leader 60 m ahead; the leader brakes at the friction limit at t = 1 s.
-    # Two scenes, mu 0.9 and 0.4, one compile: stopping distance within 0.01% of v^2 / (2 mu g) + reaction
-    # distance v t_r, t_r = 0 (the command acts from the firing block on: both-axle ABS + EBD reaches mu g);
-    # it stays stopped (no reversing).
+    # Two scenes, mu 0.9 and 0.4, of one batch (sim_runs.scenario_runs: one compile shared with the cut-in):
+    # stopping distance within 0.01% of v^2 / (2 mu g) + reaction distance v t_r, t_r = 0 (the
+    # command acts from the firing block on: both-axle ABS + EBD reaches mu g); it stays stopped (no reversing).
     v0 = 20.0
-    entries = [(50.0, 2, v0, 0), (110.0, 2, v0, 0)]
-    batch = {"mu": np.array([0.9, 0.4]), "event": np.array(["hard_brake"] * 2, object),
-             "brake_decel": np.array([1.0, 1.0]), "event_time": np.array([1.0, 1.0])}
-    st, rec = _run(setup, entries, batch, SECONDS)
-    assert np.asarray(st.event.fired).all() and (np.asarray(st.event.slot) == 1).all()
-    for b, mu in enumerate((0.9, 0.4)):
-        t, s, v = rec.t[b], rec.s[b, :, 1], rec.v[b, :, 1]
-        k0 = int(np.argmin(np.abs(t - float(st.event.t[b]))))  # record at the firing time (block start)
+    runs = sim_runs.scenario_runs()
+    for mu in (0.9, 0.4):
+        st, rec, _, _ = runs[f"hard-brake-{mu}"]
+        assert bool(st.event.fired) and int(st.event.slot) == 1
+        t, s, v = rec.t, rec.s[:, 1], rec.v[:, 1]
+        k0 = int(np.argmin(np.abs(t - float(st.event.t))))  # record at the firing time (block start)
         stop = int(np.argmax(v < 0.05))
         assert stop > k0
         dist = s[-1] - s[k0]
@@ -66,10 +64,10 @@ def test_hard_brake_stopping_distance_per_scene_mu_no_reversing(setup):
         # docs/performance.md: "equal to v^2/(2 mu g) to 0.01%" (measured error 3e-6)
         assert abs(dist / expect - 1) < 1e-4, (mu, dist, expect)
         assert v.min() >= -1e-3 and np.all(np.diff(s[stop:]) > -1e-3)  # stopped, never backwards
-        assert abs(float(st.event.decel[b]) - mu * GRAVITY) < 1e-3
-    m = jax.tree.map(np.asarray, st.metrics)
-    assert m.hv_collisions[0] == 0  # dry: the HV (both axles) stops behind it
-    assert m.hard_brakes[0] >= 1  # ... braking harder than 4 m/s^2, beyond the rear-only bound of eq. (30)
+        assert abs(float(st.event.decel) - mu * GRAVITY) < 1e-3
+    m = runs["hard-brake-0.9"][0].metrics
+    assert m.hv_collisions == 0  # dry: the HV (both axles) stops behind it
+    assert m.hard_brakes >= 1  # ... braking harder than 4 m/s^2, beyond the rear-only bound of eq. (30)
 
 
 @pytest.mark.slow  # make test-all
@@ -83,29 +81,25 @@ def test_rear_only_braking_cannot_brake_hard(setup):
     assert a.min() > -0.6 * 0.9 * GRAVITY
 
 
-def test_cut_in_geometry_and_free_road_idm(setup):
+def test_cut_in_geometry_and_free_road_idm():
     # cut-in: the last slot appears next to the HV at the requested bumper gap and relative speed, then
     # ends in the HV's lane; an IDM TV alone on its lane reaches its desired speed v0 (closed form: the
     # free-road IDM fixed point).
-    road, params, q = setup
-    entries = [(50.0, 2, 22.0, 0), (-400.0, 4, 18.0, 0)]
+    road = sim_runs.scenario_setup()["road"]
+    st, rec, vals, key = sim_runs.scenario_runs()["cut-in"]
     gap, rel = 12.0, -3.0
-    batch = {"event": np.array(["cut_in"], object), "cutin_gap": np.array([gap]),
-             "cutin_rel_speed": np.array([rel]), "event_time": np.array([2.0]), "tv_frac_idm": np.array([1.0]),
-             "idm_v0": np.array([25.0])}
-    st, rec = _run((road, params, q), entries, batch, SECONDS, n=SCENES)  # scene 1 repeats scene 0
-    log = jax.tree.map(lambda a: np.asarray(a)[0], st.event)
+    log = st.event
     assert log.fired and log.slot == N - 1
-    k = int(np.argmin(np.abs(rec.t[0] - log.t))) + 1  # the firing block's record (its end, 0.1 s later)
-    s, v = rec.s[0, k], rec.v[0, k]
+    k = int(np.argmin(np.abs(rec.t - log.t))) + 1  # the firing block's record (its end, 0.1 s later)
+    s, v = rec.s[k], rec.v[k]
     half = 0.5 * (4.5 + 4.5)
     assert abs(s[N - 1] - s[0] - half - gap) < 0.5  # placed at the block start, recorded 0.1 s later
-    assert abs(v[N - 1] - rec.v[0, k - 1, 0] - rel) < 0.3  # vs the HV's speed at firing (it brakes after)
-    hv_lane = rd.lane_of(road, jnp.asarray(rec.d[0, k - 1, 0]))  # it cuts into the HV's lane of that moment
-    assert abs(rec.d[0, -1, N - 1] - float(rd.lane_center(road, hv_lane))) < 0.3
-    drv = events.scenario_params(jax.random.PRNGKey(0), scenario_values(batch, 1, params.tyre), N).driver
+    assert abs(v[N - 1] - rec.v[k - 1, 0] - rel) < 0.3  # vs the HV's speed at firing (it brakes after)
+    hv_lane = rd.lane_of(road, jnp.asarray(rec.d[k - 1, 0]))  # it cuts into the HV's lane of that moment
+    assert abs(rec.d[-1, N - 1] - float(rd.lane_center(road, hv_lane))) < 0.3
+    drv = events.scenario_params(key, vals, N).driver  # the scene's own draw of driver parameters
     v0 = float(np.asarray(drv.v0)[1])
-    assert abs(rec.v[0, -1, 1] - v0) < 0.02 * v0, (rec.v[0, -1, 1], v0)
+    assert abs(rec.v[-1, 1] - v0) < 0.02 * v0, (rec.v[-1, 1], v0)
 
 
 def test_scenario_values_errors():
