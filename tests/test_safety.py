@@ -89,7 +89,8 @@ def test_naive_campaign_against_the_closed_form(tmp_path):
     assert q["estimate"] == pytest.approx(np.quantile(x[np.isfinite(x)], 0.5, method="inverted_cdf"))
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
+# seeds 1 and 2 in make test-all: the same claim on other draws (seed 0 stays in the default suite)
+@pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.slow), pytest.param(2, marks=pytest.mark.slow)])
 def test_importance_estimate_inside_the_naive_interval(tmp_path, seed):
     dist, runner = synthetic_dist(0.3), safety.SyntheticRunner(0.5)
     truth = true_rate(0.5, 0.3)  # ~1e-2

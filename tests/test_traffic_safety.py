@@ -105,19 +105,28 @@ def hand_mobil(i, s, lane, v, length, drivers, horizon):
     return MAINTAIN, None
 
 
-@functools.partial(jax.jit, static_argnames="n")
-def _choices(s, v, length, lane, params, n):
+PAD = 7  # every kernel call on 7 slots (the empty ones invalid): one compiled program for every test here
+
+
+@jax.jit
+def _choices(s, v, length, lane, valid, params):
+    n = s.shape[0]
     lanes = jnp.repeat(lane[:, None], 3, 1)
-    act, margin = jax.vmap(lambda i: lanechange.mobil_choice(i, s, v, length, lanes, jnp.ones(n, bool), lane[i],
-                                                             N_LANES, params))(jnp.arange(n))
+    act, margin = jax.vmap(lambda i: lanechange.mobil_choice(i, s, v, length, lanes, valid, lane[i], N_LANES,
+                                                             params))(jnp.arange(n))
     horizon = jax.vmap(lambda i, vi: lanechange.manoeuvre_time(i, vi, params))(jnp.arange(n), v)
     return act, margin, horizon
 
 
 def _kernel_choice(s, lane, v, length, drivers):
-    f = lambda a: jnp.asarray(a, jnp.float32)
-    out = _choices(f(s), f(v), f(length), jnp.asarray(lane, jnp.int32), _scene_params(drivers), len(s))
-    return tuple(np.asarray(a) for a in out)
+    """The kernel's (action, margin, manoeuvre time) of each vehicle; the scene padded with invalid slots to PAD."""
+    n = len(s)
+    pad = lambda a, fill: np.concatenate([np.asarray(a, float), np.full(PAD - n, fill)])
+    f = lambda a, fill: jnp.asarray(pad(a, fill), jnp.float32)
+    drivers = list(drivers) + [dict(idm.PRESETS["normal"])] * (PAD - n)
+    out = _choices(f(s, 1e4), f(v, 20.0), f(length, 4.5), jnp.asarray(pad(lane, 0), jnp.int32),
+                   jnp.arange(PAD) < n, _scene_params(drivers))
+    return tuple(np.asarray(a)[:n] for a in out)
 
 
 def test_keep_right_on_a_free_road_and_not_past_a_follower():
@@ -141,17 +150,17 @@ def test_no_overtaking_on_the_right():
     s, lane, v, L = [0.0, 40.0], [1, 0], [30.0, 22.0], [5.0, 5.0]
     p = _scene_params([normal, normal])
     lanes = jnp.asarray([[1, 1, 1], [0, 0, 0]], jnp.int32)
-    ahead, _, _ = lanechange.lane_leaders(0, jnp.asarray(s), jnp.asarray(v), jnp.asarray(L), lanes, jnp.ones(2, bool),
-                                          N_LANES)
-    eur = np.asarray(lanechange.keep_right_accels(jnp.float32(30.0), ahead, jax.tree.map(lambda a: a[0],
-                                                                                          p.scenario.driver), N_LANES))
+    leaders = jax.jit(lanechange.lane_leaders, static_argnums=6)  # one compile, not one per operation
+    accels = jax.jit(lanechange.keep_right_accels, static_argnums=3)
+    ahead, _, _ = leaders(0, jnp.asarray(s), jnp.asarray(v), jnp.asarray(L), lanes, jnp.ones(2, bool), N_LANES)
+    eur = np.asarray(accels(jnp.float32(30.0), ahead, jax.tree.map(lambda a: a[0], p.scenario.driver), N_LANES))
     behind_slow = np_idm(30.0, 22.0, 35.0, normal)
     free = np_idm(30.0, 0.0, np.inf, normal)
     assert behind_slow < free - 1.0
     np.testing.assert_allclose(eur, [behind_slow] * 3, rtol=1e-5, atol=1e-5)
     # below v_crit (congested) overtaking on the right is allowed again
-    eur_slow = np.asarray(lanechange.keep_right_accels(jnp.float32(15.0), (ahead[0], ahead[1] * 0.0 + 10.0),
-                                                       jax.tree.map(lambda a: a[0], p.scenario.driver), N_LANES))
+    eur_slow = np.asarray(accels(jnp.float32(15.0), (ahead[0], ahead[1] * 0.0 + 10.0),
+                                 jax.tree.map(lambda a: a[0], p.scenario.driver), N_LANES))
     assert eur_slow[1] == pytest.approx(np_idm(15.0, 0.0, np.inf, normal), rel=1e-5)
     act, _, hz = _kernel_choice(s, lane, v, L, [normal, normal])
     assert act[0] == hand_mobil(0, s, lane, v, L, [normal, normal], hz[0])[0]
