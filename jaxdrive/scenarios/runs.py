@@ -83,15 +83,30 @@ def run_spec(scenario: str | None = None, scenario_dist=None, scenes: int = 1, s
     return RunSpec(scenario, dist, scenes, seconds, seed, n_vehicles, mode, brakes, dt)
 
 
-def simulate(spec: RunSpec, q=None, controller=None, record: bool = False, progress: bool = False):
-    """Run a RunSpec's scenes in one batch: (summary, records | None, catalog scenario). ``q``: the HV's Q table
-    (default: the exact overtaking policy); ``controller``: a jaxdrive.controller.ControllerFile whose G(V)
-    replaces the LQR gain tables (Hurwitz-checked per vehicle type). The summary is sim.summarize's per-scene
-    and aggregate metrics plus, for a distribution, the events (sim.scenario.summarize_events) and the spec."""
+@dataclass(frozen=True)
+class Prepared:
+    """A RunSpec built up to its compiled run (``prepare``): the program, its arguments and the set-up's cost."""
+
+    sc: catalog.Scenario
+    dist: sd.ScenarioDist | None
+    cfg: sim.SimConfig
+    secs: int
+    seeds: np.ndarray
+    scenes: sim.Scene
+    values: object  # the distribution's ScenarioValues, or None
+    fn: object  # the jitted run
+    args: tuple
+    wall_seconds: float  # set-up wall seconds (simulate's setup_seconds)
+    cpu_seconds: float  # the same in CPU seconds of this process (all threads)
+    split: dict  # wall seconds by stage: params (catalog, gain and path design), policy, keys, scenes
+
+
+def prepare(spec: RunSpec, q=None, controller=None, record: bool = False, progress: bool = False) -> Prepared:
+    """Everything of ``simulate`` before its compiled run (host set-up): params, policy, keys, scenes."""
     t_start, c_start = time.perf_counter(), time.process_time()
     split, lap = {}, [t_start]
 
-    def stage(name):  # set-up stages' wall seconds (summary["setup_split"])
+    def stage(name):
         now = time.perf_counter()
         split[name] = now - lap[0]
         lap[0] = now
@@ -114,6 +129,7 @@ def simulate(spec: RunSpec, q=None, controller=None, record: bool = False, progr
     if progress:
         print(f"simulating {spec.scenes} scene(s) x {secs} s of {spec.scenario!r} ({spec.mode}, dt={dt:g} s, "
               f"brakes={spec.brakes})...", file=sys.stderr)
+    values = None
     if dist is None:
         make = sc.make_scenes or jax.jit(jax.vmap(sc.make_scene))
         scenes = jax.block_until_ready(make(keys))
@@ -124,7 +140,19 @@ def simulate(spec: RunSpec, q=None, controller=None, record: bool = False, progr
         scenes, values = jax.block_until_ready(dist_batch(dist, keys, np.arange(spec.scenes), spec.seed, sc))
         fn, args = compiled_scenarios(cfg, secs), (keys, scenes, values, sc.params, sc.road, q)
     stage("scenes")
-    t_compile, c_compile = time.perf_counter(), time.process_time()
+    return Prepared(sc, dist, cfg, secs, seeds, scenes, values, fn, args, time.perf_counter() - t_start,
+                    time.process_time() - c_start, split)
+
+
+def simulate(spec: RunSpec, q=None, controller=None, record: bool = False, progress: bool = False):
+    """Run a RunSpec's scenes in one batch: (summary, records | None, catalog scenario). ``q``: the HV's Q table
+    (default: the exact overtaking policy); ``controller``: a jaxdrive.controller.ControllerFile whose G(V)
+    replaces the LQR gain tables (Hurwitz-checked per vehicle type). The summary is sim.summarize's per-scene
+    and aggregate metrics plus, for a distribution, the events (sim.scenario.summarize_events) and the spec."""
+    p = prepare(spec, q, controller, record, progress)
+    sc, dist, cfg, secs, seeds, scenes, values, fn, args = (p.sc, p.dist, p.cfg, p.secs, p.seeds, p.scenes,
+                                                            p.values, p.fn, p.args)
+    t_compile = time.perf_counter()
     fn.precompile(*args)  # timed on its own: compile time is the user's time too, but not the simulator's rate
     t_run = time.perf_counter()
     st, rec = jax.block_until_ready(fn(*args))
@@ -139,17 +167,17 @@ def simulate(spec: RunSpec, q=None, controller=None, record: bool = False, progr
     summ["scenario"] = spec.scenario
     summ["seconds"] = secs
     summ["brakes"] = spec.brakes
-    summ["vehicle_model"] = f"{spec.mode} single-track, {cfg.integrator.upper()}, dt={dt:g} s"
+    summ["vehicle_model"] = f"{spec.mode} single-track, {cfg.integrator.upper()}, dt={cfg.dt:g} s"
     summ["controller"] = None if controller is None else controller.path
     vehicles = int(np.asarray(scenes.valid).sum())  # vehicles at the start (HV and TVs of every scene)
     summ["vehicles"] = vehicles
-    summ["wall_seconds"] = t_end - t_start  # set-up, compile and run
+    summ["wall_seconds"] = t_end - t_compile + p.wall_seconds  # set-up, compile and run
     summ["compile_seconds"] = t_run - t_compile
     summ["vehicle_seconds_per_s"] = vehicles * secs / max(t_end - t_run, 1e-9)  # simulated / run time
     summ["vehicle_slots"] = spec.scenes * spec.n_vehicles  # simulated slots, empty ones included
-    summ["setup_seconds"] = t_compile - t_start  # params, policy, scene sampling and placement (host)
-    summ["setup_cpu_seconds"] = c_compile - c_start  # the same in CPU seconds of this process (all threads)
-    summ["setup_split"] = split  # the same by stage: params (catalog, gain and path design), policy, keys, scenes
+    summ["setup_seconds"] = p.wall_seconds  # params, policy, scene sampling and placement (host)
+    summ["setup_cpu_seconds"] = p.cpu_seconds  # the same in CPU seconds of this process (all threads)
+    summ["setup_split"] = p.split  # the same by stage: params (catalog, gain and path design), policy, keys, scenes
     return summ, rec, sc
 
 
