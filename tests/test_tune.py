@@ -154,7 +154,7 @@ def test_destabilising_start_is_refused(tmp_path, capsys):
     with pytest.raises(ParameterError, match="spectral abscissa"):
         tune.run(spec, tmp_path / "b", progress=False)
     p = tmp_path / "s.json"
-    p.write_text(json.dumps({"parametrisation": "gain", "init_G": [0, 0, -1, -2]}))
+    p.write_text(json.dumps({**TINY, "parametrisation": "gain", "init_G": [0, 0, -1, -2]}))  # the first graph
     assert main(["tune", str(p), "--out", str(tmp_path / "c")]) == 2
     assert "destabilising" in capsys.readouterr().err
 
