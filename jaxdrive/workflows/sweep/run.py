@@ -21,7 +21,7 @@ from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 from tqdm import tqdm
 
-from jaxdrive import distributed, files, mdp
+from jaxdrive import distributed, files, mdp, xla_options
 from jaxdrive.host_threads import SplitBatch
 from jaxdrive.kernels import qlearning as QL
 from jaxdrive.kernels import traffic as T
@@ -167,15 +167,20 @@ def prepare_chunk(spec: Spec, static: tuple, cfg: dict) -> tuple:
 
 def _inputs(spec: Spec, cfg: dict, optimal, reachable) -> tuple:
     p = cfg["tv_probs"] / cfg["tv_probs"].sum(1, keepdims=True)
-    f32, i32 = jnp.float32, jnp.int32
-    params = T.MDPParams(jnp.asarray(p, f32), jnp.asarray(cfg["weights"], f32), jnp.asarray(cfg["epsilon"], f32),
-                         jnp.asarray(cfg["alpha"], f32), jnp.asarray(cfg["gamma"], f32),
-                         jnp.asarray(cfg["episode_len"], i32), jnp.asarray(cfg["init_density"], f32),
-                         jnp.asarray(cfg["kappa_period"], i32))
-    keys = jax.vmap(jax.random.key)(jnp.asarray(cfg["seed"], jnp.uint32).astype(jnp.int32))
-    eval_seeds = T.hash32(jnp.uint32(spec.eval_seed) ^ T.hash32(jnp.arange(1, spec.eval_episodes + 1,
-                                                                            dtype=jnp.uint32)))
+    f32, i32 = np.float32, np.int32
+    params = T.MDPParams(*(jnp.asarray(np.asarray(x, d)) for x, d in (
+        (p, f32), (cfg["weights"], f32), (cfg["epsilon"], f32), (cfg["alpha"], f32), (cfg["gamma"], f32),
+        (cfg["episode_len"], i32), (cfg["init_density"], f32), (cfg["kappa_period"], i32))))
+    keys, eval_seeds = xla_options.host_jit(_keys_and_seeds, (2,))(np.asarray(cfg["seed"], np.uint32),
+                                                                 np.uint32(spec.eval_seed), spec.eval_episodes)
     return keys, params, jnp.asarray(optimal), jnp.asarray(reachable), eval_seeds
+
+
+def _keys_and_seeds(seed, eval_seed, n_eval: int):
+    """The learners' PRNG keys and the evaluation episodes' seeds in one compiled call (op by op, a dozen eager
+    compiles ran on the main thread before the training program's compile: 0.6-0.7 CPU-s cold, 0.26-0.30 so)."""
+    keys = jax.vmap(jax.random.key)(seed.astype(jnp.int32))
+    return keys, T.hash32(eval_seed ^ T.hash32(jnp.arange(1, n_eval + 1, dtype=jnp.uint32)))
 
 
 def chunk_program(spec: Spec, static: tuple, mesh=None) -> ChunkProgram:
