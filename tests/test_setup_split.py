@@ -1,0 +1,19 @@
+"""runs.prepare: simulate's host set-up (params, policy, keys, scenes) timed by stage, before any compile."""
+
+import numpy as np
+
+from jaxdrive.scenarios import runs
+from jaxdrive.scenarios.batch import dist_batch
+
+
+def test_prepare_times_each_stage_and_builds_the_batch_simulate_runs():
+    spec = runs.run_spec(scenario="highway-idm", scenes=3, seconds=2, seed=5, mode="kinematic")
+    p = runs.prepare(spec)
+    assert list(p.split) == ["params", "policy", "keys", "scenes"]
+    assert all(v >= 0 for v in p.split.values()) and sum(p.split.values()) <= p.wall_seconds + 1e-9
+    assert p.cpu_seconds >= 0 and p.secs == 2 and list(p.seeds) == [5, 6, 7]
+    keys = p.args[0]
+    scenes, values = dist_batch(p.dist, keys, np.arange(3), 5, p.sc)  # the same draw, built again
+    for a, b in zip(scenes, p.scenes):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+    assert np.asarray(p.scenes.valid).shape == (3, spec.n_vehicles)
