@@ -6,13 +6,16 @@ Variants (``impl``):
   program without them (the barrier traced as the identity), "jax" / "jax-no-barrier";
 - ``--against REV``: the work tree ("jax") against git revision REV ("jax@REV"), that revision's package
   loaded from ``git archive`` into a temporary folder and compiled in the same process;
-- ``--xla KEY=VALUE``: the work tree with the extra XLA:CPU compiler option ("jax+KEY=VALUE") against it
+- ``--xla KEY=VALUE`` (repeatable): the work tree with each extra XLA:CPU compiler option ("jax+KEY=VALUE",
+  one variant per option) against it without ("jax")
   without ("jax"; options as xla_options.SIMULATOR);
 - every ``--dt`` given (comma list): each variant at each physics step (same simulated time: equal work).
 
 Pieces: ``rollout`` (sim.scenario.compiled_scenarios' program, decisions included) or ``block`` (one
 vmapped sim.rollout.block from a state 2 s into the run, the scene's scenario drawn inside; its XLA cost
-analysis as flops and bytes per vehicle-block).
+analysis as flops and bytes per vehicle-block). Each row also splits its compile: CPU seconds of tracing
+(``trace_cpu_s``), lowering (``lower_cpu_s``) and XLA (``xla_cpu_s``, and per thread ``xla_threads_cpu_s``),
+with the program's ``stablehlo_lines`` and ``fusions``.
 
     python experiments/bench/traffic_ab.py --json [--against REV] [--piece rollout|block] [--scenes 64]
         [--seconds 10] [--dt 0.05,0.1] [--repeats 3] [--xla KEY=VALUE]
@@ -76,10 +79,35 @@ def build(m, scenes, dt):
     return cfg, args, dist.n_vehicles
 
 
-def _timed_compile(lowered):
-    t0, c0 = time.perf_counter(), time.process_time()
+def _thread_cpu():
+    """{thread id: CPU seconds} of this process's threads (Linux /proc; {} elsewhere)."""
+    out = {}
+    for tid in (os.listdir("/proc/self/task") if os.path.isdir("/proc/self/task") else []):
+        try:
+            with open(f"/proc/self/task/{tid}/stat") as fh:
+                f = fh.read().rsplit(")", 1)[1].split()
+            out[tid] = (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+        except (OSError, IndexError, ValueError):
+            pass
+    return out
+
+
+def _timed_compile(jitted, *args):
+    """(executable, wall s, CPU s of XLA's compile, split): the split holds CPU seconds of tracing, lowering
+    and XLA's compile, the compile's CPU per thread (largest first, the threads that ran it) and the program's
+    size (StableHLO lines, fusions in the optimised HLO)."""
+    c0 = time.process_time()
+    traced = jitted.trace(*args)
+    c1 = time.process_time()
+    lowered = traced.lower()
+    t2, c2, th = time.perf_counter(), time.process_time(), _thread_cpu()
     exe = lowered.compile()
-    return exe, time.perf_counter() - t0, time.process_time() - c0
+    t3, c3, th3 = time.perf_counter(), time.process_time(), _thread_cpu()
+    per = sorted((v - th.get(k, 0.0) for k, v in th3.items()), reverse=True)
+    split = {"trace_cpu_s": round(c1 - c0, 2), "lower_cpu_s": round(c2 - c1, 2), "xla_cpu_s": round(c3 - c2, 2),
+             "xla_threads_cpu_s": [round(x, 2) for x in per if x >= 0.05],
+             "stablehlo_lines": lowered.as_text().count("\n"), "fusions": exe.as_text().count(" fusion(")}
+    return exe, t3 - t2, c3 - c2, split
 
 
 def program(m, piece, scenes, seconds, dt, xla=None):
@@ -99,9 +127,9 @@ def _program(m, piece, scenes, seconds, dt):
     cfg, args, n_veh = build(m, scenes, dt)
     if piece == "rollout":
         f = m["sim.scenario"].compiled_scenarios(cfg, seconds, threads=1)
-        exe, cw, cc = _timed_compile(f.jitted.lower(*args))
+        exe, cw, cc, split = _timed_compile(f.jitted, *args)
         m["sim.scenario"].compiled_scenarios.cache_clear()
-        return (lambda: exe(*args)), cw, cc, None, n_veh
+        return (lambda: exe(*args)), cw, cc, split, n_veh
     ev, st_mod, ro = m["sim.events"], m["sim.state"], m["sim.rollout"]
     keys, scs, values, params, road, _ = args
 
@@ -117,15 +145,15 @@ def _program(m, piece, scenes, seconds, dt):
         return ro.block(st, params_of(key, scene, vals), road, cfg)[0]
 
     st = jax.jit(jax.vmap(init))(keys, scs, values)
-    exe, cw, cc = _timed_compile(jax.jit(jax.vmap(one), **m["sim.rollout"].xla_options.jit_kwargs(
-        m["sim.rollout"].xla_options.SIMULATOR)).lower(keys, st, scs, values))
+    exe, cw, cc, split = _timed_compile(jax.jit(jax.vmap(one), **m["sim.rollout"].xla_options.jit_kwargs(
+        m["sim.rollout"].xla_options.SIMULATOR)), keys, st, scs, values)
     for _ in range(WARM_BLOCKS):
         st = exe(keys, st, scs, values)
     ca = exe.cost_analysis()
     ca = ca[0] if isinstance(ca, (list, tuple)) else ca
     per = scenes * n_veh
     cost = {"flops_per_vehicle_block": float(ca.get("flops", 0.0)) / per,
-            "bytes_per_vehicle_block": float(ca.get("bytes accessed", 0.0)) / per}
+            "bytes_per_vehicle_block": float(ca.get("bytes accessed", 0.0)) / per, **split}
     return (lambda: exe(keys, st, scs, values)), cw, cc, cost, n_veh
 
 
@@ -138,7 +166,8 @@ def main(argv=None):
     ap.add_argument("--piece", default="rollout", help="rollout or block")
     ap.add_argument("--against", default=None, help="git revision compared with the work tree (default: the "
                                                     "barrier A/B)")
-    ap.add_argument("--xla", default=None, help="KEY=VALUE: an XLA:CPU compiler option compared with none")
+    ap.add_argument("--xla", action="append", default=None,
+                    help="KEY=VALUE: an XLA:CPU compiler option compared with none (repeatable: one variant each)")
     ap.add_argument("--json", action="store_true", help="one JSON line on stdout")
     a = ap.parse_args(argv)
     if not 1 <= a.scenes <= 4096:
@@ -156,15 +185,16 @@ def main(argv=None):
     if a.piece not in ("rollout", "block"):
         ap.error(f"--piece must be rollout or block, got {a.piece}")
     tmp, extra = None, {}
-    if a.xla is not None:
-        key, sep, val = a.xla.partition("=")
+    for opt in a.xla or []:
+        key, sep, val = opt.partition("=")
         if not sep or not key:
-            ap.error(f"--xla must be KEY=VALUE, got {a.xla}")
-        extra = {key: {"true": True, "false": False}.get(val.lower(), int(val) if val.lstrip("-").isdigit() else val)}
+            ap.error(f"--xla must be KEY=VALUE, got {opt}")
+        num = int(val) if val.lstrip("-").isdigit() else val
+        extra[f"jax+{opt}"] = {key: {"true": True, "false": False}.get(val.lower(), num)}
     if a.against is not None and a.xla is not None:
         ap.error("--against and --xla cannot be combined")
     if a.xla is not None:
-        roots = {"jax": None, f"jax+{a.xla}": None}
+        roots = {"jax": None, **{impl: None for impl in extra}}
     elif a.against is not None:
         ok = subprocess.run(["git", "-C", REPO, "rev-parse", "--verify", "--quiet", a.against + "^{commit}"],
                             capture_output=True).returncode == 0
@@ -184,7 +214,7 @@ def main(argv=None):
             jax.lax.optimization_barrier = (lambda x: x) if impl == "jax-no-barrier" else barrier
             try:
                 fns[name], comp[name], comp_cpu[name], cost[name], n_veh = program(
-                    m, a.piece, a.scenes, a.seconds, dt, extra if impl.startswith("jax+") else None)
+                    m, a.piece, a.scenes, a.seconds, dt, extra.get(impl))
             finally:
                 jax.lax.optimization_barrier = barrier
     load(None)
@@ -197,7 +227,7 @@ def main(argv=None):
     for dt in dts:
         grp = [k for k in names if len(dts) == 1 or k.endswith(f"dt={dt:g}")]
         same[f"{dt:g}"] = all(np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
-                              for x, y in zip(outs[grp[0]], outs[grp[-1]]))
+                              for other in grp[1:] for x, y in zip(outs[grp[0]], outs[other]))
     cpu = {k: [] for k in fns}
     for _ in range(a.repeats):
         for k, f in fns.items():
