@@ -280,6 +280,9 @@ def _stop_clamp(s, ui, vehicle, mode):
     return (vx, s[VY], s[R], om) + tuple(s[4:])
 
 
+hold_input, stop_clamp = _hold_input, _stop_clamp  # public for the RK4 adjoint (kernels/rk4_adjoint.py)
+
+
 def _cos_sin_small(d):
     """(cos d, sin d) by Taylor polynomials to d^8 / d^9: truncation error < |d|^10 / 10! (< 3e-10 for |d| <= 0.5,
     < 3e-17 for |d| <= 0.1; an RK4 stage turns the heading by |d| = h |r|, h <= dt)."""

@@ -5,7 +5,8 @@ tuning (optax) against CMA-ES (evosax) on the same objective, batch and wall-clo
 Default size: 64 lane changes x 8.5 s at dt 5 ms (rolling mode, controller at 100 Hz). ``final_cost_vs_cma``: the
 gradient run's final training cost over CMA-ES's on the same budget. ``--modes``: CPU time of one gradient by
 reverse mode with checkpoints per controller step and RK4 stage (the default), per segment, per segment, step and
-stage, without checkpoints, and by forward mode (a jvp per parameter, vmapped over the parameter basis), each over
+stage, without checkpoints, with the hand-written RK4 adjoint (kernels.rk4_adjoint, "vjp" and "jacobian", no
+controller-step checkpoints) and by forward mode (a jvp per parameter, vmapped over the parameter basis), each over
 the forward pass (``gradient_modes``).
 ``--host-devices K``: the host split into K XLA devices (re-runs itself with XLA_FLAGS set); the timed forward and
 gradient then split the batch over them (tune.compiled devices=K), and the same two programs on one device are
@@ -53,8 +54,9 @@ def cpu_time_call(fn, *args, repeats=3):
 def _modes(spec, theta, batch, fwd_cpu):
     """CPU time of one gradient over one forward pass, alternating the formulations in turn: reverse mode with
     checkpoints per controller step and RK4 stage (as ``tune`` runs), per segment of spec.segment steps, per
-    segment, step and stage, without checkpoints, and forward mode (one jvp per parameter, vmapped over the basis
-    of the parameters, the tangents carried through the same scans)."""
+    segment, step and stage, without checkpoints, the RK4 adjoint ("vjp", "jacobian"), and forward mode (one jvp
+    per parameter, vmapped over the basis of the parameters, the tangents carried through the same scans); the
+    least of 10 calls each."""
     nominal = tune.nominal_params()
 
     def loss(cfg):
@@ -62,7 +64,9 @@ def _modes(spec, theta, batch, fwd_cpu):
 
     cfgs = {"reverse_step_stage_remat": {}, "reverse_remat": dict(remat=True, step_remat=False, stage_remat=False),
             "reverse_segment_step_stage_remat": dict(remat=True),
-            "reverse_no_remat": dict(step_remat=False, stage_remat=False)}
+            "reverse_no_remat": dict(step_remat=False, stage_remat=False),
+            "reverse_adjoint_vjp": dict(adjoint="vjp", step_remat=False),
+            "reverse_adjoint_jacobian": dict(adjoint="jacobian", step_remat=False)}
     cfgs = {k: tune.loop_config(spec, nominal[2], **kw) for k, kw in cfgs.items()}
     plain = cfgs["reverse_no_remat"]
     flat, unravel = ravel_pytree(theta)
@@ -78,7 +82,7 @@ def _modes(spec, theta, batch, fwd_cpu):
     for f in fns.values():
         jax.block_until_ready(f(theta, batch))  # compile
     best = {k: float("inf") for k in fns}
-    for _ in range(3):  # A/B in turn: load changes hit every formulation alike
+    for _ in range(10):  # A/B in turn: load changes hit every formulation alike
         for k, f in fns.items():
             best[k] = min(best[k], cpu_time_call(f, theta, batch, repeats=1))
     out = {k: v / fwd_cpu for k, v in best.items()}

@@ -13,7 +13,8 @@ H(V) of the regulator equations (33) is recomputed from G inside the differentia
 vehicle), so the controller does not know the sampled mass, friction or tyre stiffness of each run.
 The closed loop (``rollout_cost``) is checkpointed per controller step and per RK4 stage (jax.checkpoint): the
 reverse pass stores only the loop carries and recomputes each step, the fastest gradient measured on XLA:CPU
-(docs/performance.md, Gain tuning); per-segment checkpoints (spec.segment) remain an option of loop_config.
+(docs/performance.md, Gain tuning); per-segment checkpoints (spec.segment) and the hand-written RK4 adjoint
+(``adjoint="vjp"`` / ``"jacobian"``, kernels.rk4_adjoint; slower there, same gradient) are options of loop_config.
 ``compiled(spec, devices=K)`` splits the runs of a batch over K local devices (``batch_cost``, shard_map; host CPUs:
 ``XLA_FLAGS=--xla_force_host_platform_device_count=K``). One device: XLA:CPU already spreads the program over both
 cores of a 2-core host, and the split costs more CPU time there (docs/performance.md, Gain tuning).
@@ -34,7 +35,7 @@ from jax.sharding import PartitionSpec as P
 
 from jaxdrive import tracking
 from jaxdrive.errors import ParameterError
-from jaxdrive.kernels import control, riccati, tire
+from jaxdrive.kernels import control, riccati, rk4_adjoint, tire
 from jaxdrive.kernels import vehicle as veh
 from jaxdrive.params import GRAVITY, ControllerParams, TyreParams, VehicleParams, road_tyre
 
@@ -199,6 +200,7 @@ class LoopConfig:
     record: bool = False
     step_remat: bool = True  # jax.checkpoint per controller step: its reverse pass stores the carry only
     stage_remat: bool = True  # jax.checkpoint per RK4 stage (vehicle.rk4_scan remat_stage)
+    adjoint: str = ""  # "vjp" / "jacobian": the RK4 steps' hand-written reverse rule (kernels.rk4_adjoint)
 
     @property
     def period(self):
@@ -209,7 +211,8 @@ class LoopConfig:
         return self.n_seg * self.seg_len
 
 
-def loop_config(spec: TuneSpec, ctrl=None, remat=False, record=False, step_remat=True, stage_remat=True) -> LoopConfig:
+def loop_config(spec: TuneSpec, ctrl=None, remat=False, record=False, step_remat=True, stage_remat=True,
+                adjoint="") -> LoopConfig:
     """RK4 steps per controller period (dt at most spec.dt), the segments covering spec.duration and where the
     reverse pass recomputes instead of storing: per segment (remat), per controller step, per RK4 stage. The
     default (step and stage, no segments) is the fastest gradient measured (docs/performance.md, Gain tuning)."""
@@ -218,7 +221,7 @@ def loop_config(spec: TuneSpec, ctrl=None, remat=False, record=False, step_remat
     n_ctrl = max(1, int(math.ceil(spec.duration / period - 1e-9)))
     seg = min(spec.segment, n_ctrl)
     return LoopConfig(period / sub, sub, int(math.ceil(n_ctrl / seg)), seg, spec.mode, remat=remat, record=record,
-                      step_remat=step_remat, stage_remat=stage_remat)
+                      step_remat=step_remat, stage_remat=stage_remat, adjoint=adjoint)
 
 
 def rollout_cost(x0, packed, end, v_ref, gains, vehicle, tyre, ctrl, w: Objective, cfg: LoopConfig):
@@ -238,8 +241,12 @@ def rollout_cost(x0, packed, end, v_ref, gains, vehicle, tyre, ctrl, w: Objectiv
         u, err, e, _, j = control.ort_control(st, packed, idx, gains, v_ref, vehicle, tyre, ctrl, s_star,
                                               window=cfg.window)
         delta, dpsi = u[0], err[3]
-        st1 = veh.rk4_scan(st, veh.input_terms(u, vehicle), mc, cfg.dt, cfg.sub_steps, vehicle, tyre,
-                           remat_stage=cfg.stage_remat, **kw)
+        ui = veh.input_terms(u, vehicle)
+        if cfg.adjoint:
+            st1 = rk4_adjoint.rk4_scan_adjoint(st, ui, (mc, vehicle, tyre), cfg.dt, cfg.sub_steps, cfg.mode,
+                                               "literal", cfg.adjoint)
+        else:
+            st1 = veh.rk4_scan(st, ui, mc, cfg.dt, cfg.sub_steps, vehicle, tyre, remat_stage=cfg.stage_remat, **kw)
         a_y = (st1[veh.VY] - st[veh.VY]) * rate + st[veh.VX] * st[veh.R]  # mean dV_y/dt over the period + V r
         terms = jnp.stack([e * e, dpsi * dpsi, delta * delta, ((delta - d_prev) * rate) ** 2,
                            ((a_y - ay_prev) * rate) ** 2])
