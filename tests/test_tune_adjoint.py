@@ -27,7 +27,7 @@ def _loss(mode, how, x0_scale=1.0, dt=2e-3, n=3):
             out = ra.rk4_scan_adjoint(s, ui, (mc, vehicle, tyre), dt, n, mode, "literal", how)
         return jnp.sum(w * jnp.stack(out) ** 2)
 
-    return jax.jit(f)
+    return f
 
 
 @pytest.mark.parametrize("mode,how", [("rolling", "vjp"), pytest.param("rolling", "jacobian", marks=pytest.mark.slow),
@@ -38,15 +38,15 @@ def test_rk4_adjoint_matches_autodiff_and_differences(mode, how):
     with jax.enable_x64(True):
         x0 = jnp.array([12.0, 0.3, 0.2, 12.1 / vehicle.wheel_radius, 1.0, -2.0, 0.4])
         u0 = jnp.array([0.05, 150.0])
-        ref, got = _loss(mode, None), _loss(mode, how)
-        assert float(got(x0, u0)) == float(ref(x0, u0))  # the primal is rk4_scan's
-        gx, gu = jax.jit(jax.grad(got, (0, 1)))(x0, u0)
-        rx, ru = jax.jit(jax.grad(ref, (0, 1)))(x0, u0)
+        ref = jax.jit(jax.value_and_grad(_loss(mode, None), (0, 1)))  # one compile: gradient and differences
+        v, (gx, gu) = jax.jit(jax.value_and_grad(_loss(mode, how), (0, 1)))(x0, u0)
+        v0, (rx, ru) = ref(x0, u0)
+        assert float(v) == float(v0)  # the primal is rk4_scan's
         np.testing.assert_allclose(np.asarray(gx), np.asarray(rx), rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(np.asarray(gu), np.asarray(ru), rtol=1e-9, atol=1e-12)
         # central differences of the plain rk4_scan (independent of any derivative code)
         z = np.concatenate([np.asarray(x0), np.asarray(u0)])
-        f = lambda v: float(ref(jnp.asarray(v[:7]), jnp.asarray(v[7:])))
+        f = lambda v: float(ref(jnp.asarray(v[:7]), jnp.asarray(v[7:]))[0])
         fd = np.array([(f(z + h * e) - f(z - h * e)) / (2 * h) for e, h in
                        zip(np.eye(9), [1e-6] * 7 + [1e-7, 1e-3])])
         np.testing.assert_allclose(np.concatenate([gx, gu]), fd, rtol=1e-5, atol=1e-6)
@@ -60,9 +60,10 @@ def test_rk4_adjoint_braking_to_rest(how):
     with jax.enable_x64(True):
         x0 = jnp.array([0.004, 0.0, 0.0, 0.004 / vehicle.wheel_radius, 0.0, 0.0, 0.1])
         u0 = jnp.array([0.02, -800.0])
-        ref, got = _loss("rolling", None, dt=5e-3, n=4), _loss("rolling", how, dt=5e-3, n=4)
-        assert float(got(x0, u0)) == float(ref(x0, u0))
-        for a, b in zip(jax.jit(jax.grad(got, (0, 1)))(x0, u0), jax.jit(jax.grad(ref, (0, 1)))(x0, u0)):
+        v, g = jax.jit(jax.value_and_grad(_loss("rolling", how, dt=5e-3, n=4), (0, 1)))(x0, u0)
+        v0, g0 = jax.jit(jax.value_and_grad(_loss("rolling", None, dt=5e-3, n=4), (0, 1)))(x0, u0)
+        assert float(v) == float(v0)
+        for a, b in zip(g, g0):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-12)
 
 
