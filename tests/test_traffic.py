@@ -145,12 +145,16 @@ def window(occ, n):
     return [[(occ >> (r * n + l)) & 1 for l in range(n)] for r in range(5)]
 
 
+# The step tests share three compiled programs for a batch of N_ENV five-lane environments.
+N_ENV = 24
+step2 = jax.jit(jax.vmap(lambda o, ln, a, w: T.hv_move_and_spawn(o, ln, a, w, 5)))
+step4 = jax.jit(jax.vmap(lambda o, p, ln, w: T.tv_moves(o, p, ln, w, jnp.asarray(P_TV, jnp.float32), 5)))
+words_f = jax.jit(jax.vmap(lambda s, t: T.rand_words(s, t, T.n_words(5)), in_axes=(0, None)))
+
+
 def test_random_steps_invariants_and_tv_frequencies():
     """Replay every TV move in the kernel's class order with the rules of docs/model.md §1, independently."""
-    n, n_env, n_steps = 5, 24, 30
-    step2 = jax.jit(jax.vmap(lambda o, ln, a, w: T.hv_move_and_spawn(o, ln, a, w, n)))
-    step4 = jax.jit(jax.vmap(lambda o, p, ln, w: T.tv_moves(o, p, ln, w, jnp.asarray(P_TV, jnp.float32), n)))
-    words_f = jax.jit(jax.vmap(lambda s, t: T.rand_words(s, t, T.n_words(n)), in_axes=(0, None)))
+    n, n_env, n_steps = 5, N_ENV, 30
     rng = np.random.default_rng(7)
     occ = np.zeros(n_env, np.uint32)
     lane = rng.integers(0, n, n_env).astype(np.int32)
@@ -222,23 +226,20 @@ def test_random_steps_invariants_and_tv_frequencies():
         occ, lane = o4.astype(np.uint32), l2.astype(np.int32)
 
 
-@jax.jit
 def _lone_tv_codes(occ, seeds):
-    def one(sd):
-        w = T.rand_words(sd, 1, T.n_words(5))
-        return T.tv_moves(occ, occ, 2, w, jnp.asarray(P_TV, jnp.float32), 5)[1]
-
-    return jax.vmap(one)(seeds)
+    """Step-4 action codes of a board whose TVs are all pending (HV in lane 2), one row per seed (step 1)."""
+    o, ln = np.full(N_ENV, occ, np.uint32), np.full(N_ENV, 2, np.int32)
+    return np.concatenate([np.asarray(step4(o, o, ln, words_f(jnp.asarray(seeds[i:i + N_ENV]), 1))[1])
+                           for i in range(0, len(seeds), N_ENV)])
 
 
 @pytest.mark.parametrize("cell,allowed", [((1, 3), [1, 1, 1, 1, 1]), ((1, 0), [1, 1, 1, 0, 1]),
                                           ((4, 4), [1, 1, 1, 1, 0])])
 def test_tv_action_frequencies_chi_square(cell, allowed):
     """A lone TV's moves follow the configured probabilities restricted to its allowed moves."""
-    n, m = 5, 20000
+    n, m = 5, 834 * N_ENV
     r, l = cell
-    occ = jnp.uint32(1 << (r * n + l))
-    codes = _lone_tv_codes(occ, jnp.arange(m, dtype=jnp.uint32) + 99)
+    codes = _lone_tv_codes(1 << (r * n + l), np.arange(m, dtype=np.uint32) + 99)
     got = np.bincount(np.asarray(codes)[:, r * n + l], minlength=5)
     q = P_TV * np.asarray(allowed)
     keep = np.asarray(allowed) == 1
@@ -248,8 +249,9 @@ def test_tv_action_frequencies_chi_square(cell, allowed):
 
 def test_reset_density_and_hv_cell():
     n = 5
-    words = jax.vmap(lambda s: T.rand_words(s, 3, T.n_words(n)))(jnp.arange(4000, dtype=jnp.uint32))
-    occ, lane, phase = jax.vmap(lambda w: T.reset(w, 0.3, n))(words)
+    # one compiled program (not one eager dispatch per operation)
+    occ, lane, phase = jax.jit(jax.vmap(lambda s: T.reset(T.rand_words(s, 3, T.n_words(n)), 0.3, n)))(
+        jnp.arange(4000, dtype=jnp.uint32))
     occ, lane, phase = map(np.asarray, (occ, lane, phase))
     cells = (occ[:, None] >> np.arange(25, dtype=np.uint32)) & 1
     assert np.all(cells[np.arange(4000), 2 * n + lane] == 0)
