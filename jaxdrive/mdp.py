@@ -172,6 +172,9 @@ class SolveResult:
 
 VI_TOL = 1e-12  # value iteration stops when its error bound is below VI_TOL·max(1, max|Q|)
 VI_MAX_ITERS = 100_000
+# The exact solve's jit: XLA:CPU's classic emitters at LLVM -O1 compile it in 0.90-0.94 CPU-s instead of 1.57-1.69,
+# its run as fast (64 random rows 3.0-3.4 against 3.6-4.1 CPU-s), same bits.
+SOLVE_OPTIONS = {"xla_cpu_use_fusion_emitters": False, "xla_backend_optimization_level": 1}
 
 
 def solve_batch(weights, gamma, n_lanes: int):
@@ -201,7 +204,7 @@ def _solve_batched(n_lanes):
             ql = QL.value_iteration(w, g, n_lanes, VI_MAX_ITERS, tol=VI_TOL)
             return (ql, *QL.project_exact(ql, n_lanes, rtol=1e-9))
 
-        _SOLVERS[n_lanes] = jax.jit(jax.vmap(one))
+        _SOLVERS[n_lanes] = jax.jit(jax.vmap(one), **xla_options.jit_kwargs(SOLVE_OPTIONS))
     return _SOLVERS[n_lanes]
 
 
