@@ -25,9 +25,10 @@ def warnings_are_errors():
 def test_check_env_and_passive_checker():
     from gymnasium.utils.env_checker import check_env
 
-    env = gymnasium.make("jaxdrive/Grid-v0", render_mode="rgb_array", config={"n_lanes": 4})
+    # five lanes, as the other tests here: their compiled programs are reused
+    env = gymnasium.make("jaxdrive/Grid-v0", render_mode="rgb_array", config={"n_lanes": 5})
     check_env(env.unwrapped)
-    env = gymnasium.make("jaxdrive/Grid-v0", n_lanes=4)  # passive checker wraps it
+    env = gymnasium.make("jaxdrive/Grid-v0", n_lanes=5)  # passive checker wraps it
     obs, info = env.reset(seed=0)
     assert env.observation_space.contains(obs) and info == {}
     for _ in range(5):
@@ -35,10 +36,10 @@ def test_check_env_and_passive_checker():
         assert env.observation_space.contains(obs) and isinstance(r, float)
         if term or trunc:
             env.reset()
-    img = gymnasium.make("jaxdrive/Grid-v0", render_mode="rgb_array", n_lanes=4)
+    img = gymnasium.make("jaxdrive/Grid-v0", render_mode="rgb_array", n_lanes=5)
     img.reset(seed=1)
     frame = img.render()
-    assert frame.dtype == np.uint8 and frame.shape == (5 * 32, 4 * 32, 3)
+    assert frame.dtype == np.uint8 and frame.shape == (5 * 32, 5 * 32, 3)
 
 
 def test_config_errors():
@@ -102,12 +103,12 @@ def test_bad_actions_refused(action):
 
 
 def test_second_instance_does_not_compile_again():
-    a = jg.make_grid(n_lanes=3)
+    a = jg.make_grid()
     a.reset(seed=0)
     a.step(0)
     fns = jg.compiled(a.env)
     sizes = fns.reset._cache_size(), fns.step._cache_size()
-    b = gymnasium.make("jaxdrive/Grid-v0", n_lanes=3, max_steps=17, style="tailgating")  # other values only
+    b = gymnasium.make("jaxdrive/Grid-v0", max_steps=17, style="tailgating")  # other values only
     b.reset(seed=1)
     b.step(np.array([2]))
     b.step(np.int64(4))
@@ -149,14 +150,14 @@ def test_vector_env_matches_sync_vector_env():
 
 
 def test_vector_env_reset_mask_and_bad_actions():
-    vec = jg.make_grid_vec(num_envs=4)
+    vec = jg.make_grid_vec(num_envs=5)  # the batch size of the test above: its compiled programs
     o, _ = vec.reset(seed=0)
-    o_b, _ = vec.reset(options={"reset_mask": np.array([False, True, False, False])})
-    np.testing.assert_array_equal(o_b[[0, 2, 3]], o[[0, 2, 3]])
+    o_b, _ = vec.reset(options={"reset_mask": np.array([False, True, False, False, False])})
+    np.testing.assert_array_equal(o_b[[0, 2, 3, 4]], o[[0, 2, 3, 4]])
     with pytest.raises(ValueError, match="actions"):
-        vec.step(np.zeros(3, int))
+        vec.step(np.zeros(4, int))
     with pytest.raises(ValueError, match="actions"):
-        vec.step(np.full(4, 5))
+        vec.step(np.full(5, 5))
 
 
 def test_sb3_check_env():
