@@ -2,6 +2,7 @@
 written from highway-env's definitions (KinematicObservation, OccupancyGridObservation, compute_ttc_grid):
 highway-env's frame has x along the road and y = 4 m x lane index (to the right), headings clockwise."""
 
+import functools
 import math
 
 import jax
@@ -21,6 +22,7 @@ ENTRIES = [(100.0, 0, 25.0), (120.0, 0, 20.0), (95.0, 1, 22.0), (60.0, 1, 30.0),
 A, A_DY, A_H = 1, 1.0, 0.1
 
 
+@functools.cache  # one scene (and one set of its set-up programs) for every test
 def scene():
     road = rd.highway(2000.0, pattern="straight", n_lanes=N_LANES)
     params = sim.make_params(road.lane_width)
@@ -81,7 +83,7 @@ def test_kinematics_by_hand(kw):
 def test_kinematics_shuffled_keeps_the_ego_row_and_the_rows():
     st, road, lengths = scene()
     o = kin_opts(order="shuffled", vehicles_count=6, see_behind=True)
-    obs = np.asarray(observe.kinematics(st, road, lengths, o, jax.random.PRNGKey(3)))
+    obs = np.asarray(jax.jit(lambda st: observe.kinematics(st, road, lengths, o, jax.random.PRNGKey(3)))(st))
     ref = by_hand_kinematics(o["features"], 7, see_behind=True)  # every vehicle within 200 m (slot order)
     np.testing.assert_allclose(obs[0], ref[0], atol=2e-5)
     rows = sorted(map(tuple, np.round(obs[1:], 4)))
@@ -142,7 +144,8 @@ def by_hand_ttc(horizon, pf, speeds, speed_index):
 def test_time_to_collision_by_hand(speed_index, horizon, pf):
     st, road, lengths = scene()
     speeds = (20.0, 25.0, 30.0)
-    g = np.asarray(observe.time_to_collision(st, road, lengths, horizon, pf, speeds, speed_index))
+    g = np.asarray(jax.jit(lambda st: observe.time_to_collision(st, road, lengths, horizon, pf, speeds,
+                                                                  speed_index))(st))
     ref = by_hand_ttc(horizon, pf, speeds, speed_index)
     assert g.shape == (3, 3, int(horizon * pf)) and ref[:, 0].min() == 1.0  # lane -1: beyond the road
     assert 0 < ref[:, 1:].sum()
