@@ -30,6 +30,8 @@ def _loss(mode, how, x0_scale=1.0, dt=2e-3, n=3):
     return f
 
 
+# the adjoint is an option off by default (slower than jax.grad, docs/performance.md): its checks run in make test-all
+@pytest.mark.slow
 @pytest.mark.parametrize("mode,how", [("rolling", "vjp"), pytest.param("rolling", "jacobian", marks=pytest.mark.slow),
                                       pytest.param("full", "vjp", marks=pytest.mark.slow),
                                       pytest.param("full", "jacobian", marks=pytest.mark.slow)])
