@@ -104,7 +104,7 @@ def test_cached_path_tables_equal_a_fresh_design(tmp_path, monkeypatch):
     assert [p.name.split("-")[0] for p in _entries(tmp_path)] == ["paths"]
 
 
-def test_the_policy_q_equals_mdp_solve_bit_for_bit(tmp_path, monkeypatch):
+def test_the_cached_policy_q_equals_a_fresh_mdp_solve(tmp_path, monkeypatch):
     monkeypatch.setenv("JAXDRIVE_COMPILATION_CACHE", str(tmp_path))
     ref = np.asarray(mdp.solve("overtaking", n_lanes=3).q, np.float32)
     for _ in range(2):  # solved and written, then loaded
