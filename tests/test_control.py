@@ -78,7 +78,7 @@ def test_feedforward_differentiable_wrt_G_and_params():
 
     with jax.enable_x64(True):
         G = jnp.asarray(AUTHORS_G)
-        gG, gcf = jax.grad(H_of, argnums=(0, 1))(G, 42000.0)
+        gG, gcf = jax.jit(jax.grad(H_of, argnums=(0, 1)))(G, 42000.0)  # one program, not per-operation dispatch
         _, pi0 = steady_state_closed_form(10.0, 42000.0, 80000.0)
         np.testing.assert_allclose(gG, -pi0, rtol=1e-9, atol=1e-12)  # dH/dG = -Pi
         h = 1.0
