@@ -41,7 +41,7 @@ def test_frenet_to_global_matches_integration(road, ref):
     s, x, y, th = ref
     idx = np.arange(0, s.size, 97)
     d = np.linspace(-6, 6, idx.size)
-    X, Y, T = rd.frenet_to_global(road, jnp.asarray(s[idx]), jnp.asarray(d))
+    X, Y, T = jax.jit(rd.frenet_to_global)(road, jnp.asarray(s[idx]), jnp.asarray(d))
     Xr = x[idx] - d * np.sin(th[idx])
     Yr = y[idx] + d * np.cos(th[idx])
     np.testing.assert_allclose(np.asarray(X), Xr, atol=2e-2)
@@ -66,8 +66,8 @@ def test_global_to_frenet_brute_force(road, ref):
 
 def test_beyond_ends_is_straight(road):
     L = float(road.length)
-    X, Y, T = rd.frenet_to_global(road, jnp.asarray([-30.0, L + 50.0]), jnp.asarray([1.0, -2.0]))
-    s, d, _ = rd.global_to_frenet(road, X, Y)
+    X, Y, T = jax.jit(rd.frenet_to_global)(road, jnp.asarray([-30.0, L + 50.0]), jnp.asarray([1.0, -2.0]))
+    s, d, _ = jax.jit(rd.global_to_frenet)(road, X, Y)  # compiled programs, not per-operation dispatch
     np.testing.assert_allclose(np.asarray(s), [-30.0, L + 50.0], atol=1e-2)
     np.testing.assert_allclose(np.asarray(d), [1.0, -2.0], atol=1e-3)
     assert float(T[0]) == 0.0
@@ -96,7 +96,7 @@ def test_atan2_all_quadrants_vs_numpy():
     edge = np.array([0.0, 0.0, 1.0, -1.0, 0.0, 2.0, -2.0, 3.0], np.float32)
     edge_x = np.array([0.0, 1.0, 0.0, 0.0, -1.0, 2.0, -2.0, -3.0], np.float32)
     y, x = np.concatenate([y, edge]), np.concatenate([x, edge_x])
-    got = np.asarray(rd.atan2(jnp.asarray(y), jnp.asarray(x)))
+    got = np.asarray(jax.jit(rd.atan2)(jnp.asarray(y), jnp.asarray(x)))
     ref = np.arctan2(y.astype(float), x.astype(float))
     ref[(y == 0) & (x < 0)] = np.pi  # +0 and the branch cut: +pi
     assert np.abs(got - ref).max() < 5e-7
