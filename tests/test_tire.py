@@ -125,7 +125,7 @@ def test_friction_forces_finite_at_zero_slip_with_finite_gradients():
         return fx + 2.0 * fy
 
     assert float(f(0.0, 0.0)) == 0.0
-    g = jax.grad(f, argnums=(0, 1))(0.0, 0.0)
+    g = jax.jit(jax.grad(f, argnums=(0, 1)))(0.0, 0.0)  # one program, not per-operation dispatch
     assert np.all(np.isfinite(g))
     # gradient at zero slip is the linear stiffness -B C D f_z
     np.testing.assert_allclose(np.array(g), -3.9 * 5.4 * 0.7 * 5000.0 * np.array([1.0, 2.0]), rtol=1e-4)
@@ -223,7 +223,8 @@ def test_static_zero_E_path_equals_traced_E_zero():
     s = jnp.linspace(0.0, 0.6, 301, dtype=jnp.float32)
     ty0 = TyreParams(B=6.0, C=1.8, D=0.9, E=0.0)
     traced = jax.jit(lambda e: tire.magic_formula(s, ty0.replace(E=e)))(jnp.float32(0.0))
-    np.testing.assert_allclose(np.asarray(tire.magic_formula(s, ty0)), np_magic(np.asarray(s), 6.0, 1.8, 0.9),
+    static = jax.jit(lambda s: tire.magic_formula(s, ty0))(s)  # E = 0.0 a Python float: the static path
+    np.testing.assert_allclose(np.asarray(static), np_magic(np.asarray(s), 6.0, 1.8, 0.9),
                                rtol=0, atol=2e-6)
     np.testing.assert_allclose(np.asarray(traced), np_magic(np.asarray(s), 6.0, 1.8, 0.9), rtol=0, atol=2e-6)
     s_star = float(jax.jit(lambda e: tire.peak_slip(ty0.replace(E=e)))(jnp.float32(0.0)))
@@ -235,7 +236,8 @@ def test_static_zero_E_path_equals_traced_E_zero():
 def test_clip_rear_force_is_clip_to_eq30_bounds(ty):
     """One-division clip equals clip(f, f_lower, f_upper) of eq. (30), over both signs, the bounds and beyond."""
     tb = np.tile(np.linspace(-0.4, 0.4, 161), 41)
-    up, lo = (np.asarray(v, np.float64) for v in jax.vmap(lambda t: tire.rear_force_bounds_tan(t, VEH, ty))(tb))
+    up, lo = (np.asarray(v, np.float64) for v in jax.jit(jax.vmap(lambda t: tire.rear_force_bounds_tan(t, VEH, ty)))(
+        tb))
     f = np.repeat(np.linspace(-1.5, 1.5, 41), 161) * np.where(np.repeat(np.linspace(-1.5, 1.5, 41), 161) > 0,
                                                                up, -lo)
     got = np.asarray(jax.jit(jax.vmap(lambda c, t: tire.clip_rear_force(c, t, VEH, ty)))(f, tb), np.float64)
