@@ -205,7 +205,7 @@ def test_materialized_steps_equal_rollouts_one_at_a_time(bootstrap):
 def test_epsilon_greedy_frequencies():
     gmask = jnp.int32(0b00110)  # actions 1, 2 greedy
     u = jnp.arange(0, 65536, 7, dtype=jnp.int32)
-    a = jax.vmap(lambda ue, up: QL.epsilon_greedy(gmask, ue, up, 0.25))(u, (u * 40503) % 65536)
+    a = jax.jit(jax.vmap(lambda ue, up: QL.epsilon_greedy(gmask, ue, up, 0.25)))(u, (u * 40503) % 65536)  # one program
     a = np.asarray(a)
     frac = np.bincount(a, minlength=5) / len(a)
     np.testing.assert_allclose(frac, [0.25 / 3, 0.375, 0.375, 0.25 / 3, 0.25 / 3], atol=0.01)
