@@ -191,6 +191,11 @@ def main(argv=None):
             ap.error(f"--xla must be KEY=VALUE, got {opt}")
         num = int(val) if val.lstrip("-").isdigit() else val
         extra[f"jax+{opt}"] = {key: {"true": True, "false": False}.get(val.lower(), num)}
+        try:  # an option this jaxlib's XLA lacks fails at compile: checked on a tiny program before any work
+            jax.jit(lambda x: x + 1.0, compiler_options=extra[f"jax+{opt}"]).lower(1.0).compile()
+        except jax.errors.JaxRuntimeError as e:
+            ap.error(f"--xla must name an XLA compile option of this jaxlib with a valid value, got {opt} "
+                     f"({str(e).splitlines()[0]})")
     if a.against is not None and a.xla is not None:
         ap.error("--against and --xla cannot be combined")
     if a.xla is not None:
