@@ -118,7 +118,8 @@ def circle_table(R, length=300.0, n=3001):
                              jnp.asarray(s / R), jnp.full(n, 1.0 / R), jnp.asarray(s))
 
 
-@pytest.mark.parametrize("mode", ["rolling", "full"])
+# the full level's variant in make test-all (its own compiled 20 s loop); the rolling level keeps the claim here
+@pytest.mark.parametrize("mode", ["rolling", pytest.param("full", marks=pytest.mark.slow)])
 def test_nonlinear_closed_loop_constant_curvature_under_1mm(mode):
     from jaxdrive import tracking
 
