@@ -21,8 +21,9 @@ import numpy as np
 
 from jaxdrive import files
 
-# JAX option -> (type, value; None = the folder): cache every compile over 0.5 s, whatever its size
-_SETTINGS = {"jax_compilation_cache_dir": (str, None), "jax_persistent_cache_min_compile_time_secs": (float, "0.5"),
+# JAX option -> (type, value; None = the folder): cache every compile, however short or small (a fresh process's
+# host set-up loads its small jits: warm simulate set-up 1.04 -> 0.41 s at 64 scenes, 1.20 -> 0.88 s at 4096)
+_SETTINGS = {"jax_compilation_cache_dir": (str, None), "jax_persistent_cache_min_compile_time_secs": (float, "0"),
              "jax_persistent_cache_min_entry_size_bytes": (int, "0")}
 _KEY = "__key__"  # the entry's full key, stored beside its arrays and compared on load
 
