@@ -15,14 +15,15 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
+# PYTHONDONTWRITEBYTECODE cleared: the suite's many CLI subprocesses then import jaxdrive's compiled bytecode
 test: $(STAMP)
 	$(BIN)/ruff check jaxdrive kernels experiments tests
-	$(BIN)/python -m pytest -n auto --dist loadfile
+	PYTHONDONTWRITEBYTECODE= $(BIN)/python -m pytest -n auto --dist loadfile
 
 test-all: $(STAMP)
 	$(BIN)/python -m pip install -q torch==2.13.0 -e '.[test,sb3,rl,highway,bench,peers,export]'
 	$(BIN)/ruff check jaxdrive kernels experiments tests
-	JAXDRIVE_FUZZ_EXAMPLES=10000 $(BIN)/python -m pytest -n auto --dist loadfile -m ''
+	PYTHONDONTWRITEBYTECODE= JAXDRIVE_FUZZ_EXAMPLES=10000 $(BIN)/python -m pytest -n auto --dist loadfile -m ''
 
 lint: $(STAMP)
 	$(BIN)/ruff check jaxdrive kernels experiments tests
