@@ -19,6 +19,9 @@ import tempfile
 
 import harness as benchmark
 
+from jaxdrive.errors import ParameterError
+from jaxdrive.scenarios import runs
+
 CHILD = """
 import json, resource, sys, time
 t0 = time.perf_counter()
@@ -48,7 +51,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenes", default="1,64,1024,4096", help="batch sizes, comma list (1-100000 each)")
     ap.add_argument("--preset", default="highway-idm", help="catalog scenario or distribution preset")
-    ap.add_argument("--fidelity", default="kinematic", help="vehicle model of the run (kinematic, rolling, full)")
+    ap.add_argument("--fidelity", default="kinematic", choices=("kinematic", "rolling", "full"),
+                    help="vehicle model of the run")
     ap.add_argument("--repeats", type=int, default=1, help="fresh processes per row (1-20; rows report each)")
     ap.add_argument("--json", action="store_true", help="one JSON line on stdout")
     a = ap.parse_args(argv)
@@ -60,6 +64,10 @@ def main(argv=None):
         ap.error(f"--scenes must be a comma list of integers in [1, 100000], got {a.scenes!r}")
     if not 1 <= a.repeats <= 20:
         ap.error(f"--repeats must be in [1, 20], got {a.repeats}")
+    try:  # the preset's name, before any child process starts
+        runs.run_spec(scenario=a.preset, scenes=1, seconds=1, mode=a.fidelity)
+    except ParameterError as e:
+        ap.error(f"--preset: {e}")
     rows = []
     with tempfile.TemporaryDirectory(prefix="jaxdrive-setup-bench-") as tmp:
         warm = os.path.join(tmp, "cache")

@@ -243,8 +243,8 @@ def rollout_cost(x0, packed, end, v_ref, gains, vehicle, tyre, ctrl, w: Objectiv
         delta, dpsi = u[0], err[3]
         ui = veh.input_terms(u, vehicle)
         if cfg.adjoint:
-            st1 = rk4_adjoint.rk4_scan_adjoint(st, ui, (mc, vehicle, tyre), cfg.dt, cfg.sub_steps, cfg.mode,
-                                               "literal", cfg.adjoint)
+            st1 = rk4_adjoint.rk4_scan_adjoint(st, ui, (mc, vehicle, tyre), cfg.dt, cfg.sub_steps, kw["mode"],
+                                               kw["beyond_peak"], cfg.adjoint)
         else:
             st1 = veh.rk4_scan(st, ui, mc, cfg.dt, cfg.sub_steps, vehicle, tyre, remat_stage=cfg.stage_remat, **kw)
         a_y = (st1[veh.VY] - st[veh.VY]) * rate + st[veh.VX] * st[veh.R]  # mean dV_y/dt over the period + V r
