@@ -82,6 +82,8 @@ def main(argv=None):
                          "chunks split over host threads; K > 1 shards each chunk over K host devices; "
                          "re-runs itself with XLA_FLAGS set)")
     args = ap.parse_args(argv)
+    if not 1 <= args.host_devices <= 1024:
+        ap.error(f"--host-devices: must be an integer in [1, 1024], got {args.host_devices}")
     if args.host_devices > 1 and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
         env = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", "")
                + f" --xla_force_host_platform_device_count={args.host_devices}"}
