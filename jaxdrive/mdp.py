@@ -174,6 +174,7 @@ VI_TOL = 1e-12  # value iteration stops when its error bound is below VI_TOL·ma
 VI_MAX_ITERS = 100_000
 # The exact solve's jit: XLA:CPU's classic emitters at LLVM -O1 compile it in 0.90-0.94 CPU-s instead of 1.57-1.69,
 # its run as fast (64 random rows 3.0-3.4 against 3.6-4.1 CPU-s), same bits.
+SOLVE_MIN_ROWS = 8  # a padded row costs ~7 ms CPU per chunk; a solver compile 0.9-1.7 CPU-s
 SOLVE_OPTIONS = {"xla_cpu_use_fusion_emitters": False, "xla_backend_optimization_level": 1}
 
 
@@ -182,12 +183,13 @@ def solve_batch(weights, gamma, n_lanes: int):
 
     ``weights`` (L, 9), ``gamma`` (L,) already validated; equals ``solve`` for each row bit for bit. Rows with
     the same bytes of (weights, γ) are solved once (a row's solve does not depend on its batch mates); the
-    distinct rows are padded to a power of two below L, else to L (one compile per size).
+    distinct rows are padded to a power of two, at least SOLVE_MIN_ROWS, below L, else to L (one compile per
+    size: sweeps of 2 to 8 distinct rows per chunk share one program).
     """
     key = np.ascontiguousarray(np.concatenate([np.asarray(weights, np.float64).reshape(len(gamma), -1),
                                                np.asarray(gamma, np.float64).reshape(-1, 1)], 1))
     _, first, inv = np.unique(key.view(f"V{key.shape[1] * 8}").ravel(), return_index=True, return_inverse=True)
-    m = 1 << max(len(first) - 1, 0).bit_length()
+    m = max(SOLVE_MIN_ROWS, 1 << max(len(first) - 1, 0).bit_length())
     rows = np.concatenate([first, np.repeat(first[-1:], (m if m < len(key) else len(key)) - len(first))])
     with jax.enable_x64(True):
         _, q, opt, reach = _solve_batched(n_lanes)(jnp.asarray(key[rows, :-1]), jnp.asarray(key[rows, -1]))

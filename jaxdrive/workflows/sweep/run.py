@@ -54,9 +54,10 @@ def _train_fn(n_lanes, envs, bootstrap, segments, n_eval_steps, mesh):
     if key not in _FNS:
         traced = threading.Event()
 
-        def train(keys, params):
+        def train(keys, params):  # keys: (L, 2) uint32 key data (host-sliceable, no eager gather to compile)
             TRACES["train"] += 1
-            st, gmask, visited = QL.train_curve(keys, params, envs, segments, n_lanes, bootstrap)
+            st, gmask, visited = QL.train_curve(jax.random.wrap_key_data(keys), params, envs, segments, n_lanes,
+                                                bootstrap)
             traced.set()  # the rest of ``precompile`` releases the GIL (lowering, XLA)
             return {"q": st.q, "episodes": st.episodes, "steps": st.step, "gmask": gmask, "visited": visited}
 
@@ -177,9 +178,10 @@ def _inputs(spec: Spec, cfg: dict, optimal, reachable) -> tuple:
 
 
 def _keys_and_seeds(seed, eval_seed, n_eval: int):
-    """The learners' PRNG keys and the evaluation episodes' seeds in one compiled call (op by op, a dozen eager
-    compiles ran on the main thread before the training program's compile: 0.6-0.7 CPU-s cold, 0.26-0.30 so)."""
-    keys = jax.vmap(jax.random.key)(seed.astype(jnp.int32))
+    """The learners' PRNG key data (L, 2) uint32 and the evaluation episodes' seeds in one compiled call (op by
+    op, a dozen eager compiles ran on the main thread before the training program's compile: 0.6-0.7 CPU-s cold,
+    0.26-0.30 so). Raw key data, not typed keys: host threads slice it in NumPy (typed keys: eager gathers)."""
+    keys = jax.random.key_data(jax.vmap(jax.random.key)(seed.astype(jnp.int32)))
     return keys, T.hash32(eval_seed ^ T.hash32(jnp.arange(1, n_eval + 1, dtype=jnp.uint32)))
 
 
