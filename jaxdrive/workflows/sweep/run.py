@@ -10,7 +10,6 @@ Each finished chunk is checkpointed by the ``SweepWriter`` (store.py), so a kill
 from __future__ import annotations
 
 import math
-import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -52,13 +51,10 @@ def _train_fn(n_lanes, envs, bootstrap, segments, n_eval_steps, mesh):
     the curve points, greedy policy and predicate failure counts (``ChunkProgram``)."""
     key = (n_lanes, envs, bootstrap, segments, n_eval_steps, mesh)
     if key not in _FNS:
-        traced = threading.Event()
-
         def train(keys, params):  # keys: (L, 2) uint32 key data (host-sliceable, no eager gather to compile)
             TRACES["train"] += 1
             st, gmask, visited = QL.train_curve(jax.random.wrap_key_data(keys), params, envs, segments, n_lanes,
                                                 bootstrap)
-            traced.set()  # the rest of ``precompile`` releases the GIL (lowering, XLA)
             return {"q": st.q, "episodes": st.episodes, "steps": st.step, "gmask": gmask, "visited": visited}
 
         def evaluate(gmask, visited, params, optimal, reachable, eval_seeds):
@@ -80,7 +76,7 @@ def _train_fn(n_lanes, envs, bootstrap, segments, n_eval_steps, mesh):
         else:  # one device: the learners split over concurrent calls from host threads
             progs = SplitBatch(jax.jit(train), n_batched=2, min_slice=1), SplitBatch(jax.jit(evaluate), n_batched=4,
                                                                                      min_slice=1)
-        _FNS[key] = ChunkProgram(*progs, traced)
+        _FNS[key] = ChunkProgram(*progs)
     return _FNS[key]
 
 
@@ -89,8 +85,8 @@ class ChunkProgram:
     solutions, eval seeds). The evaluation is traced and compiled on a second thread while XLA compiles the
     training (XLA releases the GIL), and a chunk's evaluation can run beside the next chunk's training."""
 
-    def __init__(self, train, evaluate, traced):
-        self.train, self.evaluate, self.traced = train, evaluate, traced
+    def __init__(self, train, evaluate):
+        self.train, self.evaluate = train, evaluate
 
     @staticmethod
     def eval_args(out, args) -> tuple:
@@ -104,16 +100,29 @@ class ChunkProgram:
                "visited": np.zeros((n, n_points, 3 * T.N_STATES), bool)}
         return self.eval_args(out, args)
 
-    def compile_train(self, args, pool, n_points: int):
-        """Compile ``train`` for these arguments (returns when it is compiled); ``evaluate``'s compile is
-        submitted to ``pool`` once the training's trace is done → the future of the evaluation's compile."""
-        with ThreadPoolExecutor(1) as own:
-            done = own.submit(self.train.precompile, *args[:2])
-            done.add_done_callback(lambda _: self.traced.set())  # set already when compiled before
-            self.traced.wait()
-            ev = pool.submit(self.evaluate.precompile, *self.placeholder_eval_args(args, n_points))
-            done.result()
+    def compile_train(self, args, pool, n_points: int, after_lowering=None):
+        """Compile ``train`` for these arguments (returns when it is compiled). Its trace and lowering (Python,
+        holding the GIL) run first, alone; then ``after_lowering()`` is called and ``evaluate``'s compile is
+        submitted to ``pool``, so their Python work overlaps XLA's compile of ``train`` → the future of the
+        evaluation's compile."""
+        one = self._call_args(self.train, args[:2])
+        self.train.jitted.trace(*one).lower()  # cached by jit: ``precompile`` below reuses the trace and lowering
+        if after_lowering is not None:
+            after_lowering()
+        ev = pool.submit(self.evaluate.precompile, *self.placeholder_eval_args(args, n_points))
+        self.train.precompile(*args[:2])
         return ev
+
+    @staticmethod
+    def _call_args(prog, args) -> tuple:
+        """The arguments of one compiled call of ``prog``: one host-thread slice (``SplitBatch.plan``)."""
+        if not isinstance(prog, SplitBatch):
+            return args
+        n = int(np.shape(jax.tree.leaves(args[0])[0])[0])
+        k, m = prog.plan(n)
+        if k == 1:
+            return args
+        return tuple(jax.tree.map(lambda x: np.asarray(x)[np.minimum(np.arange(m), n - 1)], a) for a in args)
 
     def precompile(self, *args, n_points: int):
         """Compile both programs for these arguments; returns self."""
@@ -167,14 +176,27 @@ def prepare_chunk(spec: Spec, static: tuple, cfg: dict) -> tuple:
 
 
 def _inputs(spec: Spec, cfg: dict, optimal, reachable) -> tuple:
-    p = cfg["tv_probs"] / cfg["tv_probs"].sum(1, keepdims=True)
-    f32, i32 = np.float32, np.int32
-    params = T.MDPParams(*(jnp.asarray(np.asarray(x, d)) for x, d in (
-        (p, f32), (cfg["weights"], f32), (cfg["epsilon"], f32), (cfg["alpha"], f32), (cfg["gamma"], f32),
-        (cfg["episode_len"], i32), (cfg["init_density"], f32), (cfg["kappa_period"], i32))))
+    params = _params(cfg)
     keys, eval_seeds = xla_options.host_jit(_keys_and_seeds, (2,))(np.asarray(cfg["seed"], np.uint32),
                                                                  np.uint32(spec.eval_seed), spec.eval_episodes)
     return keys, params, jnp.asarray(optimal), jnp.asarray(reachable), eval_seeds
+
+
+def _params(cfg: dict) -> T.MDPParams:
+    p = cfg["tv_probs"] / cfg["tv_probs"].sum(1, keepdims=True)
+    f32, i32 = np.float32, np.int32
+    return T.MDPParams(*(jnp.asarray(np.asarray(x, d)) for x, d in (
+        (p, f32), (cfg["weights"], f32), (cfg["epsilon"], f32), (cfg["alpha"], f32), (cfg["gamma"], f32),
+        (cfg["episode_len"], i32), (cfg["init_density"], f32), (cfg["kappa_period"], i32))))
+
+
+def _placeholder_inputs(spec: Spec, cfg: dict, c: int) -> tuple:
+    """``_inputs``' types and shapes for a chunk of ``c`` learners without computing anything (compiles
+    nothing on the critical path before the training program's trace)."""
+    keys, optimal, reachable, seeds = (jnp.asarray(np.zeros(sh, d)) for sh, d in (
+        ((c, 2), np.uint32), ((c, 3, T.N_STATES, T.N_ACTIONS), bool), ((T.N_STATES,), bool),
+        ((spec.eval_episodes,), np.uint32)))
+    return keys, _params(cfg), optimal, reachable, seeds
 
 
 def _keys_and_seeds(seed, eval_seed, n_eval: int):
@@ -246,20 +268,25 @@ def _compute(spec, writer, todo, mesh, parts, timer, bar, n_plan) -> list:
 
     chunk_seconds, compiled, posts = [], {}, []
     with ThreadPoolExecutor(1) as prep_pool, ThreadPoolExecutor(1) as post_pool:
-        nxt = prep_pool.submit(lambda: prepare_chunk(spec, todo[0][1], configs(todo[0]))) if todo else None
+        def prep(job):
+            return prep_pool.submit(lambda: prepare_chunk(spec, job[1], configs(job)))
+
+        nxt = None
         for j, job in enumerate(todo):
             g, static, ci, idx, c = job
             fn = chunk_program(spec, static, mesh)
-            if static not in compiled:  # compiled from placeholder solutions while the prep thread solves
+            if static not in compiled:  # compiled from placeholder inputs; the prep thread solves meanwhile
                 tc = time.perf_counter()
-                args0 = _inputs(spec, configs(job), np.zeros((c, 3, 320, 5), bool), np.zeros(320, bool))
-                compiled[static] = fn.compile_train(args0, post_pool, n_points)
+                start = [] if nxt is None else [nxt]  # the first inputs start once the training is lowered
+                compiled[static] = fn.compile_train(_placeholder_inputs(spec, configs(job), c), post_pool, n_points,
+                                                    after_lowering=lambda s=start, job=job: s or s.append(prep(job)))
+                nxt = start[0]
                 timer["compile"] += time.perf_counter() - tc
+            nxt = nxt or prep(job)
             tw = time.perf_counter()
             args = nxt.result()
             timer["certification"] += time.perf_counter() - tw
-            if j + 1 < len(todo):
-                nxt = prep_pool.submit(lambda job=todo[j + 1]: prepare_chunk(spec, job[1], configs(job)))
+            nxt = prep(todo[j + 1]) if j + 1 < len(todo) else None
             tc = time.perf_counter()
             out = jax.block_until_ready(fn.train(*args[:2]))
             chunk_seconds.append(time.perf_counter() - tc)
