@@ -154,14 +154,15 @@ def _reverse_progress(offset_left, table_offsets):
     return jnp.interp(table_offsets[-1] - offset_left, table_offsets, jnp.linspace(0.0, 1.0, M))
 
 
-def mobil_step(state: SimState, params: SimParams, road: rd.Road, block_period=0.1) -> SimState:
+def mobil_step(state: SimState, params: SimParams, road: rd.Road, block_period=0.1, sd=None) -> SimState:
     """Start of a block: IDM / MOBIL slots not changing lane decide (mobil_choice, one claim per gap); those
-    changing abort when their new follower's gap closes. The event vehicle and the HV are left alone."""
+    changing abort when their new follower's gap closes. The event vehicle and the HV are left alone.
+    ``sd``: the (s, d) projection of state.x when the caller has it (one projection in the program)."""
     params = with_type_speeds(params, state.vtype)
     scn = params.scenario
     N = state.x.shape[0]
     idx = jnp.arange(N)
-    s, d, _ = rd.global_to_frenet(road, state.x[:, veh.X], state.x[:, veh.Y])
+    s, d = rd.global_to_frenet(road, state.x[:, veh.X], state.x[:, veh.Y])[:2] if sd is None else sd
     v = state.x[:, veh.VX]
     length = params.types.length[state.vtype]
     lanes = lane_sets(state.lane, state.target, rd.lane_of(road, d))

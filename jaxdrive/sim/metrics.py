@@ -107,11 +107,14 @@ def _record(m, state, onset_u, x, length, width, s, changing, headway):
     k2 = jnp.argmax(score2)
     pair = lambda kk: (kk // N, kk % N)
     i, j = pair(k)
-    cfg, head = contact_configuration(x, length, width, i, j)
-    fault = at_fault(i, j, cfg, s, changing, state.lc_end_t, state.t, headway)
     i2, j2 = pair(k2)
-    fault2 = at_fault(i2, j2, contact_configuration(x, length, width, i2, j2)[0], s, changing, state.lc_end_t,
-                      state.t, headway)
+
+    def rule(a, b):  # both pairs as one vmapped evaluation (one copy of the contact rules in the program)
+        c, hd = contact_configuration(x, length, width, a, b)
+        return c, hd, at_fault(a, b, c, s, changing, state.lc_end_t, state.t, headway)
+
+    cfgs, heads, faults = jax.vmap(rule)(jnp.stack([i, i2]), jnp.stack([j, j2]))
+    cfg, head, fault, fault2 = cfgs[0], heads[0], faults[0], faults[1]
     rest = (score2.at[k2].set(0) > 0).reshape(N, N)
     fol = jnp.where(s[:, None] <= s[None, :], ar[:, None], ar[None, :])
     on1, on2 = score[k] > 0, score2[k2] > 0

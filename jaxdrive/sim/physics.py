@@ -72,8 +72,9 @@ def kinematic_steer(e, psi_err, rho, vx, wheelbase, lr, steer_max):
     return jnp.clip(jnp.arctan(wheelbase * u), -steer_max, steer_max)
 
 
-def physics(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, leader, n_steps: int):
-    """n_steps physics steps with fixed maneuvers and leaders; returns (x, commanded acceleration)."""
+def physics(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, leader, n_steps: int, sd=None):
+    """n_steps physics steps with fixed maneuvers and leaders; returns (x, commanded acceleration). ``sd``: the
+    (s, d) projection of state.x when the caller has it."""
     N = state.x.shape[0]
     ty = params.types.of(state.vtype)
     vp, length = ty.vehicle, ty.length
@@ -95,7 +96,7 @@ def physics(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, l
     mc = jax.vmap(lambda v: veh.model_constants(v, params.tyre, mode=cfg.mode, beyond_peak=cfg.beyond_peak))(vp)
     if params.scenario is not None:  # no overtaking on the right (sim.lanechange): each IDM slot's left leader
         params = events.with_type_speeds(params, state.vtype)  # the drivers' v0 at most their type's top speed
-        s_b, d_b, _ = rd.global_to_frenet(road, state.x[:, veh.X], state.x[:, veh.Y])
+        s_b, d_b = rd.global_to_frenet(road, state.x[:, veh.X], state.x[:, veh.Y])[:2] if sd is None else sd
         ev = state.event
         left = lanechange.left_leaders(s_b, state.x[:, veh.VX], length, lane_sets(state.lane, state.target,
                                                                                  rd.lane_of(road, d_b)),

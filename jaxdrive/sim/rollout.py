@@ -34,18 +34,22 @@ def _frenet(x, road):
 def block(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig):
     """One block: (scenario event,) leaders, steps_per_block physics steps, then lane-change closing,
     collisions and metrics."""
+    # barriers (same bits): XLA:CPU would otherwise fuse the event's placement into every consumer of the state,
+    # the lane-change decisions into every (i, j) pair of the leader search and the physics step (and the
+    # projection) into each of its three to four consumer loops
     if state.event is not None:
-        state = events.event_step(state, params, road)
-        state = mobil_step(state, params, road, cfg.block_period)  # IDM / MOBIL lane changes (keep-right, abort)
+        state = jax.lax.optimization_barrier(events.event_step(state, params, road))
+        sd = jax.lax.optimization_barrier(_frenet(state.x, road)[:2])  # one projection: MOBIL, leaders, physics
+        state = mobil_step(state, params, road, cfg.block_period, sd)  # IDM / MOBIL lane changes (keep-right, abort)
         state = state._replace(wreck=state.wreck & ~state.valid)  # a slot re-placed by the event is no wreck
         state = jax.lax.optimization_barrier(state)
-    # barriers (same bits): XLA:CPU would otherwise fuse the lane-change decisions into every (i, j) pair of the
-    # leader search and the physics step (and the projection) into each of its three to four consumer loops
-    s, d, _ = _frenet(state.x, road)
+    else:
+        sd = _frenet(state.x, road)[:2]
+    s, d = sd
     leader = jax.lax.optimization_barrier(geometry.leaders(s, lane_sets(state.lane, state.target,
                                                                       rd.lane_of(road, d)), state.valid))
     state = state._replace(leader=leader)
-    x, acc = jax.lax.optimization_barrier(physics(state, params, road, cfg, leader, cfg.steps_per_block))
+    x, acc = jax.lax.optimization_barrier(physics(state, params, road, cfg, leader, cfg.steps_per_block, sd))
     state = state._replace(x=x, acc=acc, t=state.t + cfg.block_period)
     s, d, th = jax.lax.optimization_barrier(_frenet(x, road))
     ty = params.types.of(state.vtype)
