@@ -64,6 +64,11 @@ def enabled_params():
     """Existing params targets with at least one case outside KNOWN_FAILING_PARAMS."""
     out = []
     for k in PARAM_TARGETS:
+        t = PARAM_TARGETS[k]
+        if t.base and not any(f[0] == k for f in KNOWN_FAILING_PARAMS):  # its base instance costs a gain design:
+            if resolve(t.target) is not None:  # built when the test runs (which asserts that it tried a case)
+                out.append(k)
+            continue
         try:
             if _param_options(k):
                 out.append(k)

@@ -1,6 +1,7 @@
 """Closed-loop tracking (jaxdrive/tracking.py, kernels/control.py rollout): accuracy, breakdown, gradients,
 validation, CLI."""
 
+import functools
 import json
 
 import jax
@@ -18,7 +19,11 @@ from jaxdrive.params import ControllerParams, TyreParams, VehicleParams
 VP, TP, CP = VehicleParams(), TyreParams(), ControllerParams()
 # the full-level runs at 10 and 7 m/s for the breakdown bisection and the one-compile check: one program
 SPEEDS = np.array([10.0, 7.0])
-DURATION = max(float(tracking.lane_change_path(4.0, 0.01).s_end) / v for v in SPEEDS) + tracking.SETTLE_TIME
+
+
+@functools.cache
+def duration():  # computed when first needed, not at collection (a path design)
+    return max(float(tracking.lane_change_path(4.0, 0.01).s_end) / v for v in SPEEDS) + tracking.SETTLE_TIME
 
 
 def test_fig13_breakdown_located_by_bisection_at_10_and_7_ms():
@@ -31,7 +36,7 @@ def test_fig13_breakdown_located_by_bisection_at_10_and_7_ms():
     lo, hi = np.array([0.03, 0.05]), np.array([0.12, 0.2])
 
     def run(kappas):
-        res = tracking.track_batch(speeds, kappas, mode="full", record=False, duration=DURATION)
+        res = tracking.track_batch(speeds, kappas, mode="full", record=False, duration=duration())
         assert res["config"].dt <= 1e-3
         return res["metrics"]
 
@@ -110,7 +115,7 @@ def test_grad_of_rms_error_matches_finite_differences():
 def test_one_compiled_function_serves_batches_of_speeds_kappas_gains():
     """track_batch's runner (the Fig. 13 bisection's: full level, 10 and 7 m/s, the same duration) holds one
     executable for every batch of speeds, curvatures and gains, the bisection's calls included."""
-    cfg = tracking.make_config(DURATION, float(SPEEDS.min()), "full", record=False)
+    cfg = tracking.make_config(duration(), float(SPEEDS.min()), "full", record=False)
     fn = tracking.compiled_runner(cfg, VP, TP, CP)
     for scale, kappas in ((1.0, (0.02, 0.04)), (1.3, (0.06, 0.03))):
         tab = jax.tree.map(lambda *a: jnp.stack(a), *[tracking.lane_change_path(4.0, k) for k in kappas])

@@ -91,7 +91,8 @@ def run(spec: TuneSpec | None = None, out=None, *, resume=False, steps=None, pro
         if not (math.isfinite(loss) and _finite_tree(g)):
             raise UsageError(f"tune: non-finite loss or gradient at step {step} (loss {loss}); lower the learning "
                              "rate or the barrier weight")
-        updates, new_opt, cand, alpha = update(theta, opt_state, g)
+        updates, new_opt, cand = update(theta, opt_state, g)
+        alpha = fn.alpha(cand)  # the check's own program (check_start compiled it): update's compile stays small
         backtracks = 0
         while not (np.all(-np.asarray(alpha) > need) and _finite_tree(cand)):  # keep the margin: halve the step
             backtracks += 1
@@ -239,15 +240,13 @@ def _finite_tree(t):
 
 @functools.lru_cache(maxsize=8)
 def _step_fns(key: TuneSpec, optimiser):
-    """Jitted (optimiser step + margins of the candidate, scaled step) shared by runs of the same graph/optimiser."""
-    fn = compiled(key)
+    """Jitted (optimiser step, scaled step) shared by runs of the same graph/optimiser."""
     opt = make_optimiser(dataclasses.replace(key, optimiser=optimiser))
 
     @jax.jit
     def update(theta, opt_state, g):
         updates, new_opt = opt.update(g, opt_state, theta)
-        cand = optax.apply_updates(theta, updates)
-        return updates, new_opt, cand, fn.alpha(cand)
+        return updates, new_opt, optax.apply_updates(theta, updates)
 
     scaled = jax.jit(lambda th, u, c: optax.apply_updates(th, jax.tree.map(lambda a: a * c, u)))
     return update, scaled
