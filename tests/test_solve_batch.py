@@ -23,3 +23,17 @@ def test_repeated_rows_equal_their_own_solves():
         np.testing.assert_array_equal(opt[i], opt1[0])
         np.testing.assert_array_equal(reach, reach1)
     assert not np.array_equal(q[0], q[1])  # each row solved for its own weights and γ
+
+
+def test_two_to_eight_distinct_rows_share_one_solver_program():
+    """Chunks of 16 learners with 2, 5 and 8 distinct (weights, γ) rows: the distinct rows are padded to 8, so
+    one compiled solver serves all three, and each row is still its own solve."""
+    rng = np.random.default_rng(5)
+    w = np.asarray([T.W_OVERTAKING, T.W_TAILGATING, *rng.normal(0.0, 0.3, (6, T.N_FEATURES))])
+    g = rng.uniform(0.3, 0.9, 8)
+    q2, _, _ = mdp.solve_batch(w[np.arange(16) % 2], g[np.arange(16) % 2], 3)
+    compiled = mdp._solve_batched(3)._cache_size()
+    for k in (5, 8):
+        q, _, _ = mdp.solve_batch(w[np.arange(16) % k], g[np.arange(16) % k], 3)
+        assert q[:2].tobytes() == q2[:2].tobytes()  # rows 0 and 1 equal their solves beside other mates
+    assert mdp._solve_batched(3)._cache_size() == compiled
