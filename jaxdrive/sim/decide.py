@@ -95,46 +95,65 @@ def decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimCo
     keys = jax.random.split(key, N)
     headway = headways(params, N)
 
-    carry0 = dict(x=state.x, s=s, v=v, valid=valid, vtype=state.vtype, length=types.length[state.vtype],
-                  lanes=lanes0, lane=state.lane, target=state.target, maneuver=state.maneuver,
-                  timer=state.timer, v_set=state.v_set, lc_k=state.lc_k, lc_s0=state.lc_s0, lc_d0=state.lc_d0,
-                  acc=state.acc, born=jnp.zeros(N, bool), n_tv=jnp.sum(valid & ~is_hv), n_lc=jnp.zeros((), jnp.int32),
+    # per-slot fields packed by dtype (F32, I32 with the lane sets, BOOL): a slot's spawn and its decision each
+    # write one row per group (a dynamic-update-slice per group in the program, not one per field; same values)
+    F0 = dict(s=s, v=v, length=types.length[state.vtype], timer=state.timer, v_set=state.v_set, lc_s0=state.lc_s0,
+              lc_d0=state.lc_d0, acc=state.acc)
+    I0 = dict(vtype=state.vtype, lane=state.lane, target=state.target, maneuver=state.maneuver, lc_k=state.lc_k)
+    B0 = dict(valid=valid, born=jnp.zeros(N, bool))
+    dtypes = {k: a.dtype for k, a in (F0 | I0 | B0).items()}
+    col = {**{k: ("F", n) for n, k in enumerate(F0)}, **{k: ("I", n) for n, k in enumerate(I0)},
+           **{k: ("B", n) for n, k in enumerate(B0)}}
+    LANES = len(I0)  # the lane sets: columns LANES.. of I
+    get = lambda c, name: c[col[name][0]][:, col[name][1]].astype(dtypes[name])
+    carry0 = dict(x=state.x, F=jnp.stack(list(F0.values()), -1), I=jnp.concatenate(
+        [jnp.stack(list(I0.values()), -1), lanes0.astype(state.lane.dtype)], -1), B=jnp.stack(list(B0.values()), -1),
+                  n_tv=jnp.sum(valid & ~is_hv), n_lc=jnp.zeros((), jnp.int32),
                   n_tv_lc=jnp.zeros((), jnp.int32), n_unsafe=jnp.zeros((), jnp.int32), hv_bits=state.hv_bits,
                   hv_index=state.hv_index, hv_action=state.hv_action)
+
+    def put_rows(c, i, cond, vals):
+        """Row i of every group set to ``vals`` (name: value; lanes: (3,)) where ``cond``, kept elsewhere."""
+        for g in ("F", "I", "B"):
+            row = c[g][i]
+            new = [vals.get(k, row[n]) for k, (gg, n) in col.items() if gg == g]
+            if g == "I":
+                new += list(vals["lanes"]) if "lanes" in vals else [row[LANES + k] for k in range(3)]
+            new = jnp.stack([jnp.asarray(a).astype(c[g].dtype) for a in new])
+            c[g] = c[g].at[i].set(jnp.where(cond, new, row))
+        return c
 
     def body(c, i):
         k_spawn, k_pos, k_act, k_pol = jax.random.split(keys[i], 4)
         c = dict(c)
+        g = lambda name: get(c, name)
         # ---- respawn slot i (TVs only), outside the HV's view
         u = jax.random.uniform(k_spawn, (6,))
         dist = params.spawn_min + u[1] * (params.spawn_max - params.spawn_min)
-        s_new = c["s"][HV] + jnp.where(u[0] < 0.5, dist, -dist)
+        s_new = g("s")[HV] + jnp.where(u[0] < 0.5, dist, -dist)
         lane_new = draw_lane(u[2], n_lanes)
         t_new = draw_type(u[3], params.type_probs)
         vmin, vmax = types.v_min[t_new], types.v_max[t_new]
         v_new = vmin + u[4] * (vmax - vmin)
         len_new = types.length[t_new]
-        clear = spawn_clear(s_new, v_new, lane_new, len_new, c["s"], c["v"], c["lanes"], c["valid"], c["length"],
-                            params)
+        clear = spawn_clear(s_new, v_new, lane_new, len_new, g("s"), g("v"), c["I"][:, LANES:], g("valid"),
+                            g("length"), params)
         under = (params.keep_tvs < 0) | (c["n_tv"] < params.keep_tvs)  # the scene's TV count (density) held
-        do_spawn = (i != HV) & ~c["valid"][i] & ~state.wreck[i] & (params.spawn > 0.5) & (u[5] < params.spawn_prob) \
+        do_spawn = (i != HV) & ~g("valid")[i] & ~state.wreck[i] & (params.spawn > 0.5) & (u[5] < params.spawn_prob) \
             & clear & under  # a wreck's slot stays it
         c["n_tv"] = c["n_tv"] + do_spawn
         Xn, Yn, thn = rd.frenet_to_global(road, s_new, rd.lane_center(road, lane_new))
         x_new = vehicle_state(v_new, Xn, Yn, thn, types.vehicle.wheel_radius[t_new])
-        sp = lambda name, val: c[name].at[i].set(jnp.where(do_spawn, val, c[name][i]))
         c["x"] = c["x"].at[i].set(jnp.where(do_spawn, x_new, c["x"][i]))
-        for name, val in (("s", s_new), ("v", v_new), ("valid", True), ("vtype", t_new), ("length", len_new),
-                          ("lane", lane_new), ("target", lane_new), ("maneuver", MAINTAIN), ("timer", 0.0),
-                          ("v_set", v_new), ("acc", 0.0), ("born", True)):
-            c[name] = sp(name, val)
-        c["lanes"] = c["lanes"].at[i].set(jnp.where(do_spawn, jnp.full(3, lane_new), c["lanes"][i]))
+        c = put_rows(c, i, do_spawn, dict(s=s_new, v=v_new, valid=True, vtype=t_new, length=len_new, lane=lane_new,
+                                       target=lane_new, maneuver=MAINTAIN, timer=0.0, v_set=v_new, acc=0.0, born=True,
+                                       lanes=(lane_new,) * 3))
         # ---- decision of vehicle i: own view (HV: cell_dt) and the stricter tv_cell_dt view both must allow it
-        lane_i = c["lane"][i]
-        busy = (c["target"][i] != lane_i) | (c["timer"][i] > 0.0)
-        decide_i = c["valid"][i] & ~busy
+        lane_i = g("lane")[i]
+        busy = (g("target")[i] != lane_i) | (g("timer")[i] > 0.0)
+        decide_i = g("valid")[i] & ~busy
         cell_i = jnp.where(i == HV, params.cell_dt, params.tv_cell_dt)
-        view = lambda dt: occupancy(i, c["s"], c["v"], c["length"], headway, c["lanes"], c["acc"], c["valid"],
+        view = lambda dt: occupancy(i, g("s"), g("v"), g("length"), headway, c["I"][:, LANES:], g("acc"), g("valid"),
                                     n_lanes, lane_i, dt, params.brake_light)
         # both views as one vmapped occupancy (one copy of the cell test in the program)
         bits_view, bits_strict = jax.vmap(view)(jnp.stack([jnp.asarray(cell_i, jnp.float32),
@@ -152,12 +171,12 @@ def decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimCo
         ok = safe[a_raw] & (a_raw >= 0) & (a_raw < traffic.N_ACTIONS)  # an invalid action counts as unsafe
         a = jnp.where(ok, a_raw, MAINTAIN)
         # ---- start the maneuver: speed set-point (never overriding the gap of eq. 22) or a lane change
-        vi = c["v"][i]
-        vt = c["vtype"][i]
+        vi = g("v")[i]
+        vt = g("vtype")[i]
         v_top = jnp.where(i == HV, params.hv_v_max, types.v_max[vt])
         v_low = jnp.where(i == HV, 0.0, types.v_min[vt])
         lc = (a == LEFT) | (a == RIGHT)
-        base = jnp.where(a == ACCELERATE, jnp.maximum(c["v_set"][i], vi), vi)
+        base = jnp.where(a == ACCELERATE, jnp.maximum(g("v_set")[i], vi), vi)
         target_v = ctl.speed_target(jnp.where(lc, MAINTAIN, a), base, params.ctrl)
         v_set = jnp.where(a == BRAKE, jnp.maximum(target_v, v_low), jnp.minimum(target_v, v_top))
         hold = jnp.where((i != HV) & (a == MAINTAIN), params.tv_maintain_hold, params.hv_hold)
@@ -166,25 +185,23 @@ def decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimCo
             hold = jnp.where(params.scenario.model[i] == events.CELL, hold, 0.0)
         tgt = lane_i + jnp.where(a == LEFT, -1, jnp.where(a == RIGHT, 1, 0))
         lc_k = events.path_index(vi, params) if params.scenario is None else events.tv_path_index(i, vi, params)
-        upd = lambda name, val: c[name].at[i].set(jnp.where(decide_i, val, c[name][i]))
-        c["maneuver"] = upd("maneuver", a)
-        c["v_set"] = upd("v_set", v_set)
-        c["timer"] = upd("timer", jnp.where(lc, 0.0, hold))
-        c["target"] = upd("target", tgt)
-        c["lc_k"] = upd("lc_k", jnp.where(lc, lc_k, c["lc_k"][i]))
-        c["lc_s0"] = upd("lc_s0", jnp.where(lc, c["s"][i], c["lc_s0"][i]))
-        c["lc_d0"] = upd("lc_d0", jnp.where(lc, rd.lane_center(road, lane_i), c["lc_d0"][i]))
-        c["lanes"] = c["lanes"].at[i, 1].set(jnp.where(decide_i, tgt, c["lanes"][i, 1]))
+        lanes_i = c["I"][i, LANES:]
+        c = put_rows(c, i, decide_i, dict(maneuver=a, v_set=v_set, timer=jnp.where(lc, 0.0, hold), target=tgt,
+                                       lc_k=jnp.where(lc, lc_k, g("lc_k")[i]),
+                                       lc_s0=jnp.where(lc, g("s")[i], g("lc_s0")[i]),
+                                       lc_d0=jnp.where(lc, rd.lane_center(road, lane_i), g("lc_d0")[i]),
+                                       lanes=(lanes_i[0], tgt, lanes_i[2])))
         is0 = decide_i & (i == HV)
         c["n_lc"] = c["n_lc"] + (is0 & lc)
         c["n_tv_lc"] = c["n_tv_lc"] + (decide_i & (i != HV) & lc)
         c["n_unsafe"] = c["n_unsafe"] + (is0 & ~ok)
         c["hv_bits"] = jnp.where(i == HV, bits_view, c["hv_bits"])
         c["hv_index"] = jnp.where(i == HV, kappa * traffic.N_STATES + idx, c["hv_index"])
-        c["hv_action"] = jnp.where(i == HV, jnp.where(busy, c["maneuver"][i], a), c["hv_action"])
+        c["hv_action"] = jnp.where(i == HV, jnp.where(busy, get(c, "maneuver")[i], a), c["hv_action"])
         return c, None
 
     c, _ = jax.lax.scan(body, carry0, jnp.arange(N))
+    c = c | {k: get(c, k) for k in col}
     m = state.metrics
     m = m._replace(lane_changes=m.lane_changes + c["n_lc"], tv_lane_changes=m.tv_lane_changes + c["n_tv_lc"],
                    unsafe_actions=m.unsafe_actions + c["n_unsafe"])
