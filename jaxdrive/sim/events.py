@@ -250,13 +250,14 @@ def event_step(state, params: SimParams, road: rd.Road):
     v_cut = jnp.maximum(v_hv + vals.cutin_rel_speed, 0.0)
     own_free = ~jnp.any(jnp.any(lanes == hv_lane, -1) & state.valid & ~skip & (s > s_hv)
                         & (s < s_cut + 0.5 * (len_new + length) + PLACE_MARGIN))
-    ok_l = (hv_lane > 0) & _clear(s_cut, len_new, hv_lane - 1, s, lanes, state.valid, length, skip)
-    ok_r = (hv_lane < road.n_lanes - 1) & _clear(s_cut, len_new, hv_lane + 1, s, lanes, state.valid, length, skip)
+    # placements (cut-in left, cut-in right, jam tail: in the HV's lane, jam_distance ahead) as one vmapped test
+    s_jam = s_hv + vals.jam_distance
+    clear_l, clear_r, jam_ok = jax.vmap(lambda sn, ln: _clear(sn, len_new, ln, s, lanes, state.valid, length, skip))(
+        jnp.stack([s_cut, s_cut, s_jam]), jnp.stack([hv_lane - 1, hv_lane + 1, hv_lane]))
+    ok_l = (hv_lane > 0) & clear_l
+    ok_r = (hv_lane < road.n_lanes - 1) & clear_r
     cut_lane = jnp.where(ok_l, hv_lane - 1, hv_lane + 1)
     cut_ok = (ok_l | ok_r) & own_free
-    # jam tail: in the HV's lane, jam_distance ahead
-    s_jam = s_hv + vals.jam_distance
-    jam_ok = _clear(s_jam, len_new, hv_lane, s, lanes, state.valid, length, skip)
     # hard brake: the HV's current leader
     lead = state.leader[HV]
     kind = vals.event

@@ -67,7 +67,8 @@ def mobil_choice(i, s, v, length, lanes, valid, lane, n_lanes: int, params: SimP
 
 
 def _mobil(i, s, v, length, lanes, valid, lane, n_lanes: int, params: SimParams):
-    """mobil_choice's (action, margin) and the (gap, speed) ahead in every lane (lane_leaders)."""
+    """mobil_choice's (action, margin), the (gap, speed) ahead and ((gap, speed) behind, slot behind) in every
+    lane (lane_leaders)."""
     drivers = params.scenario.driver
     drv = lambda j: jax.tree.map(lambda a: a[j], drivers)
     p = drv(i)
@@ -88,7 +89,7 @@ def _mobil(i, s, v, length, lanes, valid, lane, n_lanes: int, params: SimParams)
     ok_l, m_l = side(-1)
     ok_r, m_r = side(1)
     act = jnp.where(ok_r & (m_r >= m_l), RIGHT, jnp.where(ok_l, LEFT, MAINTAIN))
-    return act.astype(jnp.int32), jnp.maximum(m_l, m_r), ahead
+    return act.astype(jnp.int32), jnp.maximum(m_l, m_r), ahead, (behind, j_behind)
 
 
 def keep_right_rate(i, s, v, length, lanes, valid, lane, params: SimParams):
@@ -170,15 +171,22 @@ def mobil_step(state: SimState, params: SimParams, road: rd.Road, block_period=0
     is_ev = ev.active & (idx == ev.slot) | (state.timer > 0.5 * HOLD)
     mine = (scn.model != CELL) & state.valid & ~is_ev
     changing = state.target != state.lane
-    def choice(i):  # the action and the keep-right rate from the same lane leaders (the right lane's: clipped,
-        # read only when RIGHT is chosen, i.e. when lane + 1 exists)
-        act, _, (g, vl) = _mobil(i, s, v, length, lanes, state.valid, state.lane[i], road.n_lanes, params)
+    drivers = scn.driver
+
+    def choice(i):  # the action, the keep-right rate (the right lane's leader: clipped, read only when RIGHT is
+        # chosen, i.e. when lane + 1 exists) and the new follower's IDM deceleration (the target lane's follower,
+        # for the abort below) from the same lane neighbours
+        act, _, (g, vl), ((g_b, v_b), j_b) = _mobil(i, s, v, length, lanes, state.valid, state.lane[i], road.n_lanes,
+                                                    params)
         right = jnp.clip(state.lane[i] + 1, 0, road.n_lanes - 1)
         rate = _keep_right_rate(events.take(g, right), events.take(vl, right), v[i],
                                 jax.tree.map(lambda a: a[i], params.scenario.driver))
-        return act, rate
+        tgt_i = jnp.clip(state.target[i], 0, road.n_lanes - 1)
+        g_nf, v_nf, j_nf = g_b[tgt_i], v_b[tgt_i], j_b[tgt_i]
+        a = idm.idm_accel(v_nf, v[i], g_nf, jax.tree.map(lambda a: a[j_nf], drivers))
+        return act, rate, jnp.where(jnp.isfinite(g_nf), a, 0.0)
 
-    act, rate = jax.vmap(choice)(idx)
+    act, rate, a_nf = jax.vmap(choice)(idx)
     lc = (act == LEFT) | (act == RIGHT)
     free = mine & ~changing & (state.timer <= 0.0)
     wish = jnp.where(free & (act == RIGHT), 1.0, jnp.where(free & (act == LEFT), -1.0, 0.0))
@@ -199,14 +207,6 @@ def mobil_step(state: SimState, params: SimParams, road: rd.Road, block_period=0
     go = want & ~(n_clash > 0.0)
     k_new = jax.vmap(lambda i: tv_path_index(i, v[i], params))(idx)
     # abort: the new follower (in the target lane) would brake harder than ABORT_FACTOR b_safe
-    drivers = scn.driver
-
-    def follower_decel(i):
-        _, (g_nf, v_nf), j_nf = lane_neighbours(i, s, v, length, lanes, state.valid, state.target[i])
-        a = idm.idm_accel(v_nf, v[i], g_nf, jax.tree.map(lambda a: a[j_nf], drivers))
-        return jnp.where(jnp.isfinite(g_nf), a, 0.0)
-
-    a_nf = jax.vmap(follower_decel)(idx)
     W = params.lane_width
     offset = jnp.abs(d - state.lc_d0)
     abort = mine & changing & (a_nf < -ABORT_FACTOR * drivers.b_safe) & (offset < 0.5 * W)
