@@ -153,14 +153,6 @@ def take(a, j):
     return jnp.max(jnp.where(hot, a, low), axis=0).astype(a.dtype)
 
 
-def take_rows(a, js):
-    """(a[js[0]], a[js[1]], ...) of a (k,) traced index along a's leading axis as one one-hot max (take's rule,
-    one reduction for the k rows and every column of a)."""
-    hot = (jnp.arange(a.shape[0])[None, :] == js[:, None]).reshape(js.shape + (a.shape[0],) + (1,) * (a.ndim - 1))
-    low = -jnp.inf if jnp.issubdtype(a.dtype, jnp.floating) else jnp.iinfo(a.dtype).min
-    return jnp.max(jnp.where(hot, a[None], low), axis=1).astype(a.dtype)
-
-
 def first_index(mask):
     """Index of the first True of a (N,) bool (N - 1 when none): argmin / argmax's tie rule, reduction-only."""
     N = mask.shape[0]
@@ -173,17 +165,16 @@ def lane_neighbours(i, s, v, length, lanes, valid, lane):
     Ties go to the lower slot; with none ahead (behind) the slot read is 0, as argmin / argmax."""
     N = s.shape[0]
     inl = jnp.any(lanes == lane, -1) & valid & (jnp.arange(N) != i)
-    si, li = take(jnp.stack([s, length], -1), i)
-    ds = s - si
+    ds = s - take(s, i)
     ahead, behind = inl & (ds > 0), inl & (ds <= 0)
     da = jnp.where(ahead, ds, jnp.inf)
     db = jnp.where(behind, ds, -jnp.inf)
     ma, mb = jnp.min(da), jnp.max(db)
     ja, jb = first_index(da == ma), first_index(db == mb)
-    (l_a, v_a), (l_b, v_b) = take_rows(jnp.stack([length, v], -1), jnp.stack([ja, jb]))  # one reduction
-    g_a = jnp.where(jnp.any(ahead), ma - 0.5 * (li + l_a), jnp.inf)
-    g_b = jnp.where(jnp.any(behind), -mb - 0.5 * (li + l_b), jnp.inf)
-    return (g_a, v_a), (g_b, v_b), jb
+    li = take(length, i)
+    g_a = jnp.where(jnp.any(ahead), ma - 0.5 * (li + take(length, ja)), jnp.inf)
+    g_b = jnp.where(jnp.any(behind), -mb - 0.5 * (li + take(length, jb)), jnp.inf)
+    return (g_a, take(v, ja)), (g_b, take(v, jb)), jb
 
 
 def with_type_speeds(params: SimParams, vtype) -> SimParams:
