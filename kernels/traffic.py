@@ -278,13 +278,16 @@ def _key_less(prios, n_lanes: int):
 
 
 def _select_k(occ, row: int, lt, k, n_lanes: int):
-    """Bits of a uniform random k-subset of the vacant cells of ``row`` (``lt`` from ``_key_less``: random order)."""
+    """Bits of a uniform random k-subset of the vacant cells of ``row`` (``lt`` from ``_key_less``: random order).
+
+    ``occ`` None: the row is empty (every cell vacant)."""
     cells = [row * n_lanes + ln for ln in range(n_lanes)]
-    vac = [((occ >> _u32(c)) & _u32(1)) == 0 for c in cells]
+    vac = None if occ is None else [((occ >> _u32(c)) & _u32(1)) == 0 for c in cells]
     out = _u32(0)
     for ln in range(n_lanes):
-        rank = sum((vac[m] & lt[m, ln]).astype(jnp.int32) for m in range(n_lanes) if m != ln)
-        out = out | jnp.where(vac[ln] & (rank < k), _u32(1 << cells[ln]), _u32(0))
+        before = [lt[m, ln] if vac is None else vac[m] & lt[m, ln] for m in range(n_lanes) if m != ln]
+        pick = sum(b.astype(jnp.int32) for b in before) < k
+        out = out | jnp.where(pick if vac is None else vac[ln] & pick, _u32(1 << cells[ln]), _u32(0))
     return out
 
 
@@ -311,8 +314,8 @@ def hv_move_and_spawn(occ, lane, a, words, n_lanes: int):
     prio4 = _key_less(_spawn_priorities(words, 4, n), n)
     shifted = jnp.where(a == ACCELERATE, (occ << _u32(n)) & win, jnp.where(a == BRAKE, occ >> _u32(n), occ))
     k = _uniform_int(_u16(words, 2), n)
-    sp0 = _select_k(_u32(0), 0, prio0, k, n)  # used only after accelerate, when the shifted row 0 is empty
-    sp4 = _select_k(_u32(0), 4, prio4, k, n)  # used only after brake, when the shifted row 4 is empty
+    sp0 = _select_k(None, 0, prio0, k, n)  # used only after accelerate, when the shifted row 0 is empty
+    sp4 = _select_k(None, 4, prio4, k, n)  # used only after brake, when the shifted row 4 is empty
     occ2 = shifted | jnp.where(a == ACCELERATE, sp0, _u32(0)) | jnp.where(a == BRAKE, sp4, _u32(0))
     lane2 = jnp.clip(lane + jnp.where(a == LEFT, -1, jnp.where(a == RIGHT, 1, 0)), 0, n - 1).astype(jnp.int32)
     v0 = n - _popcount_row(occ2, 0, n)
@@ -344,9 +347,18 @@ def tv_moves(occ, pending, lane, words, tv_probs, n_lanes: int):
     occ = _u32(occ) & win
     pending = _u32(pending)
     hv = hv_bit(lane, n)
-    vac = _u32(0)
-    one = _u32(1)
-    zero = _u32(0)
+    # constants broadcast once to occ's shape (under vmap a scalar operand is broadcast at every use); the
+    # floats by bit pattern (p | 0), so they keep their bits
+    zero = occ & _u32(0)
+    one = zero | _u32(1)
+    vac = zero
+
+    def wide(x):
+        return jax.lax.bitcast_convert_type(jax.lax.bitcast_convert_type(x, jnp.uint32) | zero, jnp.float32)
+
+    p0, p1, p2, p3, p4 = (wide(p[i]) for i in range(5))
+    half, scale = wide(jnp.float32(0.5)), wide(jnp.float32(1.0 / 65536.0))
+    p3_off, p4_off = wide(p[3] * 0.0), wide(p[4] * 0.0)  # the edge lanes' blocked left / right terms
     cell_of = []
     base = _tv_cell_slot(n)
     for k in range(N_ROWS):
@@ -363,20 +375,18 @@ def tv_moves(occ, pending, lane, words, tv_probs, n_lanes: int):
                 r = jnp.where(r < 0, r + N_ROWS, r)
             c = r * n + ln
             cu = c.astype(jnp.uint32)
-            has = ((pending >> cu) & one) == 1
-            up_ok = ((free_up >> cu) & one) == 1
-            dn_ok = ((free_dn >> cu) & one) == 1
-            lf_ok = (((free_lf >> cu) & one) == 1) if ln > 0 else False
-            rt_ok = (((free_rt >> cu) & one) == 1) if ln < n - 1 else False
-            c1 = p[0] + p[1] * up_ok
-            c2 = c1 + p[2] * dn_ok
-            c3 = c2 + p[3] * lf_ok
-            tot = c3 + p[4] * rt_ok
-            x = (_u16(words, base + k * n + ln).astype(jnp.float32) + 0.5) * (tot * (1.0 / 65536.0))
+            has = ((pending >> cu) & one) == one
+            up_ok = ((free_up >> cu) & one) == one
+            dn_ok = ((free_dn >> cu) & one) == one
+            c1 = p0 + p1 * up_ok
+            c2 = c1 + p2 * dn_ok
+            c3 = (c2 + p3 * (((free_lf >> cu) & one) == one)) if ln > 0 else c2 + p3_off
+            tot = (c3 + p4 * (((free_rt >> cu) & one) == one)) if ln < n - 1 else c3 + p4_off
+            x = (_u16(words, base + k * n + ln).astype(jnp.float32) + half) * (tot * scale)
             # consecutive intervals [p0, c1) [c1, c2) [c2, c3) [c3, tot): a blocked move's interval is empty
             # (and x < tot), so no "& ok" is needed; each threshold is compared once
             g1, g2, g3 = x >= c1, x >= c2, x >= c3
-            m_up = (x >= p[0]) & ~g1
+            m_up = (x >= p0) & ~g1
             m_dn = g1 & ~g2
             m_lf = g2 & ~g3
             m_rt = g3
