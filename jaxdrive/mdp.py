@@ -172,9 +172,9 @@ class SolveResult:
 
 VI_TOL = 1e-12  # value iteration stops when its error bound is below VI_TOL·max(1, max|Q|)
 VI_MAX_ITERS = 100_000
+SOLVE_MIN_ROWS = 8  # a padded row costs ~7 ms CPU per chunk; a solver compile 0.9-1.7 CPU-s
 # The exact solve's jit: XLA:CPU's classic emitters at LLVM -O1 compile it in 0.90-0.94 CPU-s instead of 1.57-1.69,
 # its run as fast (64 random rows 3.0-3.4 against 3.6-4.1 CPU-s), same bits.
-SOLVE_MIN_ROWS = 8  # a padded row costs ~7 ms CPU per chunk; a solver compile 0.9-1.7 CPU-s
 SOLVE_OPTIONS = {"xla_cpu_use_fusion_emitters": False, "xla_backend_optimization_level": 1}
 
 

@@ -347,18 +347,9 @@ def tv_moves(occ, pending, lane, words, tv_probs, n_lanes: int):
     occ = _u32(occ) & win
     pending = _u32(pending)
     hv = hv_bit(lane, n)
-    # constants broadcast once to occ's shape (under vmap a scalar operand is broadcast at every use); the
-    # floats by bit pattern (p | 0), so they keep their bits
-    zero = occ & _u32(0)
-    one = zero | _u32(1)
-    vac = zero
-
-    def wide(x):
-        return jax.lax.bitcast_convert_type(jax.lax.bitcast_convert_type(x, jnp.uint32) | zero, jnp.float32)
-
-    p0, p1, p2, p3, p4 = (wide(p[i]) for i in range(5))
-    half, scale = wide(jnp.float32(0.5)), wide(jnp.float32(1.0 / 65536.0))
-    p3_off, p4_off = wide(p[3] * 0.0), wide(p[4] * 0.0)  # the edge lanes' blocked left / right terms
+    vac = _u32(0)
+    one = _u32(1)
+    zero = _u32(0)
     cell_of = []
     base = _tv_cell_slot(n)
     for k in range(N_ROWS):
@@ -375,18 +366,20 @@ def tv_moves(occ, pending, lane, words, tv_probs, n_lanes: int):
                 r = jnp.where(r < 0, r + N_ROWS, r)
             c = r * n + ln
             cu = c.astype(jnp.uint32)
-            has = ((pending >> cu) & one) == one
-            up_ok = ((free_up >> cu) & one) == one
-            dn_ok = ((free_dn >> cu) & one) == one
-            c1 = p0 + p1 * up_ok
-            c2 = c1 + p2 * dn_ok
-            c3 = (c2 + p3 * (((free_lf >> cu) & one) == one)) if ln > 0 else c2 + p3_off
-            tot = (c3 + p4 * (((free_rt >> cu) & one) == one)) if ln < n - 1 else c3 + p4_off
-            x = (_u16(words, base + k * n + ln).astype(jnp.float32) + half) * (tot * scale)
+            has = ((pending >> cu) & one) == 1
+            up_ok = ((free_up >> cu) & one) == 1
+            dn_ok = ((free_dn >> cu) & one) == 1
+            lf_ok = (((free_lf >> cu) & one) == 1) if ln > 0 else False
+            rt_ok = (((free_rt >> cu) & one) == 1) if ln < n - 1 else False
+            c1 = p[0] + p[1] * up_ok
+            c2 = c1 + p[2] * dn_ok
+            c3 = c2 + p[3] * lf_ok
+            tot = c3 + p[4] * rt_ok
+            x = (_u16(words, base + k * n + ln).astype(jnp.float32) + 0.5) * (tot * (1.0 / 65536.0))
             # consecutive intervals [p0, c1) [c1, c2) [c2, c3) [c3, tot): a blocked move's interval is empty
             # (and x < tot), so no "& ok" is needed; each threshold is compared once
             g1, g2, g3 = x >= c1, x >= c2, x >= c3
-            m_up = (x >= p0) & ~g1
+            m_up = (x >= p[0]) & ~g1
             m_dn = g1 & ~g2
             m_lf = g2 & ~g3
             m_rt = g3

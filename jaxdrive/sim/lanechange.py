@@ -180,7 +180,7 @@ def mobil_step(state: SimState, params: SimParams, road: rd.Road, block_period=0
                                                     params)
         right = jnp.clip(state.lane[i] + 1, 0, road.n_lanes - 1)
         rate = _keep_right_rate(events.take(g, right), events.take(vl, right), v[i],
-                                jax.tree.map(lambda a: a[i], params.scenario.driver))
+                                jax.tree.map(lambda a: a[i], drivers))
         tgt_i = jnp.clip(state.target[i], 0, road.n_lanes - 1)
         g_nf, v_nf, j_nf = g_b[tgt_i], v_b[tgt_i], j_b[tgt_i]
         a = idm.idm_accel(v_nf, v[i], g_nf, jax.tree.map(lambda a: a[j_nf], drivers))

@@ -277,10 +277,13 @@ def _compute(spec, writer, todo, mesh, parts, timer, bar, n_plan) -> list:
             fn = chunk_program(spec, static, mesh)
             if static not in compiled:  # compiled from placeholder inputs; the prep thread solves meanwhile
                 tc = time.perf_counter()
-                start = [] if nxt is None else [nxt]  # the first inputs start once the training is lowered
+
+                def start_inputs(job=job):  # the first inputs start once the training is lowered
+                    nonlocal nxt
+                    nxt = nxt or prep(job)
+
                 compiled[static] = fn.compile_train(_placeholder_inputs(spec, configs(job), c), post_pool, n_points,
-                                                    after_lowering=lambda s=start, job=job: s or s.append(prep(job)))
-                nxt = start[0]
+                                                    after_lowering=start_inputs)
                 timer["compile"] += time.perf_counter() - tc
             nxt = nxt or prep(job)
             tw = time.perf_counter()
