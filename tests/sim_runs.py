@@ -67,6 +67,10 @@ SCENARIO_SCENES = {
     "cut-in": ([(50.0, 2, 22.0, 0), (-400.0, 4, 18.0, 0)],
                {"event": "cut_in", "cutin_gap": 12.0, "cutin_rel_speed": -3.0, "event_time": 2.0,
                 "tv_frac_idm": 1.0, "idm_v0": 25.0}),
+    # the same 3 m ahead and 10 m/s slower: the HV brakes and swerves away, the TV side-swipes it (test_sim_scenario)
+    "cut-in-close": ([(50.0, 2, 22.0, 0), (-400.0, 4, 18.0, 0)],
+                     {"event": "cut_in", "cutin_gap": 3.0, "cutin_rel_speed": -10.0, "event_time": 2.0,
+                      "tv_frac_idm": 1.0, "idm_v0": 25.0}),
 }
 
 

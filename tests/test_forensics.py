@@ -58,14 +58,30 @@ def test_fault_rule_by_hand():
     no = jnp.zeros(2, bool)
     never = jnp.full(2, -jnp.inf)
     t = jnp.float32(10.0)
-    f = lambda cfg, ch, end: int(sm.at_fault(0, 1, cfg, s, ch, end, t, hw))
+    same = (jnp.asarray([1, 1]), jnp.asarray([1, 1]))  # (lane, target): both in lane 1, no change under way
+
+    def f(cfg, ch, end, lanes=same):
+        return int(sm.at_fault(0, 1, cfg, s, ch, end, t, hw, *map(jnp.asarray, lanes)))
+
+    both = jnp.asarray([True, True])
     assert f(sm.REAR_END, no, never) == 0  # plain rear-end: the follower
     assert f(sm.REAR_END, no, jnp.asarray([-jnp.inf, 9.5])) == 1  # leader cut in 0.5 s < 1.2 s before
     assert f(sm.REAR_END, no, jnp.asarray([-jnp.inf, 8.0])) == 0  # 2 s before: the follower's
-    assert f(sm.REAR_END, jnp.asarray([False, True]), never) == 1  # leader still changing lane
-    assert f(sm.REAR_END, jnp.asarray([True, True]), never) == 0  # follower changing too: the follower
+    assert f(sm.REAR_END, jnp.asarray([False, True]), never, ([1, 0], [1, 1])) == 1  # leader still changing lane
+    # both changing: the follower (lane 1) into the leader's lane 0 is its fault; swerving away to lane 2 is not
+    assert f(sm.REAR_END, both, never, ([1, 0], [0, 1])) == 0
+    assert f(sm.REAR_END, both, never, ([1, 0], [2, 1])) == 1
     assert f(sm.SIDE_SWIPE, jnp.asarray([False, True]), never) == 1  # the one changing lane
     assert f(sm.SIDE_SWIPE, jnp.asarray([True, False]), never) == 0
+    # both changing: the leader (lane 0 -> 1) cuts into the follower's lane 1 while the follower swerves to lane
+    # 2: the leader's; with the follower swerving back into lane 0 too (a swap), or both converging on lane 1
+    # from lanes 0 and 2 (neither enters the other's lane): the follower's
+    assert f(sm.SIDE_SWIPE, both, never, ([1, 0], [2, 1])) == 1
+    assert f(sm.ANGLE, both, never, ([1, 0], [2, 1])) == 1
+    assert f(sm.SIDE_SWIPE, both, never, ([1, 0], [0, 1])) == 0
+    assert f(sm.SIDE_SWIPE, both, never, ([2, 0], [1, 1])) == 0
+    # a cut-in into lane 1 that ended 0.5 s before counts as moving in: the leader's, the follower swerving away
+    assert f(sm.SIDE_SWIPE, jnp.asarray([True, False]), jnp.asarray([-jnp.inf, 9.5]), ([1, 1], [2, 1])) == 1
     assert f(sm.ANGLE, no, never) == 0  # nobody moved in: the follower
 
 

@@ -17,6 +17,7 @@ from jaxdrive.params import GRAVITY
 from jaxdrive.scenarios import runs
 from jaxdrive.scenarios.batch import scenario_values
 from jaxdrive.sim import events
+from jaxdrive.sim import metrics as sm
 from jaxdrive.sim import scenario as scen
 from jaxdrive.workflows.safety import preset_rates
 
@@ -100,6 +101,19 @@ def test_cut_in_geometry_and_free_road_idm():
     drv = events.scenario_params(key, vals, N).driver  # the scene's own draw of driver parameters
     v0 = float(np.asarray(drv.v0)[1])
     assert abs(rec.v[-1, 1] - v0) < 0.02 * v0, (rec.v[-1, 1], v0)
+
+
+def test_close_cut_in_met_by_an_evasive_lane_change_is_the_tv_fault():
+    # docs/model.md §14: the cut-in TV enters the HV's lane while the HV, braking, swerves away from it; both are
+    # changing lane at the side-swipe, only the TV into the other's lane: the TV's fault
+    st, rec, _, _ = sim_runs.scenario_runs()["cut-in-close"]
+    m = st.metrics
+    assert (int(m.coll_a), int(m.coll_b)) == (0, N - 1)
+    k = int(np.argmin(np.abs(rec.t - float(m.coll_t))))
+    assert rec.t[k] == pytest.approx(float(m.coll_t))
+    assert rec.signal[k, 0] != 0 and rec.signal[k, N - 1] != 0  # both changing lane at contact
+    assert sm.CONFIGURATIONS[int(m.coll_config)] == "side-swipe"
+    assert int(m.coll_fault) == N - 1 and int(m.tv_caused) == 1 and int(m.hv_caused) == 0
 
 
 def test_scenario_values_errors():

@@ -70,17 +70,19 @@ def contact_configuration(x, length, width, i, j):
     return cfg.astype(jnp.int32), head
 
 
-def at_fault(i, j, config, s, changing, lc_end_t, t, headway):
+def at_fault(i, j, config, s, changing, lc_end_t, t, headway, lane, target):
     """Slot at fault for the contact of i and j (docs/model.md §14). A vehicle *moved in* when it is changing
-    lane or its lane change ended less than the follower's time headway before. Rear-end: the follower, unless
-    the leader moved in and the follower is not changing lane. Side-swipe / angle: the one that moved in when
-    exactly one did, else the follower."""
+    lane or its lane change ended less than the follower's time headway before; it *entered the other's lane*
+    when it moved in with its target lane the other's lane. Rear-end: the follower, unless the leader moved in
+    and the follower did not enter the leader's lane. Side-swipe / angle: the one that moved in when exactly
+    one did, else the one that entered the other's lane when exactly one did, else the follower."""
     fol = jnp.where(s[i] <= s[j], i, j)
     lead = jnp.where(s[i] <= s[j], j, i)
     moved = changing | (t - lc_end_t < headway[fol])
-    rear = jnp.where(moved[lead] & ~changing[fol], lead, fol)
-    one = moved[i] != moved[j]
-    side = jnp.where(one, jnp.where(moved[i], i, j), fol)
+    entered = lambda a, b: moved[a] & (target[a] == lane[b])
+    rear = jnp.where(moved[lead] & ~entered(fol, lead), lead, fol)
+    one_entered = jnp.where(entered(i, j) != entered(j, i), jnp.where(entered(i, j), i, j), fol)
+    side = jnp.where(moved[i] != moved[j], jnp.where(moved[i], i, j), one_entered)
     return jnp.where(config == REAR_END, rear, side).astype(jnp.int32)
 
 
@@ -93,7 +95,7 @@ def collisions(x, length, width, valid, overlap_prev):
     return ov, onset_u
 
 
-def _record(m, state, onset_u, x, length, width, s, changing, headway):
+def _record(m, state, onset_u, x, length, width, s, changing, headway, lane, target):
     """Metrics with the collision record set from this block's onsets: the first HV collision replaces a
     recorded TV-TV one; otherwise the first record stays. Also returns (n onsets at fault of the HV, of a TV):
     the rule is evaluated for the block's first two onset pairs (HV pairs first); any further simultaneous
@@ -111,7 +113,7 @@ def _record(m, state, onset_u, x, length, width, s, changing, headway):
 
     def rule(a, b):  # both pairs as one vmapped evaluation (one copy of the contact rules in the program)
         c, hd = contact_configuration(x, length, width, a, b)
-        return c, hd, at_fault(a, b, c, s, changing, state.lc_end_t, state.t, headway)
+        return c, hd, at_fault(a, b, c, s, changing, state.lc_end_t, state.t, headway, lane, target)
 
     cfgs, heads, faults = jax.vmap(rule)(jnp.stack([i, i2]), jnp.stack([j, j2]))
     cfg, head, fault, fault2 = cfgs[0], heads[0], faults[0], faults[1]
@@ -174,7 +176,7 @@ def measure(state: SimState, params: SimParams, road: rd.Road, s, d, length, wid
     N = x.shape[0]
     headway = headways(params, N)
     ov, onset_u = collisions(x, length, width, valid, state.overlap)
-    m, (n_hv, n_tv) = _record(state.metrics, state, onset_u, x, length, width, s, changing, headway)
+    m, (n_hv, n_tv) = _record(state.metrics, state, onset_u, x, length, width, s, changing, headway, lane, target)
     n_on = jnp.sum(onset_u)
     hv_inv = onset_u & ((jnp.arange(N)[:, None] == HV) | (jnp.arange(N)[None, :] == HV))
     alive = ~state.wreck[HV]
