@@ -291,7 +291,8 @@ def test_spec_validation_and_toml(tmp_path):
                      ({"optimiser": [{"name": "adam"}]}, UsageError), ({"dt": 0.02}, ParameterError),
                      ({"mode": "full", "dt": 5e-3}, ParameterError), ({"parametrisation": "pid"}, ParameterError),
                      ({"objective": {"lateral": float("nan")}}, ParameterError), ({"steps": -1}, ParameterError),
-                     ({"train": {"mu": [0.0, 0.5]}}, ParameterError), ({"grid": [10, 8]}, ParameterError)):
+                     ({"train": {"mu": [0.0, 0.5]}}, ParameterError), ({"grid": [10, 8]}, ParameterError),
+                     ({"beyond_peak": "clamp"}, ParameterError)):
         with pytest.raises(err):
             tune.spec_from_dict(bad)
     p = tmp_path / "s.toml"
@@ -303,6 +304,21 @@ def test_spec_validation_and_toml(tmp_path):
     (tmp_path / "bad.toml").write_text("steps = [")
     with pytest.raises(UsageError, match="bad.toml"):
         tune.load_spec(tmp_path / "bad.toml")
+
+
+@pytest.mark.slow  # make test-all: two more closed-loop programs
+def test_beyond_peak_saturate_changes_only_runs_past_the_tyre_peak():
+    """docs/model.md §3 / §12: "saturate" holds mu at its peak past the peak slip, so a lane change well inside
+    the friction limit costs the same bits with either tyre, and one at 1.5x the friction limit does not."""
+    def costs(beyond, kappa_frac):
+        spec = tune.spec_from_dict({**TINY, "beyond_peak": beyond, "train": {"n": 2, "kappa_frac": kappa_frac,
+                                                                             "mu": 0.4}})
+        batch, _ = tune.make_batch(spec.train, spec)
+        return np.asarray(tune.compiled(spec).value(tune.initial_theta(spec), batch)[1]["costs"])
+
+    np.testing.assert_array_equal(costs("literal", 0.1), costs("saturate", 0.1))
+    lit, sat = costs("literal", 1.5), costs("saturate", 1.5)
+    assert np.all(np.isfinite(lit)) and np.all(np.isfinite(sat)) and np.all(lit != sat)
 
 
 def test_cases_do_not_depend_on_batch_size():

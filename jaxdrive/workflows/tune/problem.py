@@ -195,6 +195,7 @@ class LoopConfig:
     n_seg: int
     seg_len: int
     mode: str = "rolling"
+    beyond_peak: str = "literal"  # kernels.vehicle's tyre past its peak slip
     window: int = 16
     remat: bool = False  # jax.checkpoint per segment of seg_len controller steps
     record: bool = False
@@ -220,8 +221,8 @@ def loop_config(spec: TuneSpec, ctrl=None, remat=False, record=False, step_remat
     sub = max(1, int(math.ceil(period / spec.dt - 1e-9)))
     n_ctrl = max(1, int(math.ceil(spec.duration / period - 1e-9)))
     seg = min(spec.segment, n_ctrl)
-    return LoopConfig(period / sub, sub, int(math.ceil(n_ctrl / seg)), seg, spec.mode, remat=remat, record=record,
-                      step_remat=step_remat, stage_remat=stage_remat, adjoint=adjoint)
+    return LoopConfig(period / sub, sub, int(math.ceil(n_ctrl / seg)), seg, spec.mode, spec.beyond_peak,
+                      remat=remat, record=record, step_remat=step_remat, stage_remat=stage_remat, adjoint=adjoint)
 
 
 def rollout_cost(x0, packed, end, v_ref, gains, vehicle, tyre, ctrl, w: Objective, cfg: LoopConfig):
@@ -231,7 +232,7 @@ def rollout_cost(x0, packed, end, v_ref, gains, vehicle, tyre, ctrl, w: Objectiv
     Returns (cost, info): info holds the final offset/heading error, completion flag, max |e| and, with
     cfg.record, the lateral error at every controller instant.
     """
-    kw = dict(mode=cfg.mode, beyond_peak="literal")
+    kw = dict(mode=cfg.mode, beyond_peak=cfg.beyond_peak)
     mc = veh.model_constants(vehicle, tyre, **kw)
     s_star = mc.s_star if mc.s_star is not None else tire.peak_slip(tyre)
     rate = 1.0 / cfg.period

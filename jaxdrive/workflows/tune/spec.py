@@ -86,6 +86,7 @@ class TuneSpec:
     duration: float = 8.5  # simulated time per lane change [s]
     dt: float = 5e-3  # RK4 step [s]
     mode: str = "rolling"
+    beyond_peak: str = "literal"  # the tyre past its peak slip (docs/model.md §3); the simulator uses "saturate"
     segment: int = 50  # controller steps per segment (jax.checkpoint with problem.loop_config(remat=True))
     table_points: int = 1001
     cma: bool = True  # run the CMA-ES baseline (evosax) on the same objective and wall-clock budget
@@ -232,6 +233,7 @@ def _flag(k, v):
 _SCALARS = {
     "parametrisation": lambda k, v: _choice(k, v, PARAMETRISATIONS, f"one of {PARAMETRISATIONS}"),
     "mode": lambda k, v: _choice(k, v, ("rolling", "full"), "'rolling' or 'full'"),
+    "beyond_peak": lambda k, v: _choice(k, v, ("literal", "saturate"), "'literal' or 'saturate'"),
     "grid": lambda k, v: _grid(v),
     "sigma": lambda k, v: check_range(k, v, 0.0, 20.0),
     "barrier_weight": lambda k, v: check_range(k, v, 0.0, 1e3),
