@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdrive import files
+from jaxdrive import files, xla_options
 from jaxdrive import road as rd
 
 TYPE_COLOURS = ("#3b6fd6", "#8c6d46", "#9b4fc2")  # sedan, truck, motorcycle
@@ -40,6 +40,11 @@ def _row_height(road, view, width_in=WIDTH_IN):
     return width_in * band / span
 
 
+def _to_global(road, s, d):
+    """rd.frenet_to_global as one compiled call per argument shape (not one dispatch per operation)."""
+    return xla_options.host_jit(rd.frenet_to_global)(road, s, d)
+
+
 def _np(rec):
     return jax.tree.map(np.asarray, rec)
 
@@ -51,7 +56,7 @@ def _road_lines(road, s0, s1, n=120):
         ..., None]
     half = 0.5 * road.n_lanes * road.lane_width
     d = half - np.arange(road.n_lanes + 1) * road.lane_width  # one batched projection for every line
-    X, Y, _ = rd.frenet_to_global(road, jnp.asarray(s)[None], jnp.asarray(d).reshape((-1,) + (1,) * s.ndim))
+    X, Y, _ = _to_global(road, jnp.asarray(s)[None], jnp.asarray(d).reshape((-1,) + (1,) * s.ndim))
     return [(np.asarray(X[k]), np.asarray(Y[k]), k in (0, road.n_lanes)) for k in range(road.n_lanes + 1)]
 
 
@@ -61,7 +66,7 @@ def view_geometry(road, rec, blocks, view=VIEW):
     ks = list(blocks)
     s_hv = np.asarray(rec.s, float)[ks, 0]
     lines = _road_lines(road, s_hv + view[0] - 20, s_hv + view[1] + 20)
-    X0, Y0, _ = rd.frenet_to_global(road, jnp.asarray(s_hv + 0.5 * (view[0] + view[1])), jnp.zeros(len(ks)))
+    X0, Y0, _ = _to_global(road, jnp.asarray(s_hv + 0.5 * (view[0] + view[1])), jnp.zeros(len(ks)))
     X0, Y0 = np.asarray(X0), np.asarray(Y0)
     return {k: ([(X[i], Y[i], e) for X, Y, e in lines], (float(X0[i]), float(Y0[i]))) for i, k in enumerate(ks)}
 
@@ -100,7 +105,7 @@ def draw_frame(ax, rec, k, road, params, view=VIEW, cells=True, cell_dt_headway=
             ss = np.array([sc - L / 2, sc + L / 2, sc + L / 2, sc - L / 2])
             dd = np.array([dc - road.lane_width / 2, dc - road.lane_width / 2, dc + road.lane_width / 2,
                            dc + road.lane_width / 2])
-            X, Y, _ = rd.frenet_to_global(road, jnp.asarray(ss), jnp.asarray(dd))
+            X, Y, _ = _to_global(road, jnp.asarray(ss), jnp.asarray(dd))
             occ = (bits >> (7 - n)) & 1
             ax.add_patch(Polygon(np.stack([np.asarray(X), np.asarray(Y)], -1), closed=True,
                                  facecolor="#e23b3b" if occ else "#6fcf97", alpha=0.18, edgecolor="none", zorder=2))
