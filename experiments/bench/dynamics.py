@@ -14,7 +14,6 @@ over fewer steps at large N (per-step throughput is reported).
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
@@ -26,7 +25,7 @@ if "xla_force_host_platform_device_count" not in _flags:
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from harness import emit, result, time_call  # noqa: E402
+from harness import emit, quick_json_args, result, time_call  # noqa: E402
 from jax.sharding import Mesh, NamedSharding  # noqa: E402
 from jax.sharding import PartitionSpec as P  # noqa: E402
 from jaxdrive.kernels import vehicle as V  # noqa: E402
@@ -214,10 +213,7 @@ def rolling_vs_full(n, steps, rounds):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="small sizes (smoke test)")
-    ap.add_argument("--json", action="store_true", help="print one JSON line")
-    args = ap.parse_args(argv)
+    args = quick_json_args(__doc__, argv)
     if args.quick:
         sizes, steps, budget, repeats = (1, 256), 100, 256 * 20, 2
     else:

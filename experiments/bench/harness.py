@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import platform
 import resource
@@ -69,6 +70,14 @@ def device_info() -> dict:
         "cpu": platform.processor() or platform.machine(),
         "numpy": np.__version__,
     }
+
+
+def quick_json_args(doc: str, argv=None) -> argparse.Namespace:
+    """The ``--quick`` / ``--json`` command line of a benchmark whose docstring's first line describes it."""
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="small sizes (smoke test)")
+    ap.add_argument("--json", action="store_true", help="print one JSON line")
+    return ap.parse_args(argv)
 
 
 def emit(metric: str, results: list[dict], as_json: bool, **keys):

@@ -9,13 +9,12 @@ compiles the training program and the first chunk trains.
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import os
 import sys
 import time
 
-from harness import emit, result
+from harness import emit, quick_json_args, result
 from sweep import CHUNK, bench_spec
 
 from jaxdrive.workflows import sweep
@@ -30,10 +29,7 @@ def _phase(fn):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--json", action="store_true")
-    args = ap.parse_args(argv)
+    args = quick_json_args(__doc__, argv)
     say = sys.stderr if args.json else sys.stdout
     steps, envs = (300, 256) if args.quick else (1500, 1024)
     spec = sweep.load_spec(bench_spec(*((4, 4, 2) if args.quick else (8, 8, 4)), steps, envs, CHUNK[args.quick]))

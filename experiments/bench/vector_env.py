@@ -14,7 +14,6 @@ cold (empty compilation cache) and warm (the cache the cold run wrote; jaxdrive.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
@@ -23,7 +22,7 @@ import tempfile
 import time
 
 import numpy as np
-from harness import emit, result
+from harness import emit, quick_json_args, result
 
 
 def steps_per_s(envs, n, n_steps, rng):
@@ -89,10 +88,7 @@ def single_overhead_ms(n_steps):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--json", action="store_true")
-    args = ap.parse_args(argv)
+    args = quick_json_args(__doc__, argv)
     import gymnasium
 
     import jaxdrive.gym as jg
