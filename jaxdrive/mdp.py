@@ -166,7 +166,7 @@ class SolveResult:
     optimal: np.ndarray  # (3, 320, 5) bool, optimal actions (ties included)
     q_lane: np.ndarray  # (3, n_lanes, 256, 5) float64
     policy: np.ndarray  # (3, 320) greedy actions (first argmax)
-    failures: dict  # predicate -> list of (kappa, s)
+    failures: dict | None  # predicate -> list of (kappa, s); None from solve(check=False)
     reachable: np.ndarray | None = None  # (320,) bool, state indices that exist for this lane count
 
 
@@ -210,8 +210,9 @@ def _solve_batched(n_lanes):
     return _SOLVERS[n_lanes]
 
 
-def solve(style="overtaking", weights=None, n_lanes=5, gamma=0.5) -> SolveResult:
-    """Exact optimal Q of the expected-state model by value iteration in float64 to ``VI_TOL`` (docs/model.md §1)."""
+def solve(style="overtaking", weights=None, n_lanes=5, gamma=0.5, check=True) -> SolveResult:
+    """Exact optimal Q of the expected-state model by value iteration in float64 to ``VI_TOL`` (docs/model.md §1);
+    ``check=False`` skips the behaviour predicates of the greedy policy (``failures`` None)."""
     w = style_weights(style, weights)
     n_lanes = check_n_lanes(n_lanes)
     gamma = check_hyper(gamma=gamma)["gamma"]
@@ -220,7 +221,7 @@ def solve(style="overtaking", weights=None, n_lanes=5, gamma=0.5) -> SolveResult
                                                     jnp.asarray([gamma], jnp.float64))
         ql, q, opt, reach = (np.asarray(x)[0] for x in jax.device_get((ql, q, opt, reach)))
     policy = np.argmax(q, axis=-1).astype(np.int32)
-    return SolveResult(q, opt, ql, policy, failing_states(policy), reach)
+    return SolveResult(q, opt, ql, policy, failing_states(policy) if check else None, reach)
 
 
 def failing_states(policy) -> dict:

@@ -106,7 +106,9 @@ def test_cached_path_tables_equal_a_fresh_design(tmp_path, monkeypatch):
 
 def test_the_cached_policy_q_equals_a_fresh_mdp_solve(tmp_path, monkeypatch):
     monkeypatch.setenv("JAXDRIVE_COMPILATION_CACHE", str(tmp_path))
-    ref = np.asarray(mdp.solve("overtaking", n_lanes=3).q, np.float32)
+    full, quick = mdp.solve("overtaking", n_lanes=3), mdp.solve("overtaking", n_lanes=3, check=False)
+    assert quick.failures is None and full.failures is not None and np.array_equal(quick.q, full.q)
+    ref = np.asarray(full.q, np.float32)
     for _ in range(2):  # solved and written, then loaded
         _same_bits({"q": policy._overtaking_q_np.__wrapped__(3)}, {"q": ref})
     assert [p.name.split("-")[0] for p in _entries(tmp_path)] == ["overtaking_q"]

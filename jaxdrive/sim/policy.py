@@ -16,7 +16,7 @@ from jaxdrive.kernels import traffic
 @functools.lru_cache(maxsize=8)
 def _overtaking_q_np(n_lanes: int):
     """mdp.solve("overtaking").q as float32, cached in the process and on disk (cache.cached_arrays)."""
-    solve = lambda: {"q": np.asarray(mdp.solve("overtaking", n_lanes=n_lanes).q, np.float32)}
+    solve = lambda: {"q": np.asarray(mdp.solve("overtaking", n_lanes=n_lanes, check=False).q, np.float32)}
     inputs = (n_lanes, mdp.VI_TOL, mdp.VI_MAX_ITERS, tuple(mdp.style_weights("overtaking").tolist()))
     return cache.cached_arrays("overtaking_q", inputs, solve)["q"]
 
