@@ -278,16 +278,13 @@ def _key_less(prios, n_lanes: int):
 
 
 def _select_k(occ, row: int, lt, k, n_lanes: int):
-    """Bits of a uniform random k-subset of the vacant cells of ``row`` (``lt`` from ``_key_less``: random order).
-
-    ``occ`` None: the row is empty (every cell vacant)."""
+    """Bits of a uniform random k-subset of the vacant cells of ``row`` (``lt`` from ``_key_less``: random order)."""
     cells = [row * n_lanes + ln for ln in range(n_lanes)]
-    vac = None if occ is None else [((occ >> _u32(c)) & _u32(1)) == 0 for c in cells]
+    vac = [((occ >> _u32(c)) & _u32(1)) == 0 for c in cells]
     out = _u32(0)
     for ln in range(n_lanes):
-        before = [lt[m, ln] if vac is None else vac[m] & lt[m, ln] for m in range(n_lanes) if m != ln]
-        pick = sum(b.astype(jnp.int32) for b in before) < k
-        out = out | jnp.where(pick if vac is None else vac[ln] & pick, _u32(1 << cells[ln]), _u32(0))
+        rank = sum((vac[m] & lt[m, ln]).astype(jnp.int32) for m in range(n_lanes) if m != ln)
+        out = out | jnp.where(vac[ln] & (rank < k), _u32(1 << cells[ln]), _u32(0))
     return out
 
 
@@ -314,8 +311,8 @@ def hv_move_and_spawn(occ, lane, a, words, n_lanes: int):
     prio4 = _key_less(_spawn_priorities(words, 4, n), n)
     shifted = jnp.where(a == ACCELERATE, (occ << _u32(n)) & win, jnp.where(a == BRAKE, occ >> _u32(n), occ))
     k = _uniform_int(_u16(words, 2), n)
-    sp0 = _select_k(None, 0, prio0, k, n)  # used only after accelerate, when the shifted row 0 is empty
-    sp4 = _select_k(None, 4, prio4, k, n)  # used only after brake, when the shifted row 4 is empty
+    sp0 = _select_k(_u32(0), 0, prio0, k, n)  # used only after accelerate, when the shifted row 0 is empty
+    sp4 = _select_k(_u32(0), 4, prio4, k, n)  # used only after brake, when the shifted row 4 is empty
     occ2 = shifted | jnp.where(a == ACCELERATE, sp0, _u32(0)) | jnp.where(a == BRAKE, sp4, _u32(0))
     lane2 = jnp.clip(lane + jnp.where(a == LEFT, -1, jnp.where(a == RIGHT, 1, 0)), 0, n - 1).astype(jnp.int32)
     v0 = n - _popcount_row(occ2, 0, n)

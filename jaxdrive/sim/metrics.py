@@ -79,10 +79,9 @@ def at_fault(i, j, config, s, changing, lc_end_t, t, headway, lane, target):
     fol = jnp.where(s[i] <= s[j], i, j)
     lead = jnp.where(s[i] <= s[j], j, i)
     moved = changing | (t - lc_end_t < headway[fol])
-    entered = lambda a, b: moved[a] & (target[a] == lane[b])
-    rear = jnp.where(moved[lead] & ~entered(fol, lead), lead, fol)
-    one_entered = jnp.where(entered(i, j) != entered(j, i), jnp.where(entered(i, j), i, j), fol)
-    side = jnp.where(moved[i] != moved[j], jnp.where(moved[i], i, j), one_entered)
+    e_i, e_j = moved[i] & (target[i] == lane[j]), moved[j] & (target[j] == lane[i])  # entered the other's lane
+    rear = jnp.where(moved[lead] & ~jnp.where(fol == i, e_i, e_j), lead, fol)
+    side = jnp.where(moved[i] != moved[j], jnp.where(moved[i], i, j), jnp.where(e_i != e_j, jnp.where(e_i, i, j), fol))
     return jnp.where(config == REAR_END, rear, side).astype(jnp.int32)
 
 
