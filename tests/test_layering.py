@@ -3,6 +3,7 @@ functions included), project imports at module top, modules of one concept (<= 5
 project only."""
 
 import ast
+import functools
 import re
 from pathlib import Path
 
@@ -62,7 +63,10 @@ def _imports(mod: str) -> list[tuple[str, bool, int]]:
     return out
 
 
-EDGES = {m: _imports(m) for m in MODS}
+@functools.cache
+def edges() -> dict:
+    """{module: _imports(module)}, parsed at first use (not at collection, which every worker repeats)."""
+    return {m: _imports(m) for m in MODS}
 
 
 def layer(mod: str) -> tuple[int, str]:
@@ -97,7 +101,7 @@ def test_the_module_map_sees_the_whole_package():
 def test_imports_go_down_the_layers(mod):
     rank, group = layer(mod)
     bad = []
-    for target, _, line in EDGES[mod]:
+    for target, _, line in edges()[mod]:
         t_rank, t_group = layer(target)
         if rank == -1:
             ok = t_rank == -1
@@ -115,7 +119,7 @@ def test_imports_go_down_the_layers(mod):
 
 
 def test_no_import_circles():
-    graph = {m: {t for t, _, _ in e} for m, e in EDGES.items()}
+    graph = {m: {t for t, _, _ in e} for m, e in edges().items()}
     index, low, stack, on, circles, counter = {}, {}, [], set(), [], [0]
 
     def strong(v):  # Tarjan
@@ -147,7 +151,7 @@ def test_no_import_circles():
 
 
 def test_project_imports_at_module_top():
-    local = [f"{MODS[m].relative_to(ROOT)}:{line} imports {t}" for m, e in EDGES.items() for t, f, line in e if f]
+    local = [f"{MODS[m].relative_to(ROOT)}:{line} imports {t}" for m, e in edges().items() for t, f, line in e if f]
     assert local == []
 
 

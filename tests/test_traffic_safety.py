@@ -232,6 +232,8 @@ def _check(a, tv_tv, off):
     assert off == 0 and a["off_road"] == 0 and a["lc_timeouts"] == 0 and a["lane_departures"] == 0, a
 
 
+@pytest.mark.slow  # make test-all: a 32-slot program of its own (~35 CPU-s); make test keeps the MOBIL, Krauss and
+# gap-safety kernels above and test_sim's dense traffic without TV-caused collisions
 def test_kinematic_idm_and_aggressive_traffic_never_collides():
     # the largest kinematic dt, 32 scenes x 30 s (1000 scenes x 60 s at every fidelity and dt: the slow test below)
     _check(*_traffic("highway-mixed", "kinematic", sim.DT_MAX["kinematic"], 32, seconds=30))
