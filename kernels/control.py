@@ -23,7 +23,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import tire
+from . import batching, tire
 from . import vehicle as veh
 
 # ----------------------------------------------------------------------------------------------- speed
@@ -356,7 +356,7 @@ def lane_change_closed_loop(x0, table, gains, v_ref, vehicle, tyre, ctrl, *, dt,
         carry, recs = jax.lax.scan(ctrl_step, carry, None, length=record_every)
         return carry, (jax.tree.map(lambda r: r[0], recs) if record else None)
 
-    z = jnp.zeros((), x0.dtype)
+    z = batching.like(jnp.zeros((), x0.dtype), x0)  # batched from the start (kernels.batching)
     idx0 = project_near(table, x0[jnp.array([veh.X, veh.Y])], jnp.zeros((), jnp.int32),
                         window=table.x.shape[0])[4]
     carry0 = (veh.split_state(x0), idx0.astype(jnp.int32), (z, z, z, z, z))

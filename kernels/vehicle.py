@@ -41,7 +41,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import tire, trig
+from . import batching, tire, trig
 
 VX, VY, R, OMEGA, X, Y, PSI = range(7)
 STATE_DIM = 7
@@ -349,7 +349,7 @@ def rk4_scan(s, ui, mc, dt, n, vehicle, tyre, *, mode="full", beyond_peak="liter
         acc = tuple(jnp.where(end, 0.0, a) for a in acc)
         return (base, cs, k, acc), None
 
-    z = tuple(jnp.zeros_like(a) for a in s)
+    z = batching.like(tuple(jnp.zeros_like(a) for a in s), s[0])  # batched from the start (kernels.batching)
     body = jax.checkpoint(stage, prevent_cse=False) if remat_stage else stage
     return jax.lax.scan(body, (s, trig.sincos(s[PSI]), z, z), (hs, ws, last))[0][0]
 

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxdrive import road as rd
-from jaxdrive.kernels import cells, traffic
+from jaxdrive.kernels import batching, cells, traffic
 from jaxdrive.kernels import control as ctl
 from jaxdrive.kernels import vehicle as veh
 from jaxdrive.kernels.traffic import ACCELERATE, BRAKE, LEFT, MAINTAIN, RIGHT
@@ -200,7 +200,7 @@ def decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimCo
         c["hv_action"] = jnp.where(i == HV, jnp.where(busy, get(c, "maneuver")[i], a), c["hv_action"])
         return c, None
 
-    c, _ = jax.lax.scan(body, carry0, jnp.arange(N))
+    c, _ = jax.lax.scan(body, batching.like(carry0, keys, q), jnp.arange(N))  # batched from the start
     c = c | {k: get(c, k) for k in col}
     m = state.metrics
     m = m._replace(lane_changes=m.lane_changes + c["n_lc"], tv_lane_changes=m.tv_lane_changes + c["n_tv_lc"],

@@ -14,7 +14,7 @@ from jax.sharding import PartitionSpec as P
 
 from jaxdrive import host_threads, xla_options
 from jaxdrive import road as rd
-from jaxdrive.kernels import geometry
+from jaxdrive.kernels import batching, geometry
 from jaxdrive.kernels import vehicle as veh
 from jaxdrive.sim import events
 from jaxdrive.sim.config import SimConfig, SimParams
@@ -96,22 +96,13 @@ def step_with_action(state: SimState, key, params: SimParams, road: rd.Road, q, 
     return state, state.hv_action, rec
 
 
-def _scene_dependent(state: SimState, key) -> SimState:
-    """The same state with every leaf a function of the scene's key. Under vmap a carry leaf born a constant
-    (zero metrics) is otherwise promoted to batched one fixpoint pass of the scan rule at a time, each pass
-    re-batching the whole nested body: about a third of the simulator's trace time. Same values and bits."""
-    kd = key if jnp.issubdtype(key.dtype, jnp.unsignedinteger) else jax.random.key_data(key)
-    kd = kd.reshape(-1)[0]
-    return jax.tree.map(lambda a: jnp.where(kd == kd, a, a), state)
-
-
 def rollout(key, state: SimState, params: SimParams, road: rd.Road, q, cfg: SimConfig, n_decisions: int):
     """lax.scan over n_decisions periods; decision k uses fold_in(key, k). Returns (state, records|None)."""
 
     def body(st, k):
         return period(st, jax.random.fold_in(key, k), params, road, q, cfg)
 
-    state, recs = jax.lax.scan(body, _scene_dependent(state, key), jnp.arange(n_decisions))
+    state, recs = jax.lax.scan(body, batching.like(state, key, q), jnp.arange(n_decisions))
     if recs is not None:
         recs = jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), recs)
     return state, recs

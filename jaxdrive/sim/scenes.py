@@ -12,6 +12,7 @@ import numpy as np
 from jaxdrive import road as rd
 from jaxdrive import xla_options
 from jaxdrive.errors import check_int
+from jaxdrive.kernels import batching
 from jaxdrive.sim.config import SimParams
 from jaxdrive.sim.physics import headways
 from jaxdrive.sim.state import Scene
@@ -89,7 +90,7 @@ def random_scene(key, n_vehicles: int, params: SimParams, road: rd.Road, n_tvs=N
         val = val.at[i].set(use)
         return (s, lane, v, typ, val), None
 
-    (s, lane, v, typ, val), _ = jax.lax.scan(body, (s0, lane0, v0, typ0, val0), jnp.arange(1, N))
+    (s, lane, v, typ, val), _ = jax.lax.scan(body, batching.like((s0, lane0, v0, typ0, val0), kt), jnp.arange(1, N))
     return Scene(s, lane, v, typ, val)
 
 

@@ -35,7 +35,7 @@ from jax.sharding import PartitionSpec as P
 
 from jaxdrive import tracking
 from jaxdrive.errors import ParameterError
-from jaxdrive.kernels import control, riccati, rk4_adjoint, tire
+from jaxdrive.kernels import batching, control, riccati, rk4_adjoint, tire
 from jaxdrive.kernels import vehicle as veh
 from jaxdrive.params import GRAVITY, ControllerParams, TyreParams, VehicleParams, road_tyre
 
@@ -263,7 +263,7 @@ def rollout_cost(x0, packed, end, v_ref, gains, vehicle, tyre, ctrl, w: Objectiv
     z = jnp.zeros((), x0.dtype)
     tab_xy = packed[:, :2]
     idx0 = jnp.argmin(jnp.sum((tab_xy - x0[jnp.array([veh.X, veh.Y])]) ** 2, axis=-1)).astype(jnp.int32)
-    carry0 = (veh.split_state(x0), idx0, z, z, (jnp.zeros(5, x0.dtype), z))
+    carry0 = (veh.split_state(x0), idx0, *batching.like((z, z, (jnp.zeros(5, x0.dtype), z)), x0))
     (sT, _, _, _, (sums, max_e)), rec = jax.lax.scan(seg_fn, carry0, None, length=cfg.n_seg)
     px, py = sT[veh.X] - end[0], sT[veh.Y] - end[1]
     off = jnp.cos(end[2]) * py - jnp.sin(end[2]) * px
