@@ -159,6 +159,8 @@ def test_destabilising_start_is_refused(tmp_path, capsys):
     assert "destabilising" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # make test-all: the workflow's compiled programs (~50 CPU-s); make test keeps the central-difference
+# gradient check, the Riccati and CARE references and the spec checks
 def test_tune_resume_exact_no_retrace_and_controller_file(tmp_path, capsys):
     spec = tune.spec_from_dict(TINY)
     r_full = tune.run(spec, tmp_path / "full", progress=False, figures=False)
@@ -199,6 +201,8 @@ def test_tune_resume_exact_no_retrace_and_controller_file(tmp_path, capsys):
     assert tr["completed"] and tr["max_lateral_error"] < 0.05
 
 
+@pytest.mark.slow  # make test-all: the workflow's compiled programs (~50 CPU-s); make test keeps the central-difference
+# gradient check, the Riccati and CARE references and the spec checks
 def test_resume_refuses_a_changed_spec_and_starts_afresh_where_nothing_was_written(tmp_path, capsys):
     spec = tune.spec_from_dict(TINY)
     r_full = tune.run(spec, tmp_path / "full", progress=False, figures=False)
@@ -214,6 +218,8 @@ def test_resume_refuses_a_changed_spec_and_starts_afresh_where_nothing_was_writt
     assert "Traceback" not in err
 
 
+@pytest.mark.slow  # make test-all: the workflow's compiled programs (~50 CPU-s); make test keeps the central-difference
+# gradient check, the Riccati and CARE references and the spec checks
 def test_heldout_numbers_by_value_and_cma_es_baseline(tmp_path):
     """Held-out distribution = training distribution: every held-out number equals its training twin; the CMA-ES
     baseline's best parameters, evaluated again on the (identical) held-out batch, give its recorded best."""
