@@ -147,7 +147,7 @@ def test_adversarial_preset_rates_within_the_binomial_interval_of_the_documented
     assert lo <= k <= hi, (preset, k, lo, hi)
 
 
-@pytest.mark.slow  # make test-all: test_traffic_safety's kinematic run stays in the default suite
+@pytest.mark.slow  # make test-all, beside test_traffic_safety's kinematic traffic run
 def test_kinematic_fidelity_runs_and_keeps_lane():
     # kinematic bicycle level (dt 0.05 s): a straight drive stays on its lane centre at constant speed
     road = scenarios.get("dense", n_vehicles=N).road
