@@ -54,13 +54,13 @@ def speed_target(action, v_set, ctrl, v_front=float("inf")):
     return jnp.where(action == 1, up, jnp.where(action == 2, ctrl.brake_factor * v_set, v_set))
 
 
-def accel_bounds(beta, vehicle, tyre, ctrl, brakes="rear"):
+def accel_bounds(beta, vehicle, tyre, ctrl, brakes="rear", s_star=None):
     """(a_min, a_max): friction bounds of eq. (30) divided by m, intersected with the accel limits.
 
     brakes="both" (kernels/vehicle.py): braking on both axles reaches -mu* g (mu* = tire.peak_mu), so a_min =
     max(-mu* g, accel_min); a_max stays eq. (30) (rear-wheel drive). Domain: |beta| < pi/2 (bounds hold their
-    signs beyond eq. (30)'s validity |tan beta| < s*)."""
-    f_up, f_lo = tire.rear_force_bounds(beta, vehicle, tyre)
+    signs beyond eq. (30)'s validity |tan beta| < s*). s_star: tire.peak_slip(tyre) when the caller has it."""
+    f_up, f_lo = tire.rear_force_bounds(beta, vehicle, tyre, s_star)
     hi = jnp.minimum(f_up / vehicle.mass, ctrl.accel_max)
     if brakes == "both":
         return jnp.maximum(-tire.peak_mu(tyre) * vehicle.gravity + 0.0 * f_lo, ctrl.accel_min), hi
@@ -69,9 +69,9 @@ def accel_bounds(beta, vehicle, tyre, ctrl, brakes="rear"):
     return jnp.maximum(f_lo / vehicle.mass, ctrl.accel_min), hi
 
 
-def saturate_accel(a_cmd, beta, vehicle, tyre, ctrl, brakes="rear"):
+def saturate_accel(a_cmd, beta, vehicle, tyre, ctrl, brakes="rear", s_star=None):
     """sat(dV_B) of eq. (24), bounds of eq. (30) (or both-axle braking) and the acceleration limits."""
-    lo, hi = accel_bounds(beta, vehicle, tyre, ctrl, brakes)
+    lo, hi = accel_bounds(beta, vehicle, tyre, ctrl, brakes, s_star)
     return jnp.clip(a_cmd, lo, hi)
 
 

@@ -188,13 +188,14 @@ def rear_force_from_mu(mu_rx, vehicle):
     return mu_rx * rear_normal_load(mu_rx, vehicle)
 
 
-def rear_force_bounds(beta, vehicle, tyre):
+def rear_force_bounds(beta, vehicle, tyre, s_star=None):
     """(f_upper, f_lower) of eq. (30): extreme rear forces with total slip |s| <= s* along s_y = (1+s_x) tan b.
 
     Valid for |tan beta| < s*; beyond it the slip line leaves the circle on the braking side, so tan beta is
-    clipped to s* there (f_lower -> 0) and the bounds keep their signs (f_upper >= 0 >= f_lower).
+    clipped to s* there (f_lower -> 0) and the bounds keep their signs (f_upper >= 0 >= f_lower). s_star:
+    peak_slip(tyre) when the caller has it.
     """
-    return rear_force_bounds_tan(jnp.tan(beta), vehicle, tyre)
+    return rear_force_bounds_tan(jnp.tan(beta), vehicle, tyre, s_star)
 
 
 def rear_force_bounds_tan(tan_beta, vehicle, tyre, s_star=None):

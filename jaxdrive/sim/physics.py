@@ -94,6 +94,7 @@ def physics(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, l
     ctrl = params.ctrl
 
     mc = jax.vmap(lambda v: veh.model_constants(v, params.tyre, mode=cfg.mode, beyond_peak=cfg.beyond_peak))(vp)
+    s_star = tire.peak_slip(params.tyre)  # eq. (30)'s bounds in every step: once per block, not in the loop
     if params.scenario is not None:  # no overtaking on the right (sim.lanechange): each IDM slot's left leader
         params = events.with_type_speeds(params, state.vtype)  # the drivers' v0 at most their type's top speed
         s_b, d_b = rd.global_to_frenet(road, state.x[:, veh.X], state.x[:, veh.Y])[:2] if sd is None else sd
@@ -142,7 +143,7 @@ def physics(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, l
             a_cmd = lanechange.keep_right_cap(a_cmd, vx, s, left, len_left, params)
         if params.hv_input is not None:  # the HV driven by an external (acceleration, steer) input
             a_cmd, delta = a_cmd.at[HV].set(params.hv_input[0]), delta.at[HV].set(params.hv_input[1])
-        a_sat = ctl.saturate_accel(a_cmd, beta, vp, params.tyre, ctrl, cfg.brakes)
+        a_sat = ctl.saturate_accel(a_cmd, beta, vp, params.tyre, ctrl, cfg.brakes, s_star)
         torque = ctl.wheel_torque(a_sat, vp)
         ui = jax.vmap(veh.input_terms)(jnp.stack([delta, torque], -1), vp)
         xn = jax.vmap(lambda xi, uii, mci, vpi: integrate(xi, uii, mci, vpi, params.tyre, cfg))(x, ui, mc, vp)
