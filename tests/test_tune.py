@@ -70,6 +70,11 @@ def test_rk4_scan_is_rk4_soa_steps():
         np.testing.assert_allclose(np.array(got), np.array(ref), rtol=1e-6, atol=1e-6)
 
 
+# make test-all: the workflow runs below compile programs of their own (~50 CPU-s); make test keeps the
+# central-difference gradient check, the Riccati and CARE references and the spec checks
+WORKFLOW = pytest.mark.slow
+
+
 def _fd_check(parametrisation, devices=1, **cfg_kw):
     spec = tune.spec_from_dict({**TINY, "parametrisation": parametrisation, "tune_speed_gain": True})
     batch, _ = tune.make_batch(spec.train, spec)
@@ -159,8 +164,7 @@ def test_destabilising_start_is_refused(tmp_path, capsys):
     assert "destabilising" in capsys.readouterr().err
 
 
-@pytest.mark.slow  # make test-all: the workflow's compiled programs (~50 CPU-s); make test keeps the central-difference
-# gradient check, the Riccati and CARE references and the spec checks
+@WORKFLOW
 def test_tune_resume_exact_no_retrace_and_controller_file(tmp_path, capsys):
     spec = tune.spec_from_dict(TINY)
     r_full = tune.run(spec, tmp_path / "full", progress=False, figures=False)
@@ -201,8 +205,7 @@ def test_tune_resume_exact_no_retrace_and_controller_file(tmp_path, capsys):
     assert tr["completed"] and tr["max_lateral_error"] < 0.05
 
 
-@pytest.mark.slow  # make test-all: the workflow's compiled programs (~50 CPU-s); make test keeps the central-difference
-# gradient check, the Riccati and CARE references and the spec checks
+@WORKFLOW
 def test_resume_refuses_a_changed_spec_and_starts_afresh_where_nothing_was_written(tmp_path, capsys):
     spec = tune.spec_from_dict(TINY)
     r_full = tune.run(spec, tmp_path / "full", progress=False, figures=False)
@@ -218,8 +221,7 @@ def test_resume_refuses_a_changed_spec_and_starts_afresh_where_nothing_was_writt
     assert "Traceback" not in err
 
 
-@pytest.mark.slow  # make test-all: the workflow's compiled programs (~50 CPU-s); make test keeps the central-difference
-# gradient check, the Riccati and CARE references and the spec checks
+@WORKFLOW
 def test_heldout_numbers_by_value_and_cma_es_baseline(tmp_path):
     """Held-out distribution = training distribution: every held-out number equals its training twin; the CMA-ES
     baseline's best parameters, evaluated again on the (identical) held-out batch, give its recorded best."""
