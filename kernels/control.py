@@ -269,7 +269,7 @@ def ort_control(st, packed, index, gains, v_ref, vehicle, tyre, ctrl, s_star, *,
     array, ORT steering (32) clipped to steer_max, and the speed hold (22) saturated (24) by the bounds of (30)
     (brakes="both": braking bound -mu* g) as the wheel torque of (26).
 
-    s_star: tire.peak_slip(tyre) (or ModelConstants.s_star). Returns (u = [delta, T_R], err = (beta, r, dy, dpsi),
+    s_star: vehicle.peak_slip_of(ModelConstants, tyre). Returns (u = [delta, T_R], err = (beta, r, dy, dpsi),
     e_cg, s, index of the nearest path point)."""
     err, tan_beta, rho, e, s, j = _preview_errors_soa(st, packed, index, vehicle.preview, window)
     G, H = gains_at(gains, st[veh.VX])
@@ -326,7 +326,7 @@ def lane_change_closed_loop(x0, table, gains, v_ref, vehicle, tyre, ctrl, *, dt,
     kw = dict(mode=mode, beyond_peak=beyond_peak)
     vkw = dict(kw, brakes=brakes) if brakes != "rear" else kw
     mc = veh.model_constants(vehicle, tyre, **kw)
-    s_star = mc.s_star if mc.s_star is not None else tire.peak_slip(tyre)
+    s_star = veh.peak_slip_of(mc, tyre)
     n_ctrl = n_records * record_every
 
     packed = pack_table(table)

@@ -100,6 +100,11 @@ def model_constants(vehicle, tyre, *, mode="full", beyond_peak="literal"):
     return ModelConstants(s_star, 1.0 / vehicle.mass, 1.0 / vehicle.yaw_inertia, m_g, m_g * vehicle.lf, kin)
 
 
+def peak_slip_of(mc: ModelConstants, tyre):
+    """Eq. (30)'s s*: the model constants' copy where they hold one, else tire.peak_slip(tyre)."""
+    return mc.s_star if mc.s_star is not None else tire.peak_slip(tyre)
+
+
 def _check(mode, brakes):
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")

@@ -221,6 +221,21 @@ def test_resume_refuses_a_changed_spec_and_starts_afresh_where_nothing_was_writt
     assert "Traceback" not in err
 
 
+def test_resume_reads_a_key_the_stored_spec_lacks_as_its_default():
+    # a run stored before TuneSpec had beyond_peak (and a distribution field) resumes under the defaults; a
+    # value other than the default is named with both values; a key this version does not know is refused
+    spec = tune.spec_from_dict({"parametrisation": "lqr"})
+    stored = json.loads(json.dumps(tune.spec_json(spec)))
+    assert tune.resume_changes(stored, spec) == []
+    del stored["beyond_peak"], stored["heldout"]["mu"]
+    assert tune.resume_changes({**stored, "steps": 7}, spec) == []
+    other = dataclasses.replace(spec, beyond_peak="saturate",
+                                heldout=dataclasses.replace(spec.heldout, mu=(0.5, 0.9)))
+    assert tune.resume_changes(stored, other) == ['beyond_peak: stored "literal", given "saturate"',
+                                                  "heldout.mu: stored [0.55, 0.85], given [0.5, 0.9]"]
+    assert tune.resume_changes({**stored, "future_key": 1}, spec) == ["future_key: stored 1, given (absent)"]
+
+
 @WORKFLOW
 def test_heldout_numbers_by_value_and_cma_es_baseline(tmp_path):
     """Held-out distribution = training distribution: every held-out number equals its training twin; the CMA-ES

@@ -94,7 +94,7 @@ def physics(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, l
     ctrl = params.ctrl
 
     mc = jax.vmap(lambda v: veh.model_constants(v, params.tyre, mode=cfg.mode, beyond_peak=cfg.beyond_peak))(vp)
-    s_star = mc.s_star if mc.s_star is not None else tire.peak_slip(params.tyre)  # eq. (30)'s s*, once per block
+    s_star = veh.peak_slip_of(mc, params.tyre)  # eq. (30)'s s*, once per block
     if params.scenario is not None:  # no overtaking on the right (sim.lanechange): each IDM slot's left leader
         params = events.with_type_speeds(params, state.vtype)  # the drivers' v0 at most their type's top speed
         s_b, d_b = rd.global_to_frenet(road, state.x[:, veh.X], state.x[:, veh.Y])[:2] if sd is None else sd

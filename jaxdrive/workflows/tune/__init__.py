@@ -37,6 +37,7 @@ from .spec import (
     load_spec,
     make_optimiser,
     optimiser_spec,
+    resume_changes,
     spec_from_dict,
     spec_json,
 )
@@ -45,5 +46,5 @@ __all__ = ["HELDOUT_DEFAULT", "PARAMETRISATIONS", "Batch", "Compiled", "Distribu
            "TuneSpec", "abscissae", "barrier", "batch_cost", "check_speeds", "check_start", "compiled", "ctrl_of",
            "demo_step", "eig_table", "gain_table", "graph_key", "initial_theta", "load_spec", "loop_config",
            "make_batch", "make_figures", "make_optimiser", "nominal_params", "optimiser_spec", "plant",
-           "rollout_cost", "run", "run_cma", "sample_cases", "spec_from_dict", "spec_json", "stability_margins",
-           "write_tuned_controller"]
+           "resume_changes", "rollout_cost", "run", "run_cma", "sample_cases", "spec_from_dict", "spec_json",
+           "stability_margins", "write_tuned_controller"]

@@ -35,7 +35,7 @@ from jax.sharding import PartitionSpec as P
 
 from jaxdrive import tracking
 from jaxdrive.errors import ParameterError
-from jaxdrive.kernels import batching, control, riccati, rk4_adjoint, tire
+from jaxdrive.kernels import batching, control, riccati, rk4_adjoint
 from jaxdrive.kernels import vehicle as veh
 from jaxdrive.params import GRAVITY, ControllerParams, TyreParams, VehicleParams, road_tyre
 
@@ -234,7 +234,7 @@ def rollout_cost(x0, packed, end, v_ref, gains, vehicle, tyre, ctrl, w: Objectiv
     """
     kw = dict(mode=cfg.mode, beyond_peak=cfg.beyond_peak)
     mc = veh.model_constants(vehicle, tyre, **kw)
-    s_star = mc.s_star if mc.s_star is not None else tire.peak_slip(tyre)
+    s_star = veh.peak_slip_of(mc, tyre)
     rate = 1.0 / cfg.period
 
     def ctrl_step(carry, _):

@@ -34,7 +34,7 @@ from .problem import (
     nominal_params,
     stability_margins,
 )
-from .spec import TuneSpec, make_optimiser, spec_json
+from .spec import TuneSpec, make_optimiser, resume_changes, spec_json
 
 HISTORY_KEYS = ("step", "train", "loss", "wall", "heldout_step", "heldout", "backtracks")
 
@@ -55,9 +55,7 @@ def run(spec: TuneSpec | None = None, out=None, *, resume=False, steps=None, pro
     cfg_path, ck_path = out / "config.json", out / "checkpoint.npz"
     spec_d = spec_json(spec)
     if resume and cfg_path.is_file():  # a run killed before config.json was written resumes as a fresh one
-        old = files.read_json_object(cfg_path, "--resume")
-        changed = files.changed_fields({k: v for k, v in old.items() if k != "steps"},
-                                       {k: v for k, v in spec_d.items() if k != "steps"})
+        changed = resume_changes(files.read_json_object(cfg_path, "--resume"), spec)
         if changed:
             raise UsageError(f"--resume: the spec differs from the one stored in {str(cfg_path)!r}: "
                              + "; ".join(changed))

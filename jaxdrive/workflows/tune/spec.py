@@ -292,3 +292,17 @@ def load_spec(path) -> TuneSpec:
 def spec_json(spec: TuneSpec) -> dict:
     """The spec as plain JSON values (config.json of a run; what --resume compares)."""
     return files.to_jsonable(spec.to_dict())
+
+
+def resume_changes(stored: dict, spec: TuneSpec) -> list[str]:
+    """"name: stored X, given Y" for each field (steps aside) where a run's stored config.json differs from
+    ``spec``. A key the stored spec lacks (one TuneSpec gained later) reads as its default value."""
+    def fill(a, default):
+        if isinstance(a, dict) and isinstance(default, dict):
+            return {**default, **{k: fill(v, default.get(k)) for k, v in a.items()}}
+        return a
+
+    old = fill(stored, spec_json(TuneSpec()))
+    new = spec_json(spec)
+    return files.changed_fields({k: v for k, v in old.items() if k != "steps"},
+                                {k: v for k, v in new.items() if k != "steps"})
