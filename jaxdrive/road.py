@@ -105,6 +105,7 @@ def curvature_at(road: Road, s):
     return jnp.where(inside, road.seg_kappa[_segment_index(road, s)], 0.0)
 
 
+@jax.jit  # one compile per argument type for the host callers (render, export, scene set-up)
 def frenet_to_global(road: Road, s, d):
     """(s, d) -> (X, Y, psi_road): the point offset d to the left of the centreline at s."""
     x, y, th = centreline(road, s)

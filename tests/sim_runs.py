@@ -22,7 +22,7 @@ FIXED = {"rear-end": [(50.0, 1, 30.0, 0), (62.0, 1, 0.0, 0), (150.0, 0, 20.0, 0)
 
 
 def stack(trees):
-    return jax.tree.map(lambda *a: jnp.stack(a), *trees)
+    return jax.tree.map(lambda *a: np.stack(a), *trees)  # on the host: no compile per leaf shape
 
 
 def scene_of(tree, i):

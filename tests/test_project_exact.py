@@ -56,7 +56,9 @@ def test_project_exact_equals_the_state_table_of_the_docs(n_lanes):
     same = rng.random((3, 256)) < 0.5  # and, in half the patterns, one Q row shared by every lane
     q_lane = np.where(same[:, None, :, None], q_lane[:, :1], q_lane)
     with jax.enable_x64(True):
-        q, opt, reach = (np.asarray(x) for x in QL.project_exact(q_lane, n_lanes, rtol=1e-9))
+        # compiled as mdp.solve compiles it (inside jit): one program, not one per operation
+        project = jax.jit(QL.project_exact, static_argnums=(1,), static_argnames=("rtol",))
+        q, opt, reach = (np.asarray(x) for x in project(q_lane, n_lanes, rtol=1e-9))
     rq, ropt, rreach = reference(q_lane, n_lanes, 1e-9)
     np.testing.assert_array_equal(reach, rreach)
     np.testing.assert_array_equal(q[:, reach], rq[:, reach])

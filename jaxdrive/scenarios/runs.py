@@ -137,7 +137,8 @@ def prepare(spec: RunSpec, q=None, controller=None, record: bool = False, progre
     else:
         if dist.n_vehicles != spec.n_vehicles:
             dist = dist.with_vehicles(spec.n_vehicles)
-        scenes, values = jax.block_until_ready(dist_batch(dist, keys, np.arange(spec.scenes), spec.seed, sc))
+        # scene seed + i: its parameters and its key from that seed alone (--seed SEED --scenes 1 re-runs it)
+        scenes, values = jax.block_until_ready(dist_batch(dist, keys, seeds, 0, sc))
         fn, args = compiled_scenarios(cfg, secs), (keys, scenes, values, sc.params, sc.road, q)
     stage("scenes")
     return Prepared(sc, dist, cfg, secs, seeds, scenes, values, fn, args, time.perf_counter() - t_start,
@@ -198,7 +199,7 @@ def preset_run(name, scenes: int, seconds: int, seed: int = 0, mode: str = "roll
     cfg = sim.SimConfig(n_vehicles=dist.n_vehicles, mode=mode, brakes=brakes, record=record)
     seeds = np.arange(scenes) + seed
     keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds))
-    scenes_, values = dist_batch(dist, keys, np.arange(scenes), seed, sc)
+    scenes_, values = dist_batch(dist, keys, seeds, 0, sc)  # scene seed + i: as simulate draws it
     q = sim.overtaking_q(sc.road.n_lanes) if q is None else q
     st, rec = compiled_scenarios(cfg, int(seconds))(keys, scenes_, values, sc.params, sc.road, q)
     return jax.block_until_ready(st), rec, values, dist, sc
