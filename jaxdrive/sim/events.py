@@ -272,6 +272,7 @@ def event_step(state, params: SimParams, road: rd.Road):
         maneuver=wh(man_new, state.maneuver), v_set=wh(v_new, state.v_set),
         lc_k=wh(path_index(v_new, params), state.lc_k), lc_s0=wh(s_new, state.lc_s0),
         lc_d0=wh(rd.lane_center(road, lane_new), state.lc_d0), acc=wh(0.0, state.acc),
+        lc_scale=state.lc_scale if state.lc_scale is None else wh(1.0, state.lc_scale),
         overlap=state.overlap & ~put[:, None] & ~put[None, :],
         timer=jnp.where(fire & at, HOLD, state.timer))
     v_ev = jnp.where(place, v_new, v[slot])

@@ -209,10 +209,8 @@ def mobil_step(state: SimState, params: SimParams, road: rd.Road, block_period=0
     # abort: the new follower (in the target lane) would brake harder than ABORT_FACTOR b_safe
     W = params.lane_width
     offset = jnp.abs(d - state.lc_d0)
-    abort = mine & changing & (a_nf < -ABORT_FACTOR * drivers.b_safe) & (offset < 0.5 * W)
-    tab_off = params.lc_table[state.lc_k, :, 0]  # (N, M)
-    u_rev = jax.vmap(_reverse_progress)(offset, tab_off)
-    lc_len = params.lc_len[state.lc_k]
+    returning = state.lc_scale < 1.0  # an abort's return is not aborted again
+    abort = mine & changing & ~returning & (a_nf < -ABORT_FACTOR * drivers.b_safe) & (offset < 0.5 * W)
     flip = jnp.where(state.maneuver == LEFT, RIGHT, LEFT)
     lane = jnp.where(abort, state.target, state.lane)
     target = jnp.where(go, tgt, jnp.where(abort, state.lane, state.target))
@@ -222,8 +220,9 @@ def mobil_step(state: SimState, params: SimParams, road: rd.Road, block_period=0
         maneuver=jnp.where(go, act, jnp.where(abort, flip, state.maneuver)),
         lc_k=jnp.where(go, k_new, state.lc_k),
         timer=jnp.where(go, jax.vmap(manoeuvre_time, (0, 0, None))(idx, v, params) + LC_REST, state.timer),
-        lc_s0=jnp.where(go, s, jnp.where(abort, s - u_rev * lc_len, state.lc_s0)),
-        lc_d0=jnp.where(go, rd.lane_center(road, state.lane), jnp.where(abort, rd.lane_center(road, state.target),
-                                                                         state.lc_d0)),
+        # abort: a fresh path from here back to the origin lane centre, the table scaled to the offset left
+        lc_s0=jnp.where(go | abort, s, state.lc_s0),
+        lc_d0=jnp.where(go, rd.lane_center(road, state.lane), jnp.where(abort, d, state.lc_d0)),
+        lc_scale=jnp.where(go | ~changing, 1.0, jnp.where(abort, jnp.minimum(offset / W, 0.5), state.lc_scale)),
         lc_wish=jnp.where(go, 0.0, lc_wish),
         metrics=m._replace(tv_lane_changes=m.tv_lane_changes + jnp.sum(go)))

@@ -86,6 +86,7 @@ def physics(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, l
     lc_flat = params.lc_table.reshape(-1, params.lc_table.shape[-1])  # (n_k M, 3): rows by one index each
     lc_base = state.lc_k * M
     lc_len = params.lc_len[state.lc_k]
+    scale = 1.0 if state.lc_scale is None else state.lc_scale  # an abort's return path (sim.lanechange)
     has_leader = leader >= 0
     lj = jnp.maximum(leader, 0)
     len_pair = 0.5 * (length + length[lj])
@@ -115,9 +116,9 @@ def physics(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, l
         i0 = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, M - 2)
         w = (u - i0)[:, None]
         row = lc_flat[lc_base + i0] * (1.0 - w) + lc_flat[lc_base + i0 + 1] * w  # (N, 3)
-        d_ref = jnp.where(changing, state.lc_d0 + side * row[:, 0], d_lane)
-        th_p = jnp.where(changing, side * row[:, 1], 0.0)
-        k_p = jnp.where(changing, side * row[:, 2], 0.0)
+        d_ref = jnp.where(changing, state.lc_d0 + side * (scale * row[:, 0]), d_lane)
+        th_p = jnp.where(changing, side * (scale * row[:, 1]), 0.0)
+        k_p = jnp.where(changing, side * (scale * row[:, 2]), 0.0)
         rho = rd.curvature_at(road, s) + k_p
         # preview errors (31) against the reference, ORT steering (32)
         psi_rel = ctl.wrap_angle(x[veh.PSI] - th)
