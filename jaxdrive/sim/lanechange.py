@@ -9,7 +9,9 @@
 - one claim per gap: of two vehicles starting into the same lane within CLAIM_HEADWAY of each other in the same
   block, the lower slot goes first (the other decides again at the next block);
 - abort: while its body centre is still in the origin lane, a lane change whose new follower would have to
-  brake harder than ABORT_FACTOR x b_safe reverses along the same path table back to the origin lane.
+  brake harder than ABORT_FACTOR x b_safe returns to the origin lane centre on a fresh path from where it is:
+  the path table scaled to the offset left (SimState.lc_scale), so the reference heading steps to 0, not to the
+  mirrored path's opposite heading; a return is not aborted again.
 """
 
 from __future__ import annotations
@@ -147,12 +149,6 @@ def keep_right_cap(a_cmd, vx, s, left, len_pair_left, params: SimParams):
     gap = jnp.where(left >= 0, val(s) - s - len_pair_left, jnp.inf)
     a_left = idm.idm_accel(vx, val(vx), gap, params.scenario.driver)
     return idm.keep_right_accel(a_cmd, a_left, vx, val(vx), gap)
-
-
-def _reverse_progress(offset_left, table_offsets):
-    """Fraction u in [0, 1] of a path (offsets 0 -> W on a uniform grid) at which ``offset_left`` remains."""
-    M = table_offsets.shape[0]
-    return jnp.interp(table_offsets[-1] - offset_left, table_offsets, jnp.linspace(0.0, 1.0, M))
 
 
 def mobil_step(state: SimState, params: SimParams, road: rd.Road, block_period=0.1, sd=None) -> SimState:
