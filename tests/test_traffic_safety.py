@@ -214,6 +214,38 @@ def test_gap_safe_holds_over_the_manoeuvre():
     assert not bool(idm.gap_safe(30.0, 25.0, -1.0, p, 0.0, 4.0))  # overlapping: never safe
 
 
+@jax.jit
+def _mobil_step(state, params, road):
+    return lanechange.mobil_step(state, params, road)
+
+
+def test_abort_returns_on_a_fresh_path_from_where_it_is():
+    # slot 1 is 1.2 m into a right change (lane 1 -> 2) at 20 m/s with a car closing at 32 m/s 10.5 m behind it in
+    # lane 2: the new follower would brake far beyond 1.5 b_safe, so it aborts. The return starts where it is
+    # (lc_s0 = s, lc_d0 = d: no step in the reference offset) on the path table scaled to the 1.2 m left
+    # (lc_scale 0.3), so it starts at heading 0 and ends on the origin lane centre; it is not aborted again.
+    road = rd.make_road(((2000.0, 0.0),), n_lanes=N_LANES)  # straight along X: d = Y, lane 1 at d = 0, lane 2 at -4
+    normal = dict(idm.PRESETS["normal"])
+    params = _scene_params([normal] * 3)
+    scene = sim.fixed_scene(3, [(1500.0, 0, 20.0, 0), (100.0, 1, 20.0, 0), (85.5, 2, 32.0, 0)])
+    st = sim.init_state(scene, params, road)
+    st = st._replace(event=events.event_log0(), lc_wish=jnp.zeros(3), x=st.x.at[1, 5].set(-1.2),
+                     target=st.target.at[1].set(2), maneuver=st.maneuver.at[1].set(RIGHT),
+                     lc_s0=st.lc_s0.at[1].set(80.0), timer=st.timer.at[1].set(3.0))
+    out = _mobil_step(st, params, road)
+    assert (int(out.lane[1]), int(out.target[1]), int(out.maneuver[1])) == (2, 1, LEFT)
+    assert float(out.lc_s0[1]) == 100.0 and float(out.lc_d0[1]) == pytest.approx(-1.2, abs=1e-6)
+    assert float(out.lc_scale[1]) == pytest.approx(1.2 / 4.0, rel=1e-6)
+    tab = np.asarray(params.lc_table)[int(out.lc_k[1])]  # (M, 3): offset 0 -> W, heading and curvature 0 at the ends
+    side = 1.0  # towards lane 1 (left: d grows)
+    ref = side * float(out.lc_scale[1]) * tab  # the physics step's reference rows (sim.physics): d - lc_d0, heading
+    assert abs(ref[0, 0]) < 1e-6 and abs(ref[0, 1]) < 1e-6  # from here at heading 0 (mirrored: heading +theta)
+    assert float(out.lc_d0[1]) + ref[-1, 0] == pytest.approx(0.0, abs=1e-5)  # ends on lane 1's centre
+    again = _mobil_step(out, params, road)  # the follower still closes: the return goes on
+    assert (int(again.lane[1]), int(again.target[1]), float(again.lc_s0[1])) == (2, 1, 100.0)
+    assert float(again.lc_scale[1]) == float(out.lc_scale[1])
+
+
 def _traffic(preset, mode, dt, scenes, seconds=60):
     """(aggregate, TV-TV collisions, TV samples with the body beyond the road edge) of a run with records."""
     spec = runs.run_spec(scenario=preset, scenes=scenes, seconds=seconds, mode=mode, dt=dt)
