@@ -229,7 +229,7 @@ def test_abort_returns_on_a_fresh_path_from_where_it_is():
     params = _scene_params([normal] * 3)
     scene = sim.fixed_scene(3, [(1500.0, 0, 20.0, 0), (100.0, 1, 20.0, 0), (85.5, 2, 32.0, 0)])
     st = sim.init_state(scene, params, road)
-    st = st._replace(event=events.event_log0(), lc_wish=jnp.zeros(3), x=st.x.at[1, 5].set(-1.2),
+    st = st._replace(event=events.event_log0(), lc_wish=jnp.zeros(3), lc_scale=jnp.ones(3), x=st.x.at[1, 5].set(-1.2),
                      target=st.target.at[1].set(2), maneuver=st.maneuver.at[1].set(RIGHT),
                      lc_s0=st.lc_s0.at[1].set(80.0), timer=st.timer.at[1].set(3.0))
     out = _mobil_step(st, params, road)

@@ -26,7 +26,9 @@ def simulate_scenario(key, scene: Scene, values: ScenarioValues, params: SimPara
     """One scene under its scenario values: (final state, records). Same key => same slots, events, result."""
     p = with_scenario(params, scenario_params(key, values, scene.s.shape[0]))
     p = p.replace(keep_tvs=(jnp.sum(scene.valid) - 1).astype(jnp.float32))  # respawns keep the scene's density
-    st = init_state(scene, p, road)._replace(event=event_log0(), lc_wish=jnp.zeros(scene.s.shape[0], jnp.float32))
+    n = scene.s.shape[0]
+    st = init_state(scene, p, road)._replace(event=event_log0(), lc_wish=jnp.zeros(n, jnp.float32),
+                                             lc_scale=jnp.ones(n, jnp.float32))
     return rollout(key, st, p, road, q, cfg, n_decisions)
 
 

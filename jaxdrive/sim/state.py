@@ -93,7 +93,7 @@ class SimState(NamedTuple):
     lc_wish: Any = None  # (N,) seconds an IDM TV's lane-change wish has held, + right / - left (sim.lanechange;
     # init_state: zeros)
     lc_scale: Any = None  # (N,) lateral scale of the lane-change path: 1, or an abort's return offset / W
-    # (sim.lanechange; init_state: ones)
+    # (sim.lanechange; ones in scenario runs, None = 1 elsewhere)
 
 
 class Record(NamedTuple):
@@ -153,5 +153,4 @@ def init_state(scene: Scene, params: SimParams, road: rd.Road) -> SimState:
                     flags=jnp.zeros(3, bool), v_prev=v[0], s_start=s[0], t=jnp.zeros((), jnp.float32),
                     hv_bits=jnp.zeros((), jnp.int32), hv_index=jnp.zeros((), jnp.int32),
                     hv_action=jnp.zeros((), jnp.int32), wreck=jnp.zeros(N, bool),
-                    lc_end_t=jnp.full(N, -jnp.inf, jnp.float32), lane_meas=lane, metrics=metrics0(), lc_wish=z,
-                    lc_scale=z + 1.0)
+                    lc_end_t=jnp.full(N, -jnp.inf, jnp.float32), lane_meas=lane, metrics=metrics0(), lc_wish=z)
