@@ -3,7 +3,7 @@
 import numpy as np
 
 from jaxdrive.scenarios import runs
-from jaxdrive.scenarios.batch import dist_batch
+from jaxdrive.scenarios.batch import seed_batch
 
 
 def test_prepare_times_each_stage_and_builds_the_batch_simulate_runs():
@@ -13,7 +13,7 @@ def test_prepare_times_each_stage_and_builds_the_batch_simulate_runs():
     assert all(v >= 0 for v in p.split.values()) and sum(p.split.values()) <= p.wall_seconds + 1e-9
     assert p.cpu_seconds >= 0 and p.secs == 2 and list(p.seeds) == [5, 6, 7]
     keys = p.args[0]
-    scenes, values = dist_batch(p.dist, keys, np.arange(3) + 5, 0, p.sc)  # the same draw, built again
+    scenes, values = seed_batch(p.dist, keys, np.arange(3) + 5, p.sc)  # the same draw, built again
     for a, b in zip(scenes, p.scenes):
         assert np.array_equal(np.asarray(a), np.asarray(b))
     # a scene is its seed: seed 6 alone is the second scene of the batch from seed 5 (parameters and placement)

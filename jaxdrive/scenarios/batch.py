@@ -92,3 +92,9 @@ def dist_batch(dist, keys, index, seed: int, sc, stream: int = 0):
     tvs = scene_tvs(batch, n, dist.road, sc.road.n_lanes, N)
     scenes = scene_maker(sc, N)(keys, jnp.asarray(tvs, jnp.int32))
     return scenes, scenario_values(batch, n, sc.params.tyre)
+
+
+def seed_batch(dist, keys, seeds, sc):
+    """dist_batch of the scenes named by their seeds (simulate's seed + i, keys PRNGKey(seed)): a scene is its seed,
+    parameters drawn at dist.sample(0, 0, seed), so one runs alone with the bits it has in any batch."""
+    return dist_batch(dist, keys, seeds, 0, sc)

@@ -20,7 +20,7 @@ from jaxdrive.errors import ParameterError, check_int, check_range
 from jaxdrive.kernels.vehicle import BRAKES, MODES
 from jaxdrive.scenarios import catalog
 from jaxdrive.scenarios import dist as sd
-from jaxdrive.scenarios.batch import dist_batch
+from jaxdrive.scenarios.batch import seed_batch
 from jaxdrive.sim.events import EVENTS
 from jaxdrive.sim.scenario import compiled_scenarios, summarize_events
 
@@ -137,8 +137,7 @@ def prepare(spec: RunSpec, q=None, controller=None, record: bool = False, progre
     else:
         if dist.n_vehicles != spec.n_vehicles:
             dist = dist.with_vehicles(spec.n_vehicles)
-        # scene seed + i: its parameters and its key from that seed alone (--seed SEED --scenes 1 re-runs it)
-        scenes, values = jax.block_until_ready(dist_batch(dist, keys, seeds, 0, sc))
+        scenes, values = jax.block_until_ready(seed_batch(dist, keys, seeds, sc))
         fn, args = compiled_scenarios(cfg, secs), (keys, scenes, values, sc.params, sc.road, q)
     stage("scenes")
     return Prepared(sc, dist, cfg, secs, seeds, scenes, values, fn, args, time.perf_counter() - t_start,
@@ -199,7 +198,7 @@ def preset_run(name, scenes: int, seconds: int, seed: int = 0, mode: str = "roll
     cfg = sim.SimConfig(n_vehicles=dist.n_vehicles, mode=mode, brakes=brakes, record=record)
     seeds = np.arange(scenes) + seed
     keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds))
-    scenes_, values = dist_batch(dist, keys, seeds, 0, sc)  # scene seed + i: as simulate draws it
+    scenes_, values = seed_batch(dist, keys, seeds, sc)
     q = sim.overtaking_q(sc.road.n_lanes) if q is None else q
     st, rec = compiled_scenarios(cfg, int(seconds))(keys, scenes_, values, sc.params, sc.road, q)
     return jax.block_until_ready(st), rec, values, dist, sc

@@ -219,6 +219,6 @@ def mobil_step(state: SimState, params: SimParams, road: rd.Road, block_period=0
         # abort: a fresh path from here back to the origin lane centre, the table scaled to the offset left
         lc_s0=jnp.where(go | abort, s, state.lc_s0),
         lc_d0=jnp.where(go, rd.lane_center(road, state.lane), jnp.where(abort, d, state.lc_d0)),
-        lc_scale=jnp.where(go | ~changing, 1.0, jnp.where(abort, jnp.minimum(offset / W, 0.5), state.lc_scale)),
+        lc_scale=jnp.where(go | ~changing, 1.0, jnp.where(abort, offset / W, state.lc_scale)),
         lc_wish=jnp.where(go, 0.0, lc_wish),
         metrics=m._replace(tv_lane_changes=m.tv_lane_changes + jnp.sum(go)))
