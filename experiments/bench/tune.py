@@ -33,6 +33,7 @@ import jax.numpy as jnp
 from harness import emit, peak_rss_mb, result, time_call
 from jax.flatten_util import ravel_pytree
 
+from jaxdrive.errors import ParameterError, check_int, flag_int
 from jaxdrive.workflows import tune
 
 
@@ -94,19 +95,24 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--quick", action="store_true", help="8 lane changes x 4 s, 6 steps")
-    ap.add_argument("--n", type=int, default=None)
-    ap.add_argument("--steps", type=int, default=None, help="gradient steps of the tuning race")
+    ap.add_argument("--n", type=flag_int(1, 4096), default=None, help="lane changes per batch (1-4096)")
+    ap.add_argument("--steps", type=flag_int(1, 100_000), default=None, help="gradient steps of the tuning race")
     ap.add_argument("--parametrisation", choices=["lqr", "gain", "schedule"], default="schedule")
     ap.add_argument("--no-race", action="store_true", help="skip the gradient vs CMA-ES tuning race")
     ap.add_argument("--out", default=None, help="folder for the race's outputs (default: a temporary folder)")
     ap.add_argument("--modes", action="store_true", help="also time the other checkpoint placements and forward mode")
-    ap.add_argument("--host-devices", type=int, default=1,
+    ap.add_argument("--host-devices", type=flag_int(1, 1024), default=1,
                     help="split the host into K XLA devices and the batches over them (default 1)")
     ap.add_argument("--cores", type=int, default=None,
                     help="restrict the process to K of its CPUs before JAX starts (default: all)")
     a = ap.parse_args(argv)
-    if a.host_devices < 1:
-        ap.error(f"--host-devices: must be >= 1, got {a.host_devices}")
+    try:  # every numeric flag in its range before any work (ParameterError names the flag and the range)
+        for flag, v, lo, hi in (("--n", a.n, 1, 4096), ("--steps", a.steps, 1, 100_000),
+                                ("--host-devices", a.host_devices, 1, 1024)):
+            if v is not None:
+                check_int(flag, v, lo, hi)
+    except ParameterError as e:
+        ap.error(str(e))
     if a.cores is not None:
         cpus = sorted(os.sched_getaffinity(0))
         if not 1 <= a.cores <= len(cpus):
