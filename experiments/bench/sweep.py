@@ -5,7 +5,8 @@ the same run.
 * ``jax`` n = 256: 256 learners (8 style mixes × 8 α × 4 seeds) × 1500 steps × 1024 rollouts
   (3.9·10^8 transitions), wall time including compile, batched value iteration, certification, learning curves
   and the output tables: ``wall_seconds``. Its aggregate transitions/s is compared with one large learner
-  (N = 16384 rollouts on one device, compile excluded): ``rate_vs_one_learner`` (the sweep's transitions over
+  (N = 16384 rollouts on one device, compile excluded, timed right before and right after the sweep: their
+  mean, ``single_learner_before_after`` both): ``rate_vs_one_learner`` (the sweep's transitions over
   its whole wall time, compile included), ``rate_vs_one_learner_excluding_compile`` and
   ``rate_vs_one_learner_per_cpu_second`` (transitions per process CPU second, less sensitive to a shared CPU).
   ``time_split``: shares of the sweep's wall time spent compiling (the training program; the evaluation
@@ -57,14 +58,19 @@ def bench_spec(n_mix, n_alpha, n_seed, steps, envs, chunk):
     return {"style": "overtaking", "steps": steps, "envs": envs, "chunk": chunk, "axes": axes}
 
 
-def _single_learner_rate(quick):
+def _single_learner(quick):
+    """A timer of one large learner (compiled here): each call returns its (wall, CPU) transitions/s, best of 2."""
     n_env, k = (4096, 20) if quick else (16384, 100)
     params = mdp.make_params(np.asarray(mdp.STYLES["overtaking"]))
     st = QL.init_learner(jax.random.key(0), n_env, params, 5)
-    f = jax.jit(lambda s, p: QL.train_steps(s, p, k, 5))
-    wall = time_call(f, st, params, repeats=2)
-    cpu = min(_timed(lambda: jax.block_until_ready(f(st, params)))[1] for _ in range(2))
-    return n_env * k / wall, n_env * k / cpu
+    f = jax.jit(lambda s, p: QL.train_steps(s, p, k, 5)).lower(st, params).compile()
+
+    def rates():
+        wall = time_call(f, st, params, repeats=2)
+        cpu = min(_timed(lambda: jax.block_until_ready(f(st, params)))[1] for _ in range(2))
+        return n_env * k / wall, n_env * k / cpu
+
+    return rates
 
 
 def _timed(fn):
@@ -93,10 +99,15 @@ def main(argv=None):
     n_big = (4, 4, 2) if args.quick else (8, 8, 4)  # mix × alpha × seeds = 32 / 256 learners
     n_cmp = (2, 4) if args.quick else (8, 8)  # 8 / 64 configurations
     out = []
+    # the reference learner timed right before and right after the sweep: the ratio uses their mean, so a drift
+    # of the shared CPU's speed during the run moves numerator and denominator alike
+    single_rates = _single_learner(args.quick)
+    before = single_rates()
     with tempfile.TemporaryDirectory() as tmp:
         # the 256-learner run first and cold: its wall time includes every compile
         big = bench_spec(*n_big, steps, envs, CHUNK[args.quick])
         wall, cpu, s = _timed(lambda: sweep.run(big, os.path.join(tmp, "big"), progress=False))
+        after = single_rates()
         n = s["n_learners"]
         agg = s["transitions"] / wall
         compile_sweep = s["time_seconds"]["compile"]
@@ -122,7 +133,7 @@ def main(argv=None):
     wall_l, cpu_l, _ = _timed(lambda: [one(i) for i in range(m)])
     out.append(result("train-loop", m, m / wall_l, compile_s=max(cold - warm1, 0.0), wall_seconds=round(wall_l, 2),
                       cpu_seconds=round(cpu_l, 2), includes_compile=False))
-    single, single_cpu = _single_learner_rate(args.quick)
+    single, single_cpu = (0.5 * (b + a) for b, a in zip(before, after))
     ratio = wall_l / wall_j
     rate_excl = s["transitions"] / max(wall - compile_sweep, 1e-9)
     print(f"{m} configurations (compile-free): sweep {wall_j:.1f} s vs loop over mdp.train {wall_l:.1f} s = "
@@ -137,6 +148,8 @@ def main(argv=None):
                 n_learners=n, speedup_vs_train_loop=ratio, speedup_cpu=cpu_l / max(cpu_j, 1e-9),
                 aggregate_transitions_per_s=agg, single_learner_transitions_per_s=single,
                 aggregate_over_single=agg / single,
+                single_learner_before_after={"transitions_per_s": [before[0], after[0]],
+                                             "transitions_per_cpu_s": [before[1], after[1]]},
                 compile_seconds={"sweep_chunk": compile_sweep, "train_loop_first_call": round(cold - warm1, 2)},
                 devices=len(jax.devices()), load_average=os.getloadavg()[0])
 
