@@ -69,19 +69,32 @@ def test_defensive_mixture_sampling_and_weights():
     q = d.replace(cutin_gap=sd.Marginal("beta", low=1.0, high=80.0, a=1.0, b=30.0),
                   event=sd.Marginal("categorical", values=("none", "cut_in"), probs=(0.02, 0.98)))
     mix = prop.Mixture(d, q, 0.2)
+    beta = prop.SPREAD_SHARE * 0.8  # q_S's share: SPREAD_SHARE of the non-nominal scenes
     idx = np.arange(40_000)
     x = mix.sample(7, 0, idx)
-    m = mix.nominal_mask(7, 0, idx)
-    assert abs(m.mean() - 0.2) < 4 * np.sqrt(0.2 * 0.8 / len(idx))
+    m, s = mix.nominal_mask(7, 0, idx), mix.spread_mask(7, 0, idx)
+    assert not np.any(m & s)
+    for share, mask in ((0.2, m), (beta, s)):
+        assert abs(mask.mean() - share) < 4 * np.sqrt(share * (1 - share) / len(idx))
+    # q_S: q's categorical marginals, the nominal's continuous ones
+    q_s = d.replace(event=q.marginals["event"])
     for k in d.names:  # each scene is its component's own draw
         np.testing.assert_array_equal(x[k][m], d.sample(7, 0, idx)[k][m])
-        np.testing.assert_array_equal(x[k][~m], q.sample(7, 0, idx)[k][~m])
+        np.testing.assert_array_equal(x[k][s], q_s.sample(7, 0, idx)[k][s])
+        np.testing.assert_array_equal(x[k][~m & ~s], q.sample(7, 0, idx)[k][~m & ~s])
+    # the density in closed form: alpha p + beta q_S + (1 - alpha - beta) q
+    dens = 0.2 * np.exp(d.log_prob(x)) + beta * np.exp(q_s.log_prob(x)) + (0.8 - beta) * np.exp(q.log_prob(x))
+    np.testing.assert_allclose(mix.log_prob(x), np.log(dens), rtol=1e-12, atol=1e-12)
     log_w = d.log_prob(x) - mix.log_prob(x)
     assert log_w.max() <= np.log(5) + 1e-12
-    # the gap's marginal is the mixture of the two marginals (KS against the closed-form CDF)
-    cdf = lambda g: 0.2 * (g - 1) / 79 + 0.8 * stats.beta.cdf((g - 1) / 79, 1.0, 30.0)
+    # the gap's marginal is the mixture of the three marginals (KS against the closed-form CDF)
+    cdf = lambda g: (0.2 + beta) * (g - 1) / 79 + (0.8 - beta) * stats.beta.cdf((g - 1) / 79, 1.0, 30.0)
     assert stats.kstest(x["cutin_gap"], cdf).pvalue > 1e-3
+    # the event: nominal share 0.3 (synthetic_dist) in the nominal scenes, q's 0.98 in the others
+    cut = np.mean(x["event"][~m] == "cut_in")
+    assert abs(cut - 0.98) < 4 * np.sqrt(0.98 * 0.02 / np.sum(~m))
     assert prop.mixture(d, q, 0.0) is q
+    assert prop.Mixture(d, q, 0.2, spread=0.0).beta == 0.0
 
 
 def test_cross_entropy_proposal_keeps_its_spread():

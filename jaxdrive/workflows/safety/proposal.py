@@ -15,6 +15,7 @@ SPREAD_FLOOR = 0.05  # least standard deviation of a Beta proposal on the unit i
 SHAPE_FLOOR = 1.0  # least Beta a, b: the density stays finite at both ends (no collapse onto a boundary)
 CATEGORY_FLOOR = 0.05  # share of a categorical proposal spread evenly over the categories (none is starved)
 COMPONENT_COLUMN = 62  # counter column (scenarios.dist.uniforms) of a scene's mixture-component draw
+SPREAD_SHARE = 0.1  # share of the non-nominal scenes drawn from q_S (Mixture), measured in docs/performance.md
 
 
 def default_score(out: dict) -> np.ndarray:
@@ -66,33 +67,51 @@ def fit_proposal(dist, current, params: dict, v: np.ndarray, smoothing: float = 
 
 
 class Mixture:
-    """Defensive mixture q = alpha p + (1 - alpha) q_CE of the nominal p and a CE proposal (Hesterberg 1995):
-    scene i comes from p when its counter uniform (column COMPONENT_COLUMN) is below alpha, so its component is
-    a pure function of (seed, stream, i); every weight p / q is at most 1 / alpha."""
+    """Defensive mixture q = alpha p + beta q_S + (1 - alpha - beta) q_CE of the nominal p, the CE proposal
+    q_CE (Hesterberg 1995) and q_S: q_CE's categorical marginals with the nominal's continuous ones, so that a
+    continuous fit that vanishes where failures also occur (a Beta with a, b > 1 at the box's edge) is backed by
+    the nominal spread at the CE proposal's boosted categories. beta = SPREAD_SHARE (1 - alpha). Scene i's
+    component follows its counter uniform (column COMPONENT_COLUMN): below alpha the nominal, then beta q_S, so
+    it is a pure function of (seed, stream, i); every weight p / q is at most 1 / alpha."""
 
-    def __init__(self, nominal, ce, alpha: float):
+    def __init__(self, nominal, ce, alpha: float, spread: float = None):
         self.nominal, self.ce, self.alpha = nominal, ce, float(alpha)
+        self.spread = SPREAD_SHARE if spread is None else float(spread)
+        self.beta = self.spread * (1.0 - self.alpha)
+        self.spread_dist = ce.replace(**{k: m for k, m in nominal.marginals.items()
+                                         if m.sampled and m.dist != "categorical"})
         self.marginals, self.name = ce.marginals, ce.name  # the CE component's (figures)
 
+    def _u(self, seed: int, stream: int, index) -> np.ndarray:
+        return uniforms(seed, stream, index, COMPONENT_COLUMN)
+
     def nominal_mask(self, seed: int, stream: int, index) -> np.ndarray:
-        return uniforms(seed, stream, index, COMPONENT_COLUMN) < self.alpha
+        return self._u(seed, stream, index) < self.alpha
+
+    def spread_mask(self, seed: int, stream: int, index) -> np.ndarray:
+        u = self._u(seed, stream, index)
+        return (u >= self.alpha) & (u < self.alpha + self.beta)
 
     def sample(self, seed: int, stream: int, index) -> dict:
-        m = self.nominal_mask(seed, stream, index)
+        m, s = self.nominal_mask(seed, stream, index), self.spread_mask(seed, stream, index)
         a, b = self.nominal.sample(seed, stream, index), self.ce.sample(seed, stream, index)
-        return {k: np.where(m, a[k], b[k]).astype(a[k].dtype) for k in a}
+        c = self.spread_dist.sample(seed, stream, index) if self.beta > 0 else b
+        return {k: np.where(m, a[k], np.where(s, c[k], b[k])).astype(a[k].dtype) for k in a}
 
     def log_prob(self, batch: dict) -> np.ndarray:
-        return np.logaddexp(math.log(self.alpha) + self.nominal.log_prob(batch),
-                            math.log1p(-self.alpha) + self.ce.log_prob(batch))
+        terms = [math.log(self.alpha) + self.nominal.log_prob(batch),
+                 math.log1p(-self.alpha - self.beta) + self.ce.log_prob(batch)]
+        if self.beta > 0:
+            terms.append(math.log(self.beta) + self.spread_dist.log_prob(batch))
+        return np.logaddexp.reduce(np.stack(terms), axis=0)
 
     def to_json(self) -> dict:
-        return {**self.ce.to_json(), "defensive": self.alpha}
+        return {**self.ce.to_json(), "defensive": self.alpha, "spread_share": self.beta}
 
 
-def mixture(dist, ce, alpha: float):
+def mixture(dist, ce, alpha: float, spread: float = None):
     """The estimate's proposal: the defensive mixture, or the CE proposal itself when alpha = 0."""
-    return Mixture(dist, ce, alpha) if alpha > 0 else ce
+    return Mixture(dist, ce, alpha, spread) if alpha > 0 else ce
 
 
 def proposal_as_nominal(dist):

@@ -25,7 +25,7 @@ from jaxdrive import distributed, files, mdp
 from jaxdrive.errors import ParameterError, UsageError, check_int, check_range
 from jaxdrive.workflows.safety.forensics import CollisionTally
 from jaxdrive.workflows.safety.markdown import write_campaign_report
-from jaxdrive.workflows.safety.proposal import Mixture, cross_entropy, mixture
+from jaxdrive.workflows.safety.proposal import SPREAD_SHARE, Mixture, cross_entropy, mixture
 from jaxdrive.workflows.safety.replay import crash_gifs
 from jaxdrive.workflows.safety.runners import EXACT_POLICY, SimRunner
 from jaxdrive.workflows.safety.stats import HIST, NEAR_MISS_GAP, NEAR_MISS_TTC, Z95, Accumulator
@@ -89,7 +89,8 @@ def run(dist, out_dir, runner=None, policy=None, scenes: int | None = None,
         raise UsageError("--method importance needs at least one sampled (not fixed) scenario parameter")
     if runner is None:
         runner = SimRunner(policy, dist, seconds, chunk)
-    ce = {"rounds": ce_rounds, "scenes": ce_scenes, "rho": ce_rho, "smoothing": 0.7, "defensive": defensive} \
+    ce = {"rounds": ce_rounds, "scenes": ce_scenes, "rho": ce_rho, "smoothing": 0.7, "defensive": defensive,
+          "spread": SPREAD_SHARE} \
         if method == "importance" else None
     cfg = _config(dist, method, seed, chunk, seconds, scenes, rel_halfwidth, max_scenes, ce, runner, min_collisions,
                   policy)
@@ -108,7 +109,7 @@ def run(dist, out_dir, runner=None, policy=None, scenes: int | None = None,
     acc = Accumulator(dist, defensive=defensive if method == "importance" else 0.0)
     if method == "importance":
         proposal, ce_log, ce_used, (nominal_params, nominal_out) = cross_entropy(dist, store, ce)
-        proposal = mixture(dist, proposal, defensive)
+        proposal = mixture(dist, proposal, defensive, ce["spread"])
         acc.add_nominal(nominal_params, nominal_out)
         hit = np.asarray(nominal_out["collision"], bool)
         ph = {k: v[hit] for k, v in nominal_params.items()}
@@ -192,7 +193,8 @@ def _result(dist, acc, method, cfg, proposal, ce_log, ce_used, listed, store, wa
             "naive_scenes_for_30pct": naive_need, "importance_scenes_for_30pct": is_need if ok else None,
             "scenes_used": acc.n + ce_used,
             "speedup_vs_naive_at_30pct": naive_need / (is_need + ce_used) if naive_need and ok else None,
-            "reliable": ok, "defensive": cfg["ce"]["defensive"], "nominal_scenes": acc.nom["n"],
+            "reliable": ok, "defensive": cfg["ce"]["defensive"], "spread_share": proposal.beta if isinstance(
+                proposal, Mixture) else 0.0, "nominal_scenes": acc.nom["n"],
             "proposal": proposal.to_json()["parameters"], "nominal": dist.to_json()["parameters"],
             "ce_rounds": ce_log}
     return json_safe(res)
