@@ -46,7 +46,8 @@ def main(argv=None):
         res = json.loads(res_path.read_text())
         imp, cp = res["importance"], res["collision_probability"]
         ce = nom.replace(**{k: sd.parse_marginal(k, v) for k, v in imp["proposal"].items() if k in nom.sampled})
-        r = np.exp(Mixture(nom, ce, imp["defensive"], spread=imp.get("spread_share", 0.0) / (1 - imp["defensive"])).log_prob(batch) - lp)
+        spread = imp.get("spread_share", 0.0) / (1 - imp["defensive"])  # 0 for runs before the q_S share
+        r = np.exp(Mixture(nom, ce, imp["defensive"], spread).log_prob(batch) - lp)
         low = r < 5
         cover = cp["low"] is not None and cp["low"] <= ref <= cp["high"]
         where = ", ".join(f"{k} {np.median(batch[k][low]):.3g} (rest {np.median(batch[k][~low]):.3g})"
