@@ -14,20 +14,19 @@ import json
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from jaxdrive.scenarios import dist as sd
 from jaxdrive.workflows.safety.proposal import Mixture
+from jaxdrive.workflows.safety.store import read_part
 
 HERE = Path(__file__).resolve().parent / "rare_event"
 
 
-def reference_collisions(dirs) -> dict:
-    """Parameters of every collision in the naive campaigns' chunk tables."""
-    rows = [pq.read_table(f).to_pydict() for d in dirs for f in sorted(glob.glob(f"{d}/parts/main/*.parquet"))]
-    names = [k[2:] for k in rows[0] if k.startswith("p_")]
-    hit = [np.asarray(r["o_collision"], bool) for r in rows]
-    return {k: np.concatenate([np.asarray(r["p_" + k])[h] for r, h in zip(rows, hit)]) for k in names}
+def reference_collisions(dirs, dist) -> dict:
+    """Parameters of every collision in the naive campaigns' main-phase chunks (safety.store.read_part)."""
+    parts = [read_part(f, dist)[:2] for d in dirs for f in sorted(glob.glob(f"{d}/parts/main/*.parquet"))]
+    hit = [np.asarray(o["collision"], bool) for _, o in parts]
+    return {k: np.concatenate([p[k][h] for (p, _), h in zip(parts, hit)]) for k in dist.names}
 
 
 def main(argv=None):
@@ -37,7 +36,7 @@ def main(argv=None):
     ap.add_argument("--dist", default="rare_1e-4", choices=["rare_1e-3", "rare_1e-4"])
     a = ap.parse_args(argv)
     nom = sd.load_spec(HERE / f"{a.dist}.json")
-    batch = reference_collisions(a.reference)
+    batch = reference_collisions(a.reference, nom)
     lp = nom.log_prob(batch)
     ref = json.loads((HERE / "reference.json").read_text())["distributions"][a.dist]["estimate"]
     print(f"{len(lp)} reference collisions; reference probability {ref:.4g}")

@@ -76,24 +76,24 @@ class Mixture:
 
     def __init__(self, nominal, ce, alpha: float, spread: float = None):
         self.nominal, self.ce, self.alpha = nominal, ce, float(alpha)
-        self.spread = SPREAD_SHARE if spread is None else float(spread)
-        self.beta = self.spread * (1.0 - self.alpha)
+        self.beta = (SPREAD_SHARE if spread is None else float(spread)) * (1.0 - self.alpha)
         self.spread_dist = ce.replace(**{k: m for k, m in nominal.marginals.items()
                                          if m.sampled and m.dist != "categorical"})
         self.marginals, self.name = ce.marginals, ce.name  # the CE component's (figures)
 
-    def _u(self, seed: int, stream: int, index) -> np.ndarray:
-        return uniforms(seed, stream, index, COMPONENT_COLUMN)
+    def _masks(self, seed: int, stream: int, index):
+        """(from the nominal, from q_S) per scene, from one draw of the component uniform."""
+        u = uniforms(seed, stream, index, COMPONENT_COLUMN)
+        return u < self.alpha, (u >= self.alpha) & (u < self.alpha + self.beta)
 
     def nominal_mask(self, seed: int, stream: int, index) -> np.ndarray:
-        return self._u(seed, stream, index) < self.alpha
+        return self._masks(seed, stream, index)[0]
 
     def spread_mask(self, seed: int, stream: int, index) -> np.ndarray:
-        u = self._u(seed, stream, index)
-        return (u >= self.alpha) & (u < self.alpha + self.beta)
+        return self._masks(seed, stream, index)[1]
 
     def sample(self, seed: int, stream: int, index) -> dict:
-        m, s = self.nominal_mask(seed, stream, index), self.spread_mask(seed, stream, index)
+        m, s = self._masks(seed, stream, index)
         a, b = self.nominal.sample(seed, stream, index), self.ce.sample(seed, stream, index)
         c = self.spread_dist.sample(seed, stream, index) if self.beta > 0 else b
         return {k: np.where(m, a[k], np.where(s, c[k], b[k])).astype(a[k].dtype) for k in a}
