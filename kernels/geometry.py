@@ -20,18 +20,21 @@ def box_corners(X, Y, psi, length, width):
 
 
 def sat_overlap(X, Y, psi, length, width):
-    """(N, N) bool: boxes i and j overlap (separating-axis test on the 2 + 2 box axes of each pair)."""
-    corners = box_corners(X, Y, psi, length, width)  # (N, 4, 2)
-    axes = jnp.stack([jnp.stack([jnp.cos(psi), jnp.sin(psi)], -1), jnp.stack([-jnp.sin(psi), jnp.cos(psi)], -1)],
-                     axis=1)  # (N, 2, 2)
-    proj = jnp.einsum("jcx,iax->ijac", corners, axes)  # corners of j on the axes of i: (i, j, 2, 4)
-    centre = jnp.einsum("ix,iax->ia", jnp.stack([X, Y], -1), axes)  # (i, 2)
-    half = jnp.stack([0.5 * length, 0.5 * width], -1)  # (i, 2)
-    lo = jnp.min(proj, -1)
-    hi = jnp.max(proj, -1)
-    sep_i = (lo > centre[:, None, :] + half[:, None, :]) | (hi < centre[:, None, :] - half[:, None, :])
-    sep_i = jnp.any(sep_i, -1)  # separated along an axis of i
-    sep = sep_i | sep_i.T
+    """(N, N) bool: boxes i and j overlap (separating-axis test on the 2 + 2 box axes of each pair).
+
+    Closed form per axis: on box i's axis u_i the boxes are apart when |d.u_i| > l_i/2 + l_j/2 |cos r| +
+    w_j/2 |sin r| (r = psi_j - psi_i, d the centres' offset), and likewise on v_i, u_j, v_j: the same test as
+    projecting the four corners (box_corners), one elementwise pass over the pairs."""
+    c, s = jnp.cos(psi), jnp.sin(psi)
+    hl, hw = 0.5 * length, 0.5 * width
+    dx, dy = X[None, :] - X[:, None], Y[None, :] - Y[:, None]  # (i, j): centre of j from centre of i
+    cr = jnp.abs(c[:, None] * c[None, :] + s[:, None] * s[None, :])  # |cos(psi_j - psi_i)|
+    sr = jnp.abs(s[None, :] * c[:, None] - c[None, :] * s[:, None])  # |sin(psi_j - psi_i)|
+    hl_i, hw_i, hl_j, hw_j = hl[:, None], hw[:, None], hl[None, :], hw[None, :]
+    sep = jnp.abs(dx * c[:, None] + dy * s[:, None]) > hl_i + hl_j * cr + hw_j * sr  # axis u_i
+    sep |= jnp.abs(dy * c[:, None] - dx * s[:, None]) > hw_i + hl_j * sr + hw_j * cr  # v_i
+    sep |= jnp.abs(dx * c[None, :] + dy * s[None, :]) > hl_j + hl_i * cr + hw_i * sr  # u_j
+    sep |= jnp.abs(dy * c[None, :] - dx * s[None, :]) > hw_j + hl_i * sr + hw_i * cr  # v_j
     return ~sep & ~jnp.eye(X.shape[0], dtype=bool)
 
 

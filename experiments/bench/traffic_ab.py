@@ -139,7 +139,8 @@ def _program(m, piece, scenes, seconds, dt):
 
     def init(key, scene, vals):
         st = st_mod.init_state(scene, params_of(key, scene, vals), road)
-        return st._replace(event=ev.event_log0(), lc_wish=jnp.zeros(scene.s.shape[0], jnp.float32))
+        n = scene.s.shape[0]
+        return st._replace(event=ev.event_log0(), lc_wish=jnp.zeros(n, jnp.float32), lc_scale=jnp.ones(n, jnp.float32))
 
     def one(key, st, scene, vals):
         return ro.block(st, params_of(key, scene, vals), road, cfg)[0]

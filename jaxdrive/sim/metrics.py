@@ -88,7 +88,11 @@ def at_fault(i, j, config, s, changing, lc_end_t, t, headway, lane, target):
 def collisions(x, length, width, valid, overlap_prev):
     """Collision onsets of one block: (overlap (N, N), new pairs i<j (N, N))."""
     N = x.shape[0]
-    ov = geometry.sat_overlap(x[:, veh.X], x[:, veh.Y], x[:, veh.PSI], length, width)
+    # in a loop of one opaque trip (same bits): XLA:CPU would otherwise fuse the elementwise test into (recompute it
+    # in) each of the table's consumers
+    once = jax.lax.optimization_barrier(jnp.int32(1))
+    ov = jax.lax.fori_loop(0, once, lambda _, o: geometry.sat_overlap(x[:, veh.X], x[:, veh.Y], x[:, veh.PSI], length,
+                                                                      width), jnp.zeros((N, N), bool))
     ov = ov & valid[:, None] & valid[None, :]
     onset_u = ov & ~overlap_prev & jnp.triu(jnp.ones((N, N), bool), 1)
     return ov, onset_u
