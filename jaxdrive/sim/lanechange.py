@@ -126,7 +126,8 @@ def left_leaders(s, v, length, lanes, valid, n_lanes: int, params: SimParams, ex
 
         def lane(ln):  # nearest vehicle ahead in lane ln, its IDM acceleration, whether it limits i
             inl = jnp.any(lanes == ln, -1) & valid & (idx != i) & (s > s[i])
-            j = jnp.argmin(jnp.where(inl, s, jnp.inf))
+            ahead = jnp.where(inl, s, jnp.inf)
+            j = events.first_index(ahead == jnp.min(ahead))  # argmin, reduction-only
             gap = s[j] - s[i] - 0.5 * (length[i] + length[j])
             return j, idm.idm_accel(v[i], v[j], gap, p), jnp.any(inl) & (ln < own) & (v[j] < v[i])
 
