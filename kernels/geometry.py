@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from .reductions import fmin
+
 
 def box_corners(X, Y, psi, length, width):
     """Corners (..., 4, 2) of oriented boxes centred at (X, Y) with heading psi."""
@@ -52,7 +54,7 @@ def leaders(s, lanes, valid):
     same = share_lane(lanes[:, None, :], lanes[None, :, :])
     ok = valid[None, :] & valid[:, None] & same & (ahead > 0) & ~jnp.eye(N, dtype=bool)
     dist = jnp.where(ok, ahead, jnp.inf)
-    near = jnp.min(dist, axis=1)
+    near = fmin(dist, axis=1)
     # argmin's first index as two plain reductions (XLA:CPU's (value, index) reduction is several times slower)
     j = jnp.min(jnp.where(dist == near[:, None], jnp.arange(N)[None, :], N), axis=1)
     return jnp.where(jnp.isfinite(near), j, -1).astype(jnp.int32)

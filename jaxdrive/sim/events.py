@@ -28,6 +28,7 @@ import jax.numpy as jnp
 from jaxdrive import road as rd
 from jaxdrive.kernels import idm, tire
 from jaxdrive.kernels import vehicle as veh
+from jaxdrive.kernels.reductions import fmax, fmin
 from jaxdrive.kernels.traffic import LEFT, MAINTAIN, RIGHT
 from jaxdrive.params import GRAVITY, road_tyre
 from jaxdrive.sim.config import HV, SimParams
@@ -130,7 +131,10 @@ def path_index(v, params: SimParams, scale=1.0):
     """Lane-change path of a vehicle at speed v: kappa_bar = scale min(kappa_design, margin mu* g / V^2) on
     LC_KAPPAS."""
     kbar = scale * jnp.minimum(params.kappa_design, params.kappa_margin * mu_g(params) / jnp.maximum(v, 1.0) ** 2)
-    return jnp.clip(jnp.sum(params.lc_kappa <= kbar) - 1, 0, params.lc_kappa.shape[0] - 1).astype(jnp.int32)
+    n = params.lc_kappa.shape[0]
+    # the last grid point <= kbar (the grid ascends): one max reduction (a count lowered to a slow reduce-window)
+    last = jnp.max(jnp.where(params.lc_kappa <= kbar, jnp.arange(n), -1))
+    return jnp.clip(last, 0, n - 1).astype(jnp.int32)
 
 
 # ----------------------------------------------------------------------------------------- IDM + MOBIL
@@ -149,8 +153,9 @@ def take(a, j):
     hot = (jnp.arange(a.shape[0]) == j).reshape((-1,) + (1,) * (a.ndim - 1))
     if a.dtype == jnp.bool_:
         return jnp.any(hot & a, axis=0)
-    low = -jnp.inf if jnp.issubdtype(a.dtype, jnp.floating) else jnp.iinfo(a.dtype).min
-    return jnp.max(jnp.where(hot, a, low), axis=0).astype(a.dtype)
+    if a.dtype == jnp.float32:
+        return fmax(jnp.where(hot, a, -jnp.inf), axis=0)
+    return jnp.max(jnp.where(hot, a, jnp.iinfo(a.dtype).min), axis=0).astype(a.dtype)
 
 
 def first_index(mask):
@@ -169,7 +174,7 @@ def lane_neighbours(i, s, v, length, lanes, valid, lane):
     ahead, behind = inl & (ds > 0), inl & (ds <= 0)
     da = jnp.where(ahead, ds, jnp.inf)
     db = jnp.where(behind, ds, -jnp.inf)
-    ma, mb = jnp.min(da), jnp.max(db)
+    ma, mb = fmin(da), fmax(db)
     ja, jb = first_index(da == ma), first_index(db == mb)
     li = take(length, i)
     g_a = jnp.where(jnp.any(ahead), ma - 0.5 * (li + take(length, ja)), jnp.inf)

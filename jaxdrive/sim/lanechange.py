@@ -22,6 +22,7 @@ import jax.numpy as jnp
 from jaxdrive import road as rd
 from jaxdrive.kernels import idm
 from jaxdrive.kernels import vehicle as veh
+from jaxdrive.kernels.reductions import fmin
 from jaxdrive.kernels.traffic import LEFT, MAINTAIN, RIGHT
 from jaxdrive.sim import events
 from jaxdrive.sim.config import SimParams
@@ -68,9 +69,9 @@ def mobil_choice(i, s, v, length, lanes, valid, lane, n_lanes: int, params: SimP
     return _mobil(i, s, v, length, lanes, valid, lane, n_lanes, params)[:2]
 
 
-def _mobil(i, s, v, length, lanes, valid, lane, n_lanes: int, params: SimParams):
+def _mobil(i, s, v, length, lanes, valid, lane, n_lanes: int, params: SimParams, horizon=None):
     """mobil_choice's (action, margin), the (gap, speed) ahead and ((gap, speed) behind, slot behind) in every
-    lane (lane_leaders)."""
+    lane (lane_leaders). ``horizon``: slot i's manoeuvre_time when the caller has it."""
     drivers = params.scenario.driver
     drv = lambda j: jax.tree.map(lambda a: a[j], drivers)
     p = drv(i)
@@ -79,7 +80,7 @@ def _mobil(i, s, v, length, lanes, valid, lane, n_lanes: int, params: SimParams)
     eur = keep_right_accels(vi, ahead, p, n_lanes)
     at = lambda tree, ln: jax.tree.map(lambda a: a[jnp.clip(ln, 0, n_lanes - 1)], tree)
     lead, old_follow, j_of = at(ahead, lane), at(behind, lane), at(j_behind, lane)
-    horizon = manoeuvre_time(i, vi, params)
+    horizon = manoeuvre_time(i, vi, params) if horizon is None else horizon
 
     def side(dl):
         new_lead, new_follow, j_nf = at(ahead, lane + dl), at(behind, lane + dl), at(j_behind, lane + dl)
@@ -127,7 +128,7 @@ def left_leaders(s, v, length, lanes, valid, n_lanes: int, params: SimParams, ex
         def lane(ln):  # nearest vehicle ahead in lane ln, its IDM acceleration, whether it limits i
             inl = jnp.any(lanes == ln, -1) & valid & (idx != i) & (s > s[i])
             ahead = jnp.where(inl, s, jnp.inf)
-            j = events.first_index(ahead == jnp.min(ahead))  # argmin, reduction-only
+            j = events.first_index(ahead == fmin(ahead))  # argmin, reduction-only
             gap = s[j] - s[i] - 0.5 * (length[i] + length[j])
             return j, idm.idm_accel(v[i], v[j], gap, p), jnp.any(inl) & (ln < own) & (v[j] < v[i])
 
@@ -169,12 +170,14 @@ def mobil_step(state: SimState, params: SimParams, road: rd.Road, block_period=0
     mine = (scn.model != CELL) & state.valid & ~is_ev
     changing = state.target != state.lane
     drivers = scn.driver
+    k_new = jax.vmap(lambda i: tv_path_index(i, v[i], params))(idx)  # each slot's path, once a block
+    horizon = params.lc_len[k_new] / jnp.maximum(v, 1.0)  # manoeuvre_time
 
     def choice(i):  # the action, the keep-right rate (the right lane's leader: clipped, read only when RIGHT is
         # chosen, i.e. when lane + 1 exists) and the new follower's IDM deceleration (the target lane's follower,
         # for the abort below) from the same lane neighbours
         act, _, (g, vl), ((g_b, v_b), j_b) = _mobil(i, s, v, length, lanes, state.valid, state.lane[i], road.n_lanes,
-                                                    params)
+                                                    params, horizon[i])
         right = jnp.clip(state.lane[i] + 1, 0, road.n_lanes - 1)
         rate = _keep_right_rate(events.take(g, right), events.take(vl, right), v[i],
                                 jax.tree.map(lambda a: a[i], drivers))
@@ -202,7 +205,6 @@ def mobil_step(state: SimState, params: SimParams, road: rd.Road, block_period=0
     before = (near & (idx[None, :] < idx[:, None])).astype(jnp.float32)
     n_clash = jnp.sum(jnp.matmul(before, starts) * tgt_hot, axis=1)
     go = want & ~(n_clash > 0.0)
-    k_new = jax.vmap(lambda i: tv_path_index(i, v[i], params))(idx)
     # abort: the new follower (in the target lane) would brake harder than ABORT_FACTOR b_safe
     W = params.lane_width
     offset = jnp.abs(d - state.lc_d0)
@@ -216,7 +218,7 @@ def mobil_step(state: SimState, params: SimParams, road: rd.Road, block_period=0
         lane=lane, target=target,
         maneuver=jnp.where(go, act, jnp.where(abort, flip, state.maneuver)),
         lc_k=jnp.where(go, k_new, state.lc_k),
-        timer=jnp.where(go, jax.vmap(manoeuvre_time, (0, 0, None))(idx, v, params) + LC_REST, state.timer),
+        timer=jnp.where(go, horizon + LC_REST, state.timer),
         # abort: a fresh path from here back to the origin lane centre, the table scaled to the offset left
         lc_s0=jnp.where(go | abort, s, state.lc_s0),
         lc_d0=jnp.where(go, rd.lane_center(road, state.lane), jnp.where(abort, d, state.lc_d0)),
