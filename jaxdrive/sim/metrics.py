@@ -98,6 +98,26 @@ def collisions(x, length, width, valid, overlap_prev):
     return ov, onset_u
 
 
+def first_two_pairs(onset_u):
+    """((i, j), (i2, j2), count) of the first two True of the upper-triangular (N, N) onsets in row-major order
+    ((0, 0) where there is none; count capped at 2). With the HV in slot 0 its pairs fill row 0, so these are the
+    first two pairs with HV pairs first (argmax of a score 2 for HV pairs, 1 for the others), found by int
+    reductions per row instead of XLA:CPU's (value, index) reduction over the N^2 entries."""
+    N = onset_u.shape[0]
+    col = jnp.arange(N)
+    c1 = jnp.min(jnp.where(onset_u, col[None, :], N), axis=1)  # each row's first onset column (N: none)
+    c2 = jnp.min(jnp.where(onset_u & (col[None, :] > c1[:, None]), col[None, :], N), axis=1)  # its second
+    has = c1 < N
+    r1 = jnp.min(jnp.where(has, col, N))  # the first row with an onset
+    r2 = jnp.min(jnp.where(has & (col > r1), col, N))  # the next one
+    at = lambda a, r: jnp.min(jnp.where(col == r, a, N))  # a[r] (N for r = N), gather-free
+    a1, a2, b1 = at(c1, r1), at(c2, r1), at(c1, r2)
+    first = jnp.where(r1 < N, jnp.stack([r1, a1]), 0)
+    second = jnp.where(a2 < N, jnp.stack([r1, a2]), jnp.where(b1 < N, jnp.stack([r2, b1]), 0))
+    count = (r1 < N).astype(jnp.int32) + ((a2 < N) | (b1 < N))
+    return (first[0], first[1]), (second[0], second[1]), count
+
+
 def _record(m, state, onset_u, x, length, width, s, changing, headway, lane, target):
     """Metrics with the collision record set from this block's onsets: the first HV collision replaces a
     recorded TV-TV one; otherwise the first record stays. Also returns (n onsets at fault of the HV, of a TV):
@@ -105,14 +125,7 @@ def _record(m, state, onset_u, x, length, width, s, changing, headway, lane, tar
     onsets of the same block count their follower (a pile-up within 0.1 s)."""
     N = x.shape[0]
     ar = jnp.arange(N)
-    hv_pair = (ar[:, None] == HV) | (ar[None, :] == HV)
-    score = jnp.where(onset_u, jnp.where(hv_pair, 2, 1), 0).reshape(-1)
-    k = jnp.argmax(score)
-    score2 = score.at[k].set(0)
-    k2 = jnp.argmax(score2)
-    pair = lambda kk: (kk // N, kk % N)
-    i, j = pair(k)
-    i2, j2 = pair(k2)
+    (i, j), (i2, j2), n_on = first_two_pairs(onset_u)
 
     def rule(a, b):  # both pairs as one vmapped evaluation (one copy of the contact rules in the program)
         c, hd = contact_configuration(x, length, width, a, b)
@@ -120,16 +133,16 @@ def _record(m, state, onset_u, x, length, width, s, changing, headway, lane, tar
 
     cfgs, heads, faults = jax.vmap(rule)(jnp.stack([i, i2]), jnp.stack([j, j2]))
     cfg, head, fault, fault2 = cfgs[0], heads[0], faults[0], faults[1]
-    rest = (score2.at[k2].set(0) > 0).reshape(N, N)
+    rest = onset_u & ~((ar[:, None] == i) & (ar[None, :] == j)) & ~((ar[:, None] == i2) & (ar[None, :] == j2))
     fol = jnp.where(s[:, None] <= s[None, :], ar[:, None], ar[None, :])
-    on1, on2 = score[k] > 0, score2[k2] > 0
+    on1, on2 = n_on >= 1, n_on >= 2
     n_hv = (on1 & (fault == HV)).astype(jnp.int32) + (on2 & (fault2 == HV)) + jnp.sum(rest & (fol == HV))
     n_tv = (on1 & (fault != HV)).astype(jnp.int32) + (on2 & (fault2 != HV)) + jnp.sum(rest & (fol != HV))
     vel = global_velocity(x)
     sp = jnp.linalg.norm(vel, axis=-1)
-    is_hv = score[k] == 2
+    is_hv = on1 & (i == HV)
     have_hv = m.coll_a == HV
-    put = (score[k] > 0) & (jnp.isinf(m.coll_t) | (is_hv & ~have_hv))
+    put = on1 & (jnp.isinf(m.coll_t) | (is_hv & ~have_hv))
     w = lambda new, old: jnp.where(put, new, old).astype(old.dtype)
     m = m._replace(coll_t=w(state.t, m.coll_t), coll_a=w(i, m.coll_a), coll_b=w(j, m.coll_b),
                    coll_speed_a=w(sp[i], m.coll_speed_a), coll_speed_b=w(sp[j], m.coll_speed_b),
