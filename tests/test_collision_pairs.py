@@ -34,3 +34,19 @@ def test_first_two_pairs_equal_the_score_argmax():
     for t, on in enumerate(tables):
         ref = _reference(on)
         assert ((i[t], j[t]), (i2[t], j2[t]), cnt[t]) == ref, (t, on.nonzero())
+
+
+def test_rest_followers_equal_the_pairwise_follower_count():
+    rng = np.random.default_rng(4)
+    n = 10
+    for t in range(300):
+        on = np.triu(rng.random((n, n)) < [0.02, 0.1, 0.4][t % 3], 1)
+        s = rng.choice(np.float32([0.0, 5.0, 10.0, 20.0]), n) if t % 2 else rng.uniform(0, 50, n).astype(np.float32)
+        first, second, cnt = metrics.first_two_pairs(jnp.asarray(on))
+        got = metrics.rest_followers(jnp.asarray(on), jnp.asarray(s), first, second, cnt)
+        rest = on.copy()
+        for (a, b) in _reference(on)[:2]:
+            rest[a, b] = False
+        ar = np.arange(n)
+        fol = np.where(s[:, None] <= s[None, :], ar[:, None], ar[None, :])  # docs/model.md §14: the follower
+        assert (int(got[0]), int(got[1])) == (int(np.sum(rest & (fol == 0))), int(np.sum(rest & (fol != 0))))

@@ -118,13 +118,22 @@ def first_two_pairs(onset_u):
     return (first[0], first[1]), (second[0], second[1]), count
 
 
+def rest_followers(onset_u, s, first, second, n_on):
+    """(onsets with the HV as follower, with a TV as follower) among the onsets other than first_two_pairs'
+    (a pile-up's further pairs: the follower, the one at the smaller s, is at fault). The HV (slot 0) is in
+    row 0 of the upper-triangular table only, so only that row is searched."""
+    ar = jnp.arange(onset_u.shape[0])
+    (i, j), (i2, j2) = first, second
+    rest_hv = onset_u[HV] & ~((i == HV) & (ar == j)) & ~((i2 == HV) & (ar == j2)) & (s[HV] <= s)
+    n_hv = jnp.sum(rest_hv.astype(jnp.int32))
+    return n_hv, jnp.sum(onset_u.astype(jnp.int32)) - n_on - n_hv
+
+
 def _record(m, state, onset_u, x, length, width, s, changing, headway, lane, target):
     """Metrics with the collision record set from this block's onsets: the first HV collision replaces a
     recorded TV-TV one; otherwise the first record stays. Also returns (n onsets at fault of the HV, of a TV):
     the rule is evaluated for the block's first two onset pairs (HV pairs first); any further simultaneous
     onsets of the same block count their follower (a pile-up within 0.1 s)."""
-    N = x.shape[0]
-    ar = jnp.arange(N)
     (i, j), (i2, j2), n_on = first_two_pairs(onset_u)
 
     def rule(a, b):  # both pairs as one vmapped evaluation (one copy of the contact rules in the program)
@@ -133,11 +142,10 @@ def _record(m, state, onset_u, x, length, width, s, changing, headway, lane, tar
 
     cfgs, heads, faults = jax.vmap(rule)(jnp.stack([i, i2]), jnp.stack([j, j2]))
     cfg, head, fault, fault2 = cfgs[0], heads[0], faults[0], faults[1]
-    rest = onset_u & ~((ar[:, None] == i) & (ar[None, :] == j)) & ~((ar[:, None] == i2) & (ar[None, :] == j2))
-    fol = jnp.where(s[:, None] <= s[None, :], ar[:, None], ar[None, :])
     on1, on2 = n_on >= 1, n_on >= 2
-    n_hv = (on1 & (fault == HV)).astype(jnp.int32) + (on2 & (fault2 == HV)) + jnp.sum(rest & (fol == HV))
-    n_tv = (on1 & (fault != HV)).astype(jnp.int32) + (on2 & (fault2 != HV)) + jnp.sum(rest & (fol != HV))
+    n_rest_hv, n_rest_tv = rest_followers(onset_u, s, (i, j), (i2, j2), n_on)
+    n_hv = (on1 & (fault == HV)).astype(jnp.int32) + (on2 & (fault2 == HV)) + n_rest_hv
+    n_tv = (on1 & (fault != HV)).astype(jnp.int32) + (on2 & (fault2 != HV)) + n_rest_tv
     vel = global_velocity(x)
     sp = jnp.linalg.norm(vel, axis=-1)
     is_hv = on1 & (i == HV)
