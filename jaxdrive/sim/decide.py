@@ -123,12 +123,17 @@ def decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimCo
             c[g] = c[g].at[i].set(jnp.where(cond, new, row))
         return c
 
-    def body(c, i):
-        k_spawn, k_pos, k_act, k_pol = jax.random.split(keys[i], 4)
+    # every slot's random draws before the scan (they do not depend on it): one batched RNG call each instead of
+    # one per slot inside the loop; the same values (keys[i] split into spawn, -, action, -)
+    sub = jax.vmap(lambda k: jax.random.split(k, 4))(keys)
+    u_spawn = jax.vmap(lambda k: jax.random.uniform(k, (6,)))(sub[:, 0])
+    gumbel_act = jax.vmap(lambda k: jax.random.gumbel(k, (traffic.N_ACTIONS,), jnp.float32))(sub[:, 2])
+
+    def body(c, xs):
+        i, u, g_act = xs
         c = dict(c)
         g = lambda name: get(c, name)
         # ---- respawn slot i (TVs only), outside the HV's view
-        u = jax.random.uniform(k_spawn, (6,))
         dist = params.spawn_min + u[1] * (params.spawn_max - params.spawn_min)
         s_new = g("s")[HV] + jnp.where(u[0] < 0.5, dist, -dist)
         lane_new = draw_lane(u[2], n_lanes)
@@ -163,7 +168,7 @@ def decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimCo
         a_hv = (jnp.argmax(q[kappa, idx]) if hv_action is None else jnp.asarray(hv_action)).astype(jnp.int32)
         w = params.tv_probs * safe
         w = jnp.where(params.tv_random > 0.5, w, jnp.eye(traffic.N_ACTIONS)[MAINTAIN])
-        a_tv = jax.random.categorical(k_act, jnp.log(jnp.maximum(w, 1e-30)))
+        a_tv = jnp.argmax(g_act + jnp.log(jnp.maximum(w, 1e-30)))  # jax.random.categorical's Gumbel-max draw
         a_tv = jnp.where(safe[a_tv], a_tv, MAINTAIN)
         if params.scenario is not None:  # IDM + MOBIL TVs change lanes at every block (sim.lanechange)
             a_tv = jnp.where(params.scenario.model[i] == events.CELL, a_tv, MAINTAIN)
@@ -200,7 +205,7 @@ def decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimCo
         c["hv_action"] = jnp.where(i == HV, jnp.where(busy, get(c, "maneuver")[i], a), c["hv_action"])
         return c, None
 
-    c, _ = jax.lax.scan(body, batching.like(carry0, keys, q), jnp.arange(N))  # batched from the start
+    c, _ = jax.lax.scan(body, batching.like(carry0, keys, q), (jnp.arange(N), u_spawn, gumbel_act))  # batched
     c = c | {k: get(c, k) for k in col}
     m = state.metrics
     m = m._replace(lane_changes=m.lane_changes + c["n_lc"], tv_lane_changes=m.tv_lane_changes + c["n_tv_lc"],
