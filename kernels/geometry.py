@@ -25,8 +25,9 @@ def sat_overlap(X, Y, psi, length, width):
     """(N, N) bool: boxes i and j overlap (separating-axis test on the 2 + 2 box axes of each pair).
 
     Closed form per axis: on box i's axis u_i the boxes are apart when |d.u_i| > l_i/2 + l_j/2 |cos r| +
-    w_j/2 |sin r| (r = psi_j - psi_i, d the centres' offset), and likewise on v_i, u_j, v_j: the same test as
-    projecting the four corners (box_corners), one elementwise pass over the pairs."""
+    w_j/2 |sin r| (r = psi_j - psi_i, d the centres' offset), and likewise on v_i, u_j, v_j: the test of
+    projecting the four corners (box_corners) in exact arithmetic, one elementwise pass over the pairs. In float32
+    the two round differently, so boxes within rounding of touching (a few um at 100 m) can come out either way."""
     c, s = jnp.cos(psi), jnp.sin(psi)
     hl, hw = 0.5 * length, 0.5 * width
     dx, dy = X[None, :] - X[:, None], Y[None, :] - Y[:, None]  # (i, j): centre of j from centre of i

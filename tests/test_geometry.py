@@ -38,6 +38,45 @@ def test_sat_overlap_vs_brute_force():
     assert agree >= 55
 
 
+def _sat64(b1, b2):
+    """Separating-axis test in float64 (NumPy): boxes (x, y, psi, L, W) overlap unless apart on one of 4 axes."""
+    corners = []
+    for x, y, p, L, W in (b1, b2):
+        c, s = np.cos(p), np.sin(p)
+        corners.append([(x + u * c - v * s, y + u * s + v * c) for u in (-L / 2, L / 2) for v in (-W / 2, W / 2)])
+    for _, _, p, _, _ in (b1, b2):
+        for ax in ((np.cos(p), np.sin(p)), (-np.sin(p), np.cos(p))):
+            pr = [[cx * ax[0] + cy * ax[1] for cx, cy in cs] for cs in corners]
+            if max(pr[0]) < min(pr[1]) or max(pr[1]) < min(pr[0]):
+                return False
+    return True
+
+
+def test_sat_overlap_near_contact_vs_float64():
+    """Boxes placed a known distance apart along a random direction (0.5 mm apart or into each other), at 50-150 m
+    from the origin: float32 rounding there is ~8 um, so the answer must be the float64 one."""
+    rng = np.random.default_rng(8)
+    pairs, want = [], []
+    for _ in range(400):
+        L1, W1, L2, W2 = rng.uniform(3, 12), rng.uniform(1.5, 2.6), rng.uniform(3, 12), rng.uniform(1.5, 2.6)
+        p1, p2 = rng.normal(0, 0.2), rng.normal(0, 0.2)
+        x1, y1 = rng.uniform(50, 150), rng.uniform(-8, 8)
+        gap = rng.choice([-5e-4, 5e-4])
+        lo, hi = 0.0, 40.0  # along a random heading, the centre distance of first contact (bisection in float64)
+        h = rng.uniform(-np.pi, np.pi)
+        for _ in range(80):
+            mid = 0.5 * (lo + hi)
+            b2 = (x1 + mid * np.cos(h), y1 + mid * np.sin(h), p2, L2, W2)
+            lo, hi = (mid, hi) if _sat64((x1, y1, p1, L1, W1), b2) else (lo, mid)
+        dist = hi + gap
+        b1, b2 = (x1, y1, p1, L1, W1), (x1 + dist * np.cos(h), y1 + dist * np.sin(h), p2, L2, W2)
+        pairs.append((b1, b2))
+        want.append(_sat64(b1, b2))
+    arr = [jnp.asarray([[bb[k] for bb in b] for b in pairs], jnp.float32) for k in range(5)]
+    got = np.asarray(jax.jit(jax.vmap(geometry.sat_overlap))(*arr))[:, 0, 1]
+    assert np.array_equal(got, np.array(want)) and 0 < sum(want) < len(want)
+
+
 def test_box_corners_axis_aligned():
     c = np.asarray(geometry.box_corners(jnp.asarray(1.0), jnp.asarray(2.0), jnp.asarray(0.0), jnp.asarray(4.0),
                                         jnp.asarray(2.0)))

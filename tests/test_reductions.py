@@ -1,4 +1,5 @@
-"""kernels.reductions: fmin / fmax against NumPy's min / max, bit for bit (signed zeros, infinities, subnormals)."""
+"""kernels.reductions: fmin / fmax against NumPy's min / max, bit for bit (signed zeros, infinities, subnormals,
+NaN of either sign)."""
 
 import jax
 import jax.numpy as jnp
@@ -45,3 +46,19 @@ def test_take_is_indexing_bit_for_bit():
     a = _draw(rng, (32,))
     got = np.asarray(jax.jit(jax.vmap(events.take, (None, 0)))(jnp.asarray(a), jnp.arange(32)))
     assert np.array_equal(got.view(np.int32), a.view(np.int32))
+
+
+def test_nan_of_either_sign_propagates_like_numpy():
+    rng = np.random.default_rng(9)
+    x = _draw(rng, (50, 17))
+    pos_nan, neg_nan = np.array([0x7FC00000, 0xFFC00000], np.uint32).view(np.float32)  # inf - inf on x86: neg_nan
+    x[3, 5], x[7, 0], x[7, 16] = pos_nan, neg_nan, pos_nan
+    for axis in (None, 0, 1):
+        for f, ref in ((red.fmin, np.min), (red.fmax, np.max)):
+            got = np.asarray(jax.jit(f, static_argnums=1)(jnp.asarray(x), axis))
+            want = ref(x, axis=axis)
+            assert np.array_equal(np.isnan(got), np.isnan(want))
+            assert np.array_equal(got[~np.isnan(want)].view(np.int32), want[~np.isnan(want)].view(np.int32))
+    a = np.array([1.0, neg_nan, pos_nan, -np.inf], np.float32)
+    got = np.asarray(jax.vmap(events.take, (None, 0))(jnp.asarray(a), jnp.arange(4)))
+    assert np.isnan(got[1]) and np.isnan(got[2]) and got[0] == 1.0 and got[3] == -np.inf

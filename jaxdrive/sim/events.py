@@ -148,14 +148,16 @@ def tv_path_index(i, v, params: SimParams):
 
 
 def take(a, j):
-    """a[j] of a scalar (traced) index along a's leading axis, gather-free: a one-hot max (exact, -0.0
-    included; under vmap a batched gather is XLA:CPU's slowest operation in the per-block lane-change pass)."""
+    """a[j] of a scalar index j in range along a's leading axis (traced), gather-free: a one-hot max (exact: -0.0,
+    NaN and float32 subnormals included; under vmap a batched gather is XLA:CPU's slowest operation in the
+    per-block lane-change pass)."""
     hot = (jnp.arange(a.shape[0]) == j).reshape((-1,) + (1,) * (a.ndim - 1))
     if a.dtype == jnp.bool_:
         return jnp.any(hot & a, axis=0)
     if a.dtype == jnp.float32:
         return fmax(jnp.where(hot, a, -jnp.inf), axis=0)
-    return jnp.max(jnp.where(hot, a, jnp.iinfo(a.dtype).min), axis=0).astype(a.dtype)
+    low = -jnp.inf if jnp.issubdtype(a.dtype, jnp.floating) else jnp.iinfo(a.dtype).min
+    return jnp.max(jnp.where(hot, a, low), axis=0).astype(a.dtype)
 
 
 def first_index(mask):
