@@ -1,7 +1,8 @@
-"""Loop carries under vmap. A scan carry leaf born a constant (zeros of a fresh accumulator) is unbatched, and
-vmap's scan rule promotes such leaves to batched one fixpoint pass at a time, each pass re-batching the whole
-(nested) loop body. Carries made functions of a batched input start batched: one pass. Same values, derivatives
-and bits; only the trace is shorter."""
+"""Program-structure helpers. ``like``, loop carries under vmap: a scan carry leaf born a constant (zeros of a
+fresh accumulator) is unbatched, and vmap's scan rule promotes such leaves to batched one fixpoint pass at a time,
+each pass re-batching the whole (nested) loop body; carries made functions of a batched input start batched: one
+pass (same values, derivatives and bits; only the trace is shorter). ``materialize``: a fusion boundary on
+XLA:CPU."""
 
 from __future__ import annotations
 
@@ -19,3 +20,16 @@ def like(tree, *refs):
         x = jnp.ravel(r)[0]
         c = c & (x == x)  # False for NaN: both branches are the leaf anyway
     return jax.tree.map(lambda a: jnp.where(c, a, a), tree)
+
+
+def materialize(tree, token):
+    """``tree`` unchanged, computed once into buffers: a ``lax.cond`` on the traced scalar ``token`` (any value)
+    is a fusion boundary on XLA:CPU (``optimization_barrier`` is removed before fusion there). Without it XLA
+    fuses the ε-greedy action into each of its six consumers and computes it six times (kernels.qlearning; with
+    it a step of one N = 16384 learner (16 × 1024) takes 0.66 (0.71) of the CPU time, same bits), and the SAT test
+    into each consumer of the overlap table (sim.metrics). Under vmap of ``token`` it is a select: pass a token
+    that is not batched (e.g. ``optimization_barrier(jnp.int32(0))``)."""
+    def copy(t):
+        return jax.tree.map(lambda x: x | False if x.dtype == jnp.bool_ else x + jnp.zeros((), x.dtype), t)
+
+    return jax.lax.cond(jnp.asarray(token) >= 0, lambda t: t, copy, tree)

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from . import traffic as T
+from .batching import materialize
 
 N_SA = 3 * T.N_STATES * T.N_ACTIONS
 
@@ -139,18 +140,6 @@ def rollout_step(tables, env: EnvState, seed, step, params, n_lanes: int, bootst
     """
     dec = rollout_decide(tables, env, seed, step, params, n_lanes, offset, bootstrap)
     return rollout_advance(tables, env, dec, seed, step, params, n_lanes, bootstrap, offset)
-
-
-def materialize(tree, token):
-    """``tree`` unchanged, computed once into buffers: a ``lax.cond`` on the traced scalar ``token`` (any value)
-    is a fusion boundary on XLA:CPU (``optimization_barrier`` is removed before fusion there). Without it XLA
-    fuses the ε-greedy action into each of its six consumers and computes it six times; with it a step of
-    one N = 16384 learner (16 × 1024) takes 0.66 (0.71) of the CPU time, same bits. Under vmap of ``token`` it is a
-    select."""
-    def copy(t):
-        return jax.tree.map(lambda x: x | False if x.dtype == jnp.bool_ else x + jnp.zeros((), x.dtype), t)
-
-    return jax.lax.cond(jnp.asarray(token) >= 0, lambda t: t, copy, tree)
 
 
 def _step_rollouts(tables, env, seeds, step, params, n_lanes, bootstrap, offsets=None):

@@ -13,6 +13,7 @@ from jaxdrive import road as rd
 from jaxdrive.kernels import control as ctl
 from jaxdrive.kernels import geometry
 from jaxdrive.kernels import vehicle as veh
+from jaxdrive.kernels.batching import materialize
 from jaxdrive.sim.config import HV, SimParams
 from jaxdrive.sim.physics import headways
 from jaxdrive.sim.state import Metrics, SimState
@@ -88,11 +89,10 @@ def at_fault(i, j, config, s, changing, lc_end_t, t, headway, lane, target):
 def collisions(x, length, width, valid, overlap_prev):
     """Collision onsets of one block: (overlap (N, N), new pairs i<j (N, N))."""
     N = x.shape[0]
-    # in a loop of one opaque trip (same bits): XLA:CPU would otherwise fuse the elementwise test into (recompute it
-    # in) each of the table's consumers
-    once = jax.lax.optimization_barrier(jnp.int32(1))
-    ov = jax.lax.fori_loop(0, once, lambda _, o: geometry.sat_overlap(x[:, veh.X], x[:, veh.Y], x[:, veh.PSI], length,
-                                                                      width), jnp.zeros((N, N), bool))
+    # computed once into a buffer (an unbatched token: a real fusion boundary under vmap); XLA:CPU would otherwise
+    # fuse the elementwise test into (recompute it in) each of the table's consumers
+    ov = materialize(geometry.sat_overlap(x[:, veh.X], x[:, veh.Y], x[:, veh.PSI], length, width),
+                     jax.lax.optimization_barrier(jnp.int32(0)))
     ov = ov & valid[:, None] & valid[None, :]
     onset_u = ov & ~overlap_prev & jnp.triu(jnp.ones((N, N), bool), 1)
     return ov, onset_u
