@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from .reductions import fmin
+from .reductions import argmin
 
 
 def box_corners(X, Y, psi, length, width):
@@ -55,7 +55,5 @@ def leaders(s, lanes, valid):
     same = share_lane(lanes[:, None, :], lanes[None, :, :])
     ok = valid[None, :] & valid[:, None] & same & (ahead > 0) & ~jnp.eye(N, dtype=bool)
     dist = jnp.where(ok, ahead, jnp.inf)
-    near = fmin(dist, axis=1)
-    # argmin's first index as two plain reductions (XLA:CPU's (value, index) reduction is several times slower)
-    j = jnp.min(jnp.where(dist == near[:, None], jnp.arange(N)[None, :], N), axis=1)
+    near, j = argmin(dist, axis=1)
     return jnp.where(jnp.isfinite(near), j, -1).astype(jnp.int32)

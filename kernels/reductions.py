@@ -1,4 +1,4 @@
-"""Float32 min / max as int32 reductions: XLA:CPU hands a float reduction to a library kernel (YNNPACK) that
+"""Float32 min / max and argmin as int32 reductions: XLA:CPU hands a float reduction to a library kernel (YNNPACK) that
 needs its input written out to memory first, while an integer reduction is fused with the elementwise code that
 produces its input. On the simulator's (scene, slot, lane, slot) neighbour searches that write-out was most of
 the lane-change pass's time (docs/performance.md)."""
@@ -34,3 +34,18 @@ def fmin(x, axis=None):
 def fmax(x, axis=None):
     """NumPy's max of float32 x as an int32 reduction (fmin's rules; of -0.0 and +0.0 the +0.0)."""
     return from_key(jnp.max(order_key(x, _INT_MAX), axis=axis))
+
+
+def first_index(mask, axis=-1):
+    """Index of the first True along ``axis`` (n - 1 when none): argmin / argmax's tie rule, as one int reduction
+    (XLA:CPU's (value, index) reduction is several times slower)."""
+    n = mask.shape[axis]
+    idx = jnp.arange(n).reshape((n,) + (1,) * (mask.ndim - 1 - axis % mask.ndim))
+    return jnp.minimum(jnp.min(jnp.where(mask, idx, n), axis=axis), n - 1).astype(jnp.int32)
+
+
+def argmin(x, axis=-1):
+    """(jnp.min, jnp.argmin) of NaN-free float32 x along ``axis`` (first index of the minimum; 0 when all are
+    +inf), as int reductions."""
+    m = fmin(x, axis=axis)
+    return m, first_index(x == jnp.expand_dims(m, axis), axis)

@@ -62,3 +62,16 @@ def test_nan_of_either_sign_propagates_like_numpy():
     a = np.array([1.0, neg_nan, pos_nan, -np.inf], np.float32)
     got = np.asarray(jax.vmap(events.take, (None, 0))(jnp.asarray(a), jnp.arange(4)))
     assert np.isnan(got[1]) and np.isnan(got[2]) and got[0] == 1.0 and got[3] == -np.inf
+
+
+@pytest.mark.parametrize("axis", [0, 1, -1])
+def test_argmin_equals_numpy_ties_and_all_inf_included(axis):
+    rng = np.random.default_rng(13)
+    x = rng.choice(np.float32([-3.0, -0.0, 0.0, 1.5, np.inf]), (40, 7))
+    x[5] = np.inf  # a row with nothing but +inf
+    m, j = jax.jit(red.argmin, static_argnums=1)(jnp.asarray(x), axis)
+    assert np.array_equal(np.asarray(j), np.argmin(x, axis=axis))
+    assert np.array_equal(np.asarray(m), np.min(x, axis=axis))
+    mask = x > 1.0
+    assert np.array_equal(np.asarray(red.first_index(jnp.asarray(mask), axis)),
+                          np.where(mask.any(axis=axis), np.argmax(mask, axis=axis), mask.shape[axis] - 1))

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 from jaxdrive import road as rd
 from jaxdrive.kernels import idm, tire
 from jaxdrive.kernels import vehicle as veh
-from jaxdrive.kernels.reductions import fmax, fmin
+from jaxdrive.kernels.reductions import argmin, first_index, fmax
 from jaxdrive.kernels.traffic import LEFT, MAINTAIN, RIGHT
 from jaxdrive.params import GRAVITY, road_tyre
 from jaxdrive.sim.config import HV, SimParams
@@ -160,12 +160,6 @@ def take(a, j):
     return jnp.max(jnp.where(hot, a, low), axis=0).astype(a.dtype)
 
 
-def first_index(mask):
-    """Index of the first True of a (N,) bool (N - 1 when none): argmin / argmax's tie rule, reduction-only."""
-    N = mask.shape[0]
-    return jnp.minimum(jnp.min(jnp.where(mask, jnp.arange(N), N)), N - 1).astype(jnp.int32)
-
-
 def lane_neighbours(i, s, v, length, lanes, valid, lane):
     """((gap, speed) of the nearest vehicle ahead, (gap, speed) behind, slot behind) of vehicle i in ``lane``
     (vehicles occupying it: any of their lane set); gap = inf when there is none (kernels.idm convention).
@@ -176,8 +170,8 @@ def lane_neighbours(i, s, v, length, lanes, valid, lane):
     ahead, behind = inl & (ds > 0), inl & (ds <= 0)
     da = jnp.where(ahead, ds, jnp.inf)
     db = jnp.where(behind, ds, -jnp.inf)
-    ma, mb = fmin(da), fmax(db)
-    ja, jb = first_index(da == ma), first_index(db == mb)
+    (ma, ja), mb = argmin(da), fmax(db)
+    jb = first_index(db == mb)
     li = take(length, i)
     g_a = jnp.where(jnp.any(ahead), ma - 0.5 * (li + take(length, ja)), jnp.inf)
     g_b = jnp.where(jnp.any(behind), -mb - 0.5 * (li + take(length, jb)), jnp.inf)

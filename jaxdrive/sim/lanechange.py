@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from jaxdrive import road as rd
 from jaxdrive.kernels import idm
 from jaxdrive.kernels import vehicle as veh
-from jaxdrive.kernels.reductions import fmin
+from jaxdrive.kernels.reductions import argmin
 from jaxdrive.kernels.traffic import LEFT, MAINTAIN, RIGHT
 from jaxdrive.sim import events
 from jaxdrive.sim.config import SimParams
@@ -127,8 +127,7 @@ def left_leaders(s, v, length, lanes, valid, n_lanes: int, params: SimParams, ex
 
         def lane(ln):  # nearest vehicle ahead in lane ln, its IDM acceleration, whether it limits i
             inl = jnp.any(lanes == ln, -1) & valid & (idx != i) & (s > s[i])
-            ahead = jnp.where(inl, s, jnp.inf)
-            j = events.first_index(ahead == fmin(ahead))  # argmin, reduction-only
+            j = argmin(jnp.where(inl, s, jnp.inf))[1]
             gap = s[j] - s[i] - 0.5 * (length[i] + length[j])
             return j, idm.idm_accel(v[i], v[j], gap, p), jnp.any(inl) & (ln < own) & (v[j] < v[i])
 
