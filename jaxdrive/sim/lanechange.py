@@ -39,9 +39,10 @@ PERSIST_RIGHT = 5.0
 KEEP_RIGHT_ACCEPTANCE = 7.0  # SUMO LC2013: acceptance time = this x max(1, v) [s per m/s]
 
 
-def manoeuvre_time(i, v, params: SimParams):
-    """Duration [s] of slot i's lane change at speed v: its path's length over the speed (floored at 1 m/s)."""
-    return params.lc_len[tv_path_index(i, v, params)] / jnp.maximum(v, 1.0)
+def manoeuvre_time(i, v, params: SimParams, k=None):
+    """Duration [s] of slot i's lane change at speed v: its path's length over the speed (floored at 1 m/s);
+    ``k``: the path index (tv_path_index) when the caller has it."""
+    return params.lc_len[tv_path_index(i, v, params) if k is None else k] / jnp.maximum(v, 1.0)
 
 
 def lane_leaders(i, s, v, length, lanes, valid, n_lanes: int):
@@ -170,7 +171,7 @@ def mobil_step(state: SimState, params: SimParams, road: rd.Road, block_period=0
     changing = state.target != state.lane
     drivers = scn.driver
     k_new = jax.vmap(lambda i: tv_path_index(i, v[i], params))(idx)  # each slot's path, once a block
-    horizon = params.lc_len[k_new] / jnp.maximum(v, 1.0)  # manoeuvre_time
+    horizon = manoeuvre_time(idx, v, params, k_new)
 
     def choice(i):  # the action, the keep-right rate (the right lane's leader: clipped, read only when RIGHT is
         # chosen, i.e. when lane + 1 exists) and the new follower's IDM deceleration (the target lane's follower,
