@@ -117,21 +117,32 @@ def _mf_core(x, tyre):
     return d * trig.sin_near(tyre.C * atan(bx - tyre.E * (bx - atan(bx))))
 
 
+# B s* where eq. (7) has no finite peak (E = 1, tan(pi/2C) >= pi/2): float32 mu there is within 1e-4 of its
+# supremum D sin(C atan(pi/2)); beyond ~1e4 the phase u - E (u - atan u) loses more to cancellation than it gains
+PEAK_U_CAP = 3e3
+
+
 def _peak_u(tyre, iters):
     t = jnp.tan(jnp.pi / (2.0 * tyre.C))
     if is_static_zero(tyre.E):
         return t
-    # solve u - E (u - atan u) = t for u = B s (monotone for E <= 1); u = t when E = 0
+    # solve u - E (u - atan u) = t for u = B s (monotone for E <= 1); u = t when E = 0. At E = 1 it is atan u = t:
+    # u = tan t, and no finite peak when t >= pi/2 (mu rises to its supremum): then PEAK_U_CAP (Newton's
+    # derivative vanishes there and would overflow)
+    at_one = jnp.asarray(tyre.E) >= 1.0
+    E = jnp.where(at_one, 0.0, tyre.E)
     u = t * jnp.ones_like(jnp.asarray(tyre.E, dtype=jnp.result_type(float)))
 
     def newton(u):
-        g = u - tyre.E * (u - atan(u)) - t
-        dg = 1.0 - tyre.E * (1.0 - 1.0 / (1.0 + u * u))
+        g = u - E * (u - atan(u)) - t
+        dg = 1.0 - E * (1.0 - 1.0 / (1.0 + u * u))
         return u - g / dg
 
     for _ in range(iters):
         u = newton(u)
-    return u
+    below = 1.5707963  # the largest float32 below pi/2 (tan of it is positive)
+    u_one = jnp.where(t <= below, jnp.minimum(jnp.tan(jnp.minimum(t, below)), PEAK_U_CAP), PEAK_U_CAP)
+    return jnp.where(at_one, u_one, u)
 
 
 def peak_slip(tyre, iters=12):

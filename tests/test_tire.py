@@ -251,3 +251,22 @@ def test_cornering_stiffness_of_table_ii_is_the_stated_46_1_and_76_8_kn_per_rad(
     # docs/model.md §3: "46.1 kN/rad and 76.8 kN/rad for Table II" (three significant digits)
     cf, cr = tire.cornering_stiffness(VehicleParams(), TyreParams())
     assert abs(float(cf) / 1e3 - 46.1) <= 0.05 and abs(float(cr) / 1e3 - 76.8) <= 0.05
+
+
+def test_peak_slip_at_e_one_closed_form_and_no_finite_peak():
+    """E = 1: eq. (7)'s phase is atan(B s), so the peak is at B s* = tan(tan(pi/2C)) (C = 2, 3); with
+    tan(pi/2C) >= pi/2 (C = 1.5) mu rises to its supremum D sin(C atan(pi/2)) and s* is the finite cap, where mu
+    is within 1e-4 of it."""
+    import jax.numpy as jnp
+    from jaxdrive.kernels import tire as tk
+
+    from jaxdrive.params import TyreParams
+    for C in (2.0, 3.0):
+        ty = TyreParams(B=7.0, C=C, D=0.9, E=1.0, mu_scale=1.0)
+        ty = type(ty)(**{k: jnp.float32(getattr(ty, k)) for k in ("B", "C", "D", "E", "mu_scale")})
+        assert abs(float(tk.peak_slip(ty)) - np.tan(np.tan(np.pi / (2 * C))) / 7.0) < 1e-5
+    ty = TyreParams(B=1.0, C=1.5, D=1.0, E=1.0, mu_scale=1.0)
+    ty = type(ty)(**{k: jnp.float32(getattr(ty, k)) for k in ("B", "C", "D", "E", "mu_scale")})
+    s = float(tk.peak_slip(ty))
+    assert np.isfinite(s) and s == tk.PEAK_U_CAP
+    assert abs(float(tk.magic_formula(jnp.float32(s), ty)) - np.sin(1.5 * np.arctan(np.pi / 2))) < 1e-4
