@@ -172,10 +172,10 @@ def lane_neighbours(i, s, v, length, lanes, valid, lane):
     db = jnp.where(behind, ds, -jnp.inf)
     (ma, ja), mb = argmin(da), fmax(db)
     jb = first_index(db == mb)
-    li = take(length, i)
-    g_a = jnp.where(jnp.any(ahead), ma - 0.5 * (li + take(length, ja)), jnp.inf)
-    g_b = jnp.where(jnp.any(behind), -mb - 0.5 * (li + take(length, jb)), jnp.inf)
-    return (g_a, take(v, ja)), (g_b, take(v, jb)), jb
+    li = take(length, i)  # none ahead (behind): ma = inf (mb = -inf), so the gap is inf (finite lengths)
+    g_a = ma - 0.5 * (li + length[ja])
+    g_b = -mb - 0.5 * (li + length[jb])
+    return (g_a, v[ja]), (g_b, v[jb]), jb
 
 
 def with_type_speeds(params: SimParams, vtype) -> SimParams:

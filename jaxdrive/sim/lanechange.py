@@ -21,6 +21,7 @@ import jax.numpy as jnp
 
 from jaxdrive import road as rd
 from jaxdrive.kernels import idm
+from jaxdrive.kernels.batching import materialize
 from jaxdrive.kernels import vehicle as veh
 from jaxdrive.kernels.reductions import argmin
 from jaxdrive.kernels.traffic import LEFT, MAINTAIN, RIGHT
@@ -146,8 +147,7 @@ def left_leaders(s, v, length, lanes, valid, n_lanes: int, params: SimParams, ex
 def keep_right_cap(a_cmd, vx, s, left, len_pair_left, params: SimParams):
     """a_cmd capped by kernels.idm.keep_right_accel behind each vehicle's left leader ``left`` (left_leaders;
     -1 none) at the step's speeds and positions; len_pair_left = half the two vehicles' lengths summed."""
-    pick = left[:, None] == jnp.arange(vx.shape[0])[None, :]
-    val = lambda a: jnp.sum(jnp.where(pick, a[None, :], 0.0), -1)  # gather-free (one-hot)
+    val = lambda a: jnp.where(left >= 0, a[jnp.maximum(left, 0)], 0.0)
     gap = jnp.where(left >= 0, val(s) - s - len_pair_left, jnp.inf)
     a_left = idm.idm_accel(vx, val(vx), gap, params.scenario.driver)
     return idm.keep_right_accel(a_cmd, a_left, vx, val(vx), gap)
@@ -198,13 +198,11 @@ def mobil_step(state: SimState, params: SimParams, road: rd.Road, block_period=0
     tgt = state.lane + jnp.where(act == LEFT, -1, jnp.where(act == RIGHT, 1, 0))
     near = jnp.abs(s[:, None] - s[None, :]) < 0.5 * (length[:, None] + length[None, :]) + CLAIM_HEADWAY * jnp.maximum(
         v[:, None], v[None, :])
-    # clash: a lower slot near i starting into i's target lane. Counted by a product with the (N, lanes) starts
-    # (exact small integers): XLA:CPU fused the decisions into an (i, j) pair test and computed them N times
-    tgt_hot = tgt[:, None] == jnp.arange(road.n_lanes)[None, :]
-    starts = (want[:, None] & tgt_hot).astype(jnp.float32)
-    before = (near & (idx[None, :] < idx[:, None])).astype(jnp.float32)
-    n_clash = jnp.sum(jnp.matmul(before, starts) * tgt_hot, axis=1)
-    go = want & ~(n_clash > 0.0)
+    # clash: a lower slot near i starting into i's target lane; the decisions computed once into buffers (XLA:CPU
+    # would fuse them into the (i, j) pair test and compute them N times)
+    want, tgt = materialize((want, tgt), jax.lax.optimization_barrier(jnp.int32(0)))
+    clash = jnp.any(near & (idx[None, :] < idx[:, None]) & want[None, :] & (tgt[None, :] == tgt[:, None]), axis=1)
+    go = want & ~clash
     # abort: the new follower (in the target lane) would brake harder than ABORT_FACTOR b_safe
     W = params.lane_width
     offset = jnp.abs(d - state.lc_d0)
