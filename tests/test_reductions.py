@@ -7,8 +7,6 @@ import numpy as np
 import pytest
 from jaxdrive.kernels import reductions as red
 
-from jaxdrive.sim import events
-
 
 def _draw(rng, shape):
     x = rng.standard_normal(shape).astype(np.float32) * np.float32(10.0) ** rng.integers(-30, 30, shape)
@@ -41,13 +39,6 @@ def test_keys_invert_and_keep_the_order():
     assert np.all(y[order][1:] >= y[order][:-1])
 
 
-def test_take_is_indexing_bit_for_bit():
-    rng = np.random.default_rng(5)
-    a = _draw(rng, (32,))
-    got = np.asarray(jax.jit(jax.vmap(events.take, (None, 0)))(jnp.asarray(a), jnp.arange(32)))
-    assert np.array_equal(got.view(np.int32), a.view(np.int32))
-
-
 def test_nan_of_either_sign_propagates_like_numpy():
     rng = np.random.default_rng(9)
     x = _draw(rng, (50, 17))
@@ -59,9 +50,6 @@ def test_nan_of_either_sign_propagates_like_numpy():
             want = ref(x, axis=axis)
             assert np.array_equal(np.isnan(got), np.isnan(want))
             assert np.array_equal(got[~np.isnan(want)].view(np.int32), want[~np.isnan(want)].view(np.int32))
-    a = np.array([1.0, neg_nan, pos_nan, -np.inf], np.float32)
-    got = np.asarray(jax.vmap(events.take, (None, 0))(jnp.asarray(a), jnp.arange(4)))
-    assert np.isnan(got[1]) and np.isnan(got[2]) and got[0] == 1.0 and got[3] == -np.inf
 
 
 @pytest.mark.parametrize("axis", [0, 1, -1])

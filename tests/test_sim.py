@@ -10,7 +10,7 @@ from sim_runs import SECS, B, N, paper, paper_fixed
 from jaxdrive import road as rd
 from jaxdrive import scenarios, sim
 from jaxdrive.errors import ParameterError
-from jaxdrive.sim.events import lane_neighbours, take
+from jaxdrive.sim.events import lane_neighbours
 from jaxdrive.sim.metrics import time_to_collision
 from jaxdrive.sim.physics import physics
 
@@ -287,11 +287,6 @@ def test_lane_neighbours_match_brute_force():
             exp_gb = -np.float32(s[jbb] - s[i]) - np.float32(0.5) * (length[i] + length[jbb]) if behind else np.inf
             assert jb[i] == jbb and va[i] == v[ja] and vb[i] == v[jbb]
             np.testing.assert_allclose([ga[i], gb[i]], [exp_ga, exp_gb], rtol=1e-6)
-    a = jnp.asarray([1.5, -0.0, np.inf, 3.0], jnp.float32)
-    for j in range(4):  # the one-hot read equals indexing, the sign of zero included
-        assert np.asarray(take(a, j)).tobytes() == np.asarray(a[j]).tobytes()
-        assert bool(take(jnp.asarray([True, False, True, False]), j)) == (j % 2 == 0)
-        assert int(take(jnp.asarray([4, -7, 0, 9], jnp.int32), j)) == [4, -7, 0, 9][j]
 
 
 def test_init_state_starts_every_scene_without_lane_change_wish(setup):

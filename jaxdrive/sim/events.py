@@ -147,32 +147,19 @@ def tv_path_index(i, v, params: SimParams):
     return path_index(v, params, scale)
 
 
-def take(a, j):
-    """a[j] of a scalar index j in range along a's leading axis (traced), gather-free: a one-hot max (exact: -0.0,
-    NaN and float32 subnormals included; under vmap a batched gather is XLA:CPU's slowest operation in the
-    per-block lane-change pass)."""
-    hot = (jnp.arange(a.shape[0]) == j).reshape((-1,) + (1,) * (a.ndim - 1))
-    if a.dtype == jnp.bool_:
-        return jnp.any(hot & a, axis=0)
-    if a.dtype == jnp.float32:
-        return fmax(jnp.where(hot, a, -jnp.inf), axis=0)
-    low = -jnp.inf if jnp.issubdtype(a.dtype, jnp.floating) else jnp.iinfo(a.dtype).min
-    return jnp.max(jnp.where(hot, a, low), axis=0).astype(a.dtype)
-
-
 def lane_neighbours(i, s, v, length, lanes, valid, lane):
     """((gap, speed) of the nearest vehicle ahead, (gap, speed) behind, slot behind) of vehicle i in ``lane``
     (vehicles occupying it: any of their lane set); gap = inf when there is none (kernels.idm convention).
     Ties go to the lower slot; with none ahead (behind) the slot read is 0, as argmin / argmax."""
     N = s.shape[0]
     inl = jnp.any(lanes == lane, -1) & valid & (jnp.arange(N) != i)
-    ds = s - take(s, i)
+    ds = s - s[i]
     ahead, behind = inl & (ds > 0), inl & (ds <= 0)
     da = jnp.where(ahead, ds, jnp.inf)
     db = jnp.where(behind, ds, -jnp.inf)
     (ma, ja), mb = argmin(da), fmax(db)
     jb = first_index(db == mb)
-    li = take(length, i)  # none ahead (behind): ma = inf (mb = -inf), so the gap is inf (finite lengths)
+    li = length[i]  # none ahead (behind): ma = inf (mb = -inf), so the gap is inf (finite lengths)
     g_a = ma - 0.5 * (li + length[ja])
     g_b = -mb - 0.5 * (li + length[jb])
     return (g_a, v[ja]), (g_b, v[jb]), jb

@@ -21,11 +21,10 @@ import jax.numpy as jnp
 
 from jaxdrive import road as rd
 from jaxdrive.kernels import idm
-from jaxdrive.kernels.batching import materialize
 from jaxdrive.kernels import vehicle as veh
+from jaxdrive.kernels.batching import materialize
 from jaxdrive.kernels.reductions import argmin
 from jaxdrive.kernels.traffic import LEFT, MAINTAIN, RIGHT
-from jaxdrive.sim import events
 from jaxdrive.sim.config import SimParams
 from jaxdrive.sim.events import CELL, HOLD, lane_neighbours, tv_path_index, with_type_speeds
 from jaxdrive.sim.state import SimState, lane_sets
@@ -179,7 +178,7 @@ def mobil_step(state: SimState, params: SimParams, road: rd.Road, block_period=0
         act, _, (g, vl), ((g_b, v_b), j_b) = _mobil(i, s, v, length, lanes, state.valid, state.lane[i], road.n_lanes,
                                                     params, horizon[i])
         right = jnp.clip(state.lane[i] + 1, 0, road.n_lanes - 1)
-        rate = _keep_right_rate(events.take(g, right), events.take(vl, right), v[i],
+        rate = _keep_right_rate(g[right], vl[right], v[i],
                                 jax.tree.map(lambda a: a[i], drivers))
         tgt_i = jnp.clip(state.target[i], 0, road.n_lanes - 1)
         g_nf, v_nf, j_nf = g_b[tgt_i], v_b[tgt_i], j_b[tgt_i]
