@@ -5,8 +5,10 @@ Pure JAX on the N slots of one scene (pairwise (N, N) tables); batch scenes with
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
+from .batching import materialize
 from .reductions import argmin
 
 
@@ -28,7 +30,8 @@ def sat_overlap(X, Y, psi, length, width):
     w_j/2 |sin r| (r = psi_j - psi_i, d the centres' offset), and likewise on v_i, u_j, v_j: the test of
     projecting the four corners (box_corners) in exact arithmetic, one elementwise pass over the pairs. In float32
     the two round differently, so boxes within rounding of touching (a few um at 100 m) can come out either way."""
-    c, s = jnp.cos(psi), jnp.sin(psi)
+    # per vehicle, computed once into buffers: fused into the pair test, XLA:CPU evaluates them per pair
+    c, s = materialize((jnp.cos(psi), jnp.sin(psi)), jax.lax.optimization_barrier(jnp.int32(0)))
     hl, hw = 0.5 * length, 0.5 * width
     dx, dy = X[None, :] - X[:, None], Y[None, :] - Y[:, None]  # (i, j): centre of j from centre of i
     cr = jnp.abs(c[:, None] * c[None, :] + s[:, None] * s[None, :])  # |cos(psi_j - psi_i)|
@@ -42,8 +45,14 @@ def sat_overlap(X, Y, psi, length, width):
 
 
 def share_lane(la, lb):
-    """Lane sets la (..., K), lb (..., K) -> True where they have a lane in common."""
-    return jnp.any(la[..., :, None] == lb[..., None, :], axis=(-1, -2))
+    """Lane sets la (..., K), lb (..., K) -> True where they have a lane in common (the K x K tests as one
+    expression: a reduce inside a pair table is an inner loop per pair on XLA:CPU)."""
+    out = None
+    for a in range(la.shape[-1]):
+        for b in range(lb.shape[-1]):
+            t = la[..., a] == lb[..., b]
+            out = t if out is None else out | t
+    return out
 
 
 def leaders(s, lanes, valid):
