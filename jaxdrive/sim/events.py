@@ -28,6 +28,7 @@ import jax.numpy as jnp
 from jaxdrive import road as rd
 from jaxdrive.kernels import idm, tire
 from jaxdrive.kernels import vehicle as veh
+from jaxdrive.kernels.batching import materialize
 from jaxdrive.kernels.reductions import argmin, first_index, fmax
 from jaxdrive.kernels.traffic import LEFT, MAINTAIN, RIGHT
 from jaxdrive.params import GRAVITY, road_tyre
@@ -251,7 +252,8 @@ def event_step(state, params: SimParams, road: rd.Road):
     Xn, Yn, thn = rd.frenet_to_global(road, s_new, rd.lane_center(road, lane_new))
     x_new = vehicle_state(v_new, Xn, Yn, thn, types.vehicle.wheel_radius[0])
     at = jnp.arange(N) == slot
-    put = fire & place & at  # (N,) slot rows replaced by the placed vehicle
+    # the placed vehicle's row computed once into a buffer (fused into the select, XLA:CPU computes it per element)
+    x_new, put = materialize((x_new, fire & place & at), jax.lax.optimization_barrier(jnp.int32(0)))  # put: (N,)
     wh = lambda new, old: jnp.where(put.reshape((N,) + (1,) * (old.ndim - 1)), new, old)
     man_new = jnp.where(kind == EV_CUT_IN, jnp.where(tgt_new < lane_new, LEFT, RIGHT), MAINTAIN)
     state = state._replace(
