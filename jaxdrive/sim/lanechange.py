@@ -56,7 +56,8 @@ def keep_right_accels(vi, ahead, p, n_lanes: int):
     by the slower leaders of every lane to its left (kernels.idm.keep_right_accel applied lane by lane: no
     overtaking on the right, generalised from two lanes to n)."""
     g, vl = ahead
-    raw = idm.idm_accel(vi, vl, g, p)
+    # computed once into a buffer: fused into the stack below, XLA:CPU evaluates lane k's output from all k lanes
+    raw = materialize(idm.idm_accel(vi, vl, g, p), jax.lax.optimization_barrier(jnp.int32(0)))
     out, lim = [], jnp.inf
     for ln in range(n_lanes):
         out.append(jnp.minimum(raw[ln], lim))
@@ -128,9 +129,10 @@ def left_leaders(s, v, length, lanes, valid, n_lanes: int, params: SimParams, ex
 
         def lane(ln):  # nearest vehicle ahead in lane ln, its IDM acceleration, whether it limits i
             inl = jnp.any(lanes == ln, -1) & valid & (idx != i) & (s > s[i])
-            j = argmin(jnp.where(inl, s, jnp.inf))[1]
+            near, j = argmin(jnp.where(inl, s, jnp.inf))
             gap = s[j] - s[i] - 0.5 * (length[i] + length[j])
-            return j, idm.idm_accel(v[i], v[j], gap, p), jnp.any(inl) & (ln < own) & (v[j] < v[i])
+            # near != inf: some vehicle ahead in the lane (positions are finite; a NaN one counts, as in any(inl))
+            return j, idm.idm_accel(v[i], v[j], gap, p), (near != jnp.inf) & (ln < own) & (v[j] < v[i])
 
         js, accs, uses = jax.vmap(lane)(jnp.arange(n_lanes - 1))  # one copy in the program
         best, a_best = jnp.int32(-1), jnp.inf
