@@ -22,13 +22,16 @@ def like(tree, *refs):
     return jax.tree.map(lambda a: jnp.where(c, a, a), tree)
 
 
-def materialize(tree, token):
+def materialize(tree, token=None):
     """``tree`` unchanged, computed once into buffers: a ``lax.cond`` on the traced scalar ``token`` (any value)
     is a fusion boundary on XLA:CPU (``optimization_barrier`` is removed before fusion there). Without it XLA
-    fuses the ε-greedy action into each of its six consumers and computes it six times (kernels.qlearning; with
-    it a step of one N = 16384 learner (16 × 1024) takes 0.66 (0.71) of the CPU time, same bits), and the SAT test
-    into each consumer of the overlap table (sim.metrics). Under vmap of ``token`` it is a select: pass a token
-    that is not batched (e.g. ``optimization_barrier(jnp.int32(0))``)."""
+    fuses a producer into each of its consumers and computes it there: the ε-greedy action six times
+    (kernels.qlearning; with it a step of one N = 16384 learner (16 × 1024) takes 0.66 (0.71) of the CPU time, same
+    bits), a per-vehicle value once per vehicle pair (the simulator). Under vmap of ``token`` it is a select: the
+    default token, ``optimization_barrier(jnp.int32(0))`` made here, is never batched."""
+    if token is None:
+        token = jax.lax.optimization_barrier(jnp.int32(0))
+
     def copy(t):
         return jax.tree.map(lambda x: x | False if x.dtype == jnp.bool_ else x + jnp.zeros((), x.dtype), t)
 

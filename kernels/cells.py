@@ -116,8 +116,9 @@ def occupancy(hv: Vehicles, tvs: Vehicles, mask, lane_width, n_lanes: int, param
     s_lo, s_hi, lo, hi = tv_footprint(tvs, hv.v, lane_width, n_lanes, params, lanes)
     over_s = (s_lo[:, None] < r_hi[None, :]) & (s_hi[:, None] > r_lo[None, :])  # (M, 3 rows)
     over_l = (lo[:, None] <= cols[None, :]) & (hi[:, None] >= cols[None, :])  # (M, 3 cols)
-    # each TV's hits as the bits of one word (cell (r, c): bit 3r + c; its own cell ahead / behind: bits 9, 10),
-    # OR-reduced over the TVs: the cell test runs once per TV, not once per TV and grid cell
+    # each TV's hits as the bits of one word (cell (r, c): bit 3r + c), OR-reduced over the TVs: the cell test runs
+    # once per TV, not once per TV and grid cell. fold_own_lane ORs an own-cell hit into front (bit 1) or back
+    # (bit 7); the HV's column always exists, so exists[1] masks nothing there
     on = mask > 0
     code = 0
     for r in range(3):
@@ -125,13 +126,9 @@ def occupancy(hv: Vehicles, tvs: Vehicles, mask, lane_width, n_lanes: int, param
             code = code | ((over_s[:, r] & over_l[:, c] & on).astype(jnp.int32) << (3 * r + c))
     if fold_own_lane:
         own = over_s[:, 1] & over_l[:, 1] & on
-        code = code | ((own & (tvs.s > hv.s)).astype(jnp.int32) << 9) | ((own & (tvs.s < hv.s)).astype(jnp.int32) << 10)
+        code = code | ((own & (tvs.s > hv.s)).astype(jnp.int32) << 1) | ((own & (tvs.s < hv.s)).astype(jnp.int32) << 7)
     word = jnp.bitwise_or.reduce(code, axis=0)
-    bit = lambda k: ((word >> k) & 1) > 0
-    occ = jnp.stack([bit(3 * r + c) for r in range(3) for c in range(3)]).reshape(3, 3) & exists[None, :]
-    if fold_own_lane:
-        occ = occ.at[0, 1].set(occ[0, 1] | bit(9))
-        occ = occ.at[2, 1].set(occ[2, 1] | bit(10))
+    occ = ((word >> jnp.arange(9, dtype=jnp.int32)) & 1).reshape(3, 3).astype(bool) & exists[None, :]
     return occ, state_index_from_occupancy(occ, cols[1], n_lanes)
 
 

@@ -5,7 +5,6 @@ Pure JAX on the N slots of one scene (pairwise (N, N) tables); batch scenes with
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 from .batching import materialize
@@ -31,7 +30,7 @@ def sat_overlap(X, Y, psi, length, width):
     projecting the four corners (box_corners) in exact arithmetic, one elementwise pass over the pairs. In float32
     the two round differently, so boxes within rounding of touching (a few um at 100 m) can come out either way."""
     # per vehicle, computed once into buffers: fused into the pair test, XLA:CPU evaluates them per pair
-    c, s = materialize((jnp.cos(psi), jnp.sin(psi)), jax.lax.optimization_barrier(jnp.int32(0)))
+    c, s = materialize((jnp.cos(psi), jnp.sin(psi)))
     hl, hw = 0.5 * length, 0.5 * width
     dx, dy = X[None, :] - X[:, None], Y[None, :] - Y[:, None]  # (i, j): centre of j from centre of i
     cr = jnp.abs(c[:, None] * c[None, :] + s[:, None] * s[None, :])  # |cos(psi_j - psi_i)|

@@ -253,7 +253,7 @@ def event_step(state, params: SimParams, road: rd.Road):
     x_new = vehicle_state(v_new, Xn, Yn, thn, types.vehicle.wheel_radius[0])
     at = jnp.arange(N) == slot
     # the placed vehicle's row computed once into a buffer (fused into the select, XLA:CPU computes it per element)
-    x_new, put = materialize((x_new, fire & place & at), jax.lax.optimization_barrier(jnp.int32(0)))  # put: (N,)
+    x_new, put = materialize((x_new, fire & place & at))  # put: (N,)
     wh = lambda new, old: jnp.where(put.reshape((N,) + (1,) * (old.ndim - 1)), new, old)
     man_new = jnp.where(kind == EV_CUT_IN, jnp.where(tgt_new < lane_new, LEFT, RIGHT), MAINTAIN)
     state = state._replace(

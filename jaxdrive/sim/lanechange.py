@@ -57,7 +57,7 @@ def keep_right_accels(vi, ahead, p, n_lanes: int):
     overtaking on the right, generalised from two lanes to n)."""
     g, vl = ahead
     # computed once into a buffer: fused into the stack below, XLA:CPU evaluates lane k's output from all k lanes
-    raw = materialize(idm.idm_accel(vi, vl, g, p), jax.lax.optimization_barrier(jnp.int32(0)))
+    raw = materialize(idm.idm_accel(vi, vl, g, p))
     out, lim = [], jnp.inf
     for ln in range(n_lanes):
         out.append(jnp.minimum(raw[ln], lim))
@@ -201,7 +201,7 @@ def mobil_step(state: SimState, params: SimParams, road: rd.Road, block_period=0
         v[:, None], v[None, :])
     # clash: a lower slot near i starting into i's target lane; the decisions computed once into buffers (XLA:CPU
     # would fuse them into the (i, j) pair test and compute them N times)
-    want, tgt = materialize((want, tgt), jax.lax.optimization_barrier(jnp.int32(0)))
+    want, tgt = materialize((want, tgt))
     clash = jnp.any(near & (idx[None, :] < idx[:, None]) & want[None, :] & (tgt[None, :] == tgt[:, None]), axis=1)
     go = want & ~clash
     # abort: the new follower (in the target lane) would brake harder than ABORT_FACTOR b_safe

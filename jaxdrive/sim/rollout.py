@@ -38,7 +38,7 @@ def block(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig):
     # the lane-change decisions into every (i, j) pair of the leader search and the physics step (and the
     # projection) into each of its three to four consumer loops
     if state.event is not None:
-        state = batching.materialize(events.event_step(state, params, road), jax.lax.optimization_barrier(jnp.int32(0)))
+        state = batching.materialize(events.event_step(state, params, road))
         sd = jax.lax.optimization_barrier(_frenet(state.x, road)[:2])  # one projection: MOBIL, leaders, physics
         state = mobil_step(state, params, road, cfg.block_period, sd)  # IDM / MOBIL lane changes (keep-right, abort)
         state = state._replace(wreck=state.wreck & ~state.valid)  # a slot re-placed by the event is no wreck
