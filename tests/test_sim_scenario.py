@@ -159,3 +159,31 @@ def test_kinematic_fidelity_runs_and_keeps_lane():
     s, d, _ = rd.global_to_frenet(road, st.x[:, veh.X], st.x[:, veh.Y])
     assert abs(float(d[0]) - float(rd.lane_center(road, 2))) < 0.05
     assert abs(float(s[0]) - 50.0 - 5 * 20.0) < 1.0
+
+
+def test_idm_only_scenes_skip_the_tvs_cells_with_the_same_bits():
+    # SimConfig.cell_tvs=False (chosen by compiled_scenarios when no TV can follow the MDP's cells) computes only the
+    # HV's dynamic cells at a decision: every result equal, bit for bit, to the program that computes every TV's
+    dist = scenarios.preset("highway-mixed").with_vehicles(8)
+    sc = scenarios.get(dist.road, n_vehicles=8)
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(3))
+    scenes, vals = scenarios.dist_batch(dist, keys, np.arange(3), 0, sc)
+    assert not scen.cell_tvs(vals)  # 0.7 IDM + 0.3 aggressive
+    cfg = sim.SimConfig(n_vehicles=8, mode="kinematic", dt=0.1, brakes="both", record=True)
+    f = scen.compiled_scenarios(cfg, 8)
+    assert f.program(vals).jitted is not f.program(vals, auto=False).jitted
+    args = (keys, scenes, vals, sc.params, sc.road, sim.overtaking_q(sc.road.n_lanes))
+    fast, full = f(*args), f.program(vals, auto=False)(*args)
+    for a, b in zip(jax.tree.leaves(fast), jax.tree.leaves(full), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    m, rec = fast[0].metrics, fast[1]
+    # the runs exercise what the decisions touch: the HV's cells and choices, and the IDM TVs' lane changes
+    assert np.asarray(rec.hv_bits).any() and int(np.asarray(m.tv_lane_changes).sum()) > 0
+    # a scene with cell TVs runs the full program; asking for the skip there is refused
+    cells = vals._replace(tv_frac_idm=vals.tv_frac_idm.at[1].set(0.5))
+    assert scen.cell_tvs(cells) and f.program(cells) is f.program(vals, auto=False)
+    with pytest.raises(ParameterError, match="cell_tvs"):
+        scen.compiled_scenarios(sim.SimConfig(n_vehicles=8, mode="kinematic", cell_tvs=False), 4)(
+            keys, scenes, cells, *args[3:])
+    with pytest.raises(ParameterError, match="cell_tvs"):
+        sim.SimConfig(cell_tvs=1)

@@ -127,6 +127,7 @@ def _program(m, piece, scenes, seconds, dt):
     cfg, args, n_veh = build(m, scenes, dt)
     if piece == "rollout":
         f = m["sim.scenario"].compiled_scenarios(cfg, seconds, threads=1)
+        f = f.program(args[2]) if hasattr(f, "program") else f  # the values' program (sim.scenario.ScenarioBatch)
         exe, cw, cc, split = _timed_compile(f.jitted, *args)
         m["sim.scenario"].compiled_scenarios.cache_clear()
         return (lambda: exe(*args)), cw, cc, split, n_veh

@@ -68,6 +68,9 @@ class SimConfig:
     beyond_peak: str = "saturate"
     record: bool = False  # keep per-block snapshots for rendering
     integrator: str = "rk4"  # "rk4" (kernels.vehicle.rk4_soa) | "heun" (2-stage, half the cost)
+    # False: no TV follows the MDP's cells (every TV IDM / MOBIL, sim.scenario), so at a decision only the HV
+    # reads its dynamic cells; the same results, the TVs' unused occupancy skipped (sim.scenario sets it)
+    cell_tvs: bool = True
 
     def __post_init__(self):
         object.__setattr__(self, "n_vehicles", check_int("n_vehicles", self.n_vehicles, 2, 4096))
@@ -79,6 +82,8 @@ class SimConfig:
             raise ParameterError("integrator", "'rk4' or 'heun'", self.integrator)
         if self.beyond_peak not in BEYOND_PEAK:
             raise ParameterError("beyond_peak", "'literal' or 'saturate'", self.beyond_peak)
+        if not isinstance(self.cell_tvs, bool):
+            raise ParameterError("cell_tvs", "True or False", self.cell_tvs)
         object.__setattr__(self, "dt", default_dt(self.mode) if self.dt is None else check_dt(self.dt, self.mode))
         for name, hi in PERIOD_MAX.items():
             object.__setattr__(self, name, check_range(name, getattr(self, name), 0.0, hi, lo_open=True))

@@ -81,7 +81,6 @@ def decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimCo
 
     The HV takes the first argmax of ``q[kappa, index]``, or ``hv_action`` (int, may be traced) if given;
     state.hv_action is the action executed (after the veto; the running maneuver while one is busy)."""
-    del cfg
     N = state.x.shape[0]
     n_lanes = road.n_lanes
     types = params.types
@@ -161,8 +160,13 @@ def decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimCo
         view = lambda dt: occupancy(i, g("s"), g("v"), g("length"), headway, c["I"][:, LANES:], g("acc"), g("valid"),
                                     n_lanes, lane_i, dt, params.brake_light)
         # both views as one vmapped occupancy (one copy of the cell test in the program)
-        bits_view, bits_strict = jax.vmap(view)(jnp.stack([jnp.asarray(cell_i, jnp.float32),
-                                                           jnp.asarray(params.tv_cell_dt, jnp.float32)]))
+        views = lambda: jax.vmap(view)(jnp.stack([jnp.asarray(cell_i, jnp.float32),
+                                                  jnp.asarray(params.tv_cell_dt, jnp.float32)]))
+        if cfg.cell_tvs:
+            bits_view, bits_strict = views()
+        else:  # a TV's bits decide nothing (it maintains, below): only the HV's are computed (i is unbatched)
+            none = lambda: jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(views))
+            bits_view, bits_strict = jax.lax.cond(i == HV, views, none)
         safe = safe_actions(bits_view, lane_i, n_lanes) & safe_actions(bits_strict, lane_i, n_lanes)
         idx = traffic.encode(bits_view, traffic.family(lane_i, n_lanes))
         a_hv = (jnp.argmax(q[kappa, idx]) if hv_action is None else jnp.asarray(hv_action)).astype(jnp.int32)
@@ -172,6 +176,8 @@ def decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimCo
         a_tv = jnp.where(safe[a_tv], a_tv, MAINTAIN)
         if params.scenario is not None:  # IDM + MOBIL TVs change lanes at every block (sim.lanechange)
             a_tv = jnp.where(params.scenario.model[i] == events.CELL, a_tv, MAINTAIN)
+        elif not cfg.cell_tvs:
+            raise ValueError("SimConfig.cell_tvs=False needs scenario TV models (sim.scenario)")
         a_raw = jnp.where(i == HV, a_hv, a_tv)
         ok = safe[a_raw] & (a_raw >= 0) & (a_raw < traffic.N_ACTIONS)  # an invalid action counts as unsafe
         a = jnp.where(ok, a_raw, MAINTAIN)

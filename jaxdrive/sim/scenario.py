@@ -7,6 +7,7 @@ serves a campaign of different scenes; same key => same slots, events and result
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -15,6 +16,7 @@ import numpy as np
 
 from jaxdrive import host_threads, xla_options
 from jaxdrive import road as rd
+from jaxdrive.errors import ParameterError
 from jaxdrive.sim.config import SimConfig, SimParams
 from jaxdrive.sim.events import EventLog, ScenarioValues, event_log0, scenario_params, with_scenario
 from jaxdrive.sim.rollout import CHUNK, rollout
@@ -32,11 +34,51 @@ def simulate_scenario(key, scene: Scene, values: ScenarioValues, params: SimPara
     return rollout(key, st, p, road, q, cfg, n_decisions)
 
 
+def cell_tvs(values: ScenarioValues) -> bool:
+    """Whether a TV of these (concrete) scenes can follow the MDP's cells: scenario_params draws u < 1 in float32
+    and gives CELL only where u >= tv_frac_idm + tv_frac_aggressive."""
+    total = np.asarray(values.tv_frac_idm, np.float32) + np.asarray(values.tv_frac_aggressive, np.float32)
+    return bool(np.any(total < np.float32(1.0)))
+
+
+class ScenarioBatch:
+    """``compiled_scenarios``' callable: each call runs the program of its values' kind (``program``); one
+    SplitBatch per SimConfig.cell_tvs, compiled when first used."""
+
+    def __init__(self, cfg: SimConfig, n_decisions: int, chunk: int, threads: int | None):
+        self.cfg, self.n_decisions, self.chunk, self.threads = cfg, n_decisions, chunk, threads
+        self._programs: dict = {}
+
+    def program(self, values, auto: bool = True) -> host_threads.SplitBatch:
+        """The SplitBatch that runs ``values``: without a TV that follows the MDP's cells (cell_tvs), the one with
+        SimConfig.cell_tvs=False; traced values or ``auto=False``: the one of the config as given."""
+        traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(values))
+        cells = traced or cell_tvs(values)
+        if not self.cfg.cell_tvs and cells and not traced:
+            raise ParameterError("cell_tvs", "True for scenes whose TVs may follow the MDP's cells "
+                                 "(tv_frac_idm + tv_frac_aggressive < 1)", False)
+        cfg = dataclasses.replace(self.cfg, cell_tvs=False) if auto and not cells else self.cfg
+        if cfg not in self._programs:
+            self._programs[cfg] = _split_batch(cfg, self.n_decisions, self.chunk, self.threads)
+        return self._programs[cfg]
+
+    def precompile(self, keys, scenes, values, *rest):
+        self.program(values).precompile(keys, scenes, values, *rest)
+        return self
+
+    def __call__(self, keys, scenes, values, *rest):
+        return self.program(values)(keys, scenes, values, *rest)
+
+
 @functools.lru_cache(maxsize=16)
 def compiled_scenarios(cfg: SimConfig, n_decisions: int, chunk: int = CHUNK, threads: int | None = None):
     """jit(vmap(simulate_scenario)) over (keys, scenes, values) with shared params / road / q; batches larger
-    than ``chunk`` run as lax.map over chunks. One compile per (cfg, n_decisions, batch shape). A
-    host_threads.SplitBatch: the scenes split over ``threads`` concurrent calls on one device (sim.compiled)."""
+    than ``chunk`` run as lax.map over chunks. One compile per (cfg, n_decisions, batch shape, whether a TV
+    follows the MDP's cells). The scenes split over ``threads`` concurrent calls on one device (sim.compiled)."""
+    return ScenarioBatch(cfg, n_decisions, chunk, threads)
+
+
+def _split_batch(cfg: SimConfig, n_decisions: int, chunk: int, threads: int | None) -> host_threads.SplitBatch:
     one = lambda k, sc, vals, params, road, q: simulate_scenario(k, sc, vals, params, road, q, cfg, n_decisions)
     vm = jax.vmap(one, in_axes=(0, 0, 0, None, None, None))
 
