@@ -111,10 +111,11 @@ def decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimCo
                   n_tv_lc=jnp.zeros((), jnp.int32), n_unsafe=jnp.zeros((), jnp.int32), hv_bits=state.hv_bits,
                   hv_index=state.hv_index, hv_action=state.hv_action)
 
-    def put_rows(c, i, cond, vals):
-        """Row i of every group set to ``vals`` (name: value; lanes: (3,)) where ``cond``, kept elsewhere."""
+    def put_rows(c, i, cond, vals, rows=None):
+        """Row i of every group set to ``vals`` (name: value; lanes: (3,)) where ``cond``, kept elsewhere (``rows``:
+        the groups' rows i when the caller has read them)."""
         for g in ("F", "I", "B"):
-            row = c[g][i]
+            row = c[g][i] if rows is None else rows[g]
             new = [vals.get(k, row[n]) for k, (gg, n) in col.items() if gg == g]
             if g == "I":
                 new += list(vals["lanes"]) if "lanes" in vals else [row[LANES + k] for k in range(3)]
@@ -134,7 +135,10 @@ def decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimCo
         g = lambda name: get(c, name)
         # ---- respawn slot i (TVs only), outside the HV's view
         dist = params.spawn_min + u[1] * (params.spawn_max - params.spawn_min)
-        s_new = g("s")[HV] + jnp.where(u[0] < 0.5, dist, -dist)
+        # the values read from the groups before their rows are written, computed once into buffers (XLA:CPU would
+        # fuse the reads into later consumers, which then need a copy of each group per slot)
+        rows0, s_hv = batching.materialize(({grp: c[grp][i] for grp in ("F", "I", "B")}, g("s")[HV]))
+        s_new = s_hv + jnp.where(u[0] < 0.5, dist, -dist)
         lane_new = draw_lane(u[2], n_lanes)
         t_new = draw_type(u[3], params.type_probs)
         vmin, vmax = types.v_min[t_new], types.v_max[t_new]
@@ -143,19 +147,21 @@ def decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimCo
         clear = spawn_clear(s_new, v_new, lane_new, len_new, g("s"), g("v"), c["I"][:, LANES:], g("valid"),
                             g("length"), params)
         under = (params.keep_tvs < 0) | (c["n_tv"] < params.keep_tvs)  # the scene's TV count (density) held
-        do_spawn = (i != HV) & ~g("valid")[i] & ~state.wreck[i] & (params.spawn > 0.5) & (u[5] < params.spawn_prob) \
-            & clear & under  # a wreck's slot stays it
+        do_spawn = (i != HV) & ~rows0["B"][col["valid"][1]] & ~state.wreck[i] & (params.spawn > 0.5) \
+            & (u[5] < params.spawn_prob) & clear & under  # a wreck's slot stays it
         c["n_tv"] = c["n_tv"] + do_spawn
         Xn, Yn, thn = rd.frenet_to_global(road, s_new, rd.lane_center(road, lane_new))
         x_new = vehicle_state(v_new, Xn, Yn, thn, types.vehicle.wheel_radius[t_new])
         c["x"] = c["x"].at[i].set(jnp.where(do_spawn, x_new, c["x"][i]))
         c = put_rows(c, i, do_spawn, dict(s=s_new, v=v_new, valid=True, vtype=t_new, length=len_new, lane=lane_new,
                                        target=lane_new, maneuver=MAINTAIN, timer=0.0, v_set=v_new, acc=0.0, born=True,
-                                       lanes=(lane_new,) * 3))
+                                       lanes=(lane_new,) * 3), rows0)
         # ---- decision of vehicle i: own view (HV: cell_dt) and the stricter tv_cell_dt view both must allow it
-        lane_i = g("lane")[i]
-        busy = (g("target")[i] != lane_i) | (g("timer")[i] > 0.0)
-        decide_i = g("valid")[i] & ~busy
+        rows = batching.materialize({grp: c[grp][i] for grp in ("F", "I", "B")})
+        r = lambda name: rows[col[name][0]][col[name][1]].astype(dtypes[name])
+        lane_i = r("lane")
+        busy = (r("target") != lane_i) | (r("timer") > 0.0)
+        decide_i = r("valid") & ~busy
         cell_i = jnp.where(i == HV, params.cell_dt, params.tv_cell_dt)
         view = lambda dt: occupancy(i, g("s"), g("v"), g("length"), headway, c["I"][:, LANES:], g("acc"), g("valid"),
                                     n_lanes, lane_i, dt, params.brake_light)
@@ -182,12 +188,12 @@ def decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimCo
         ok = safe[a_raw] & (a_raw >= 0) & (a_raw < traffic.N_ACTIONS)  # an invalid action counts as unsafe
         a = jnp.where(ok, a_raw, MAINTAIN)
         # ---- start the maneuver: speed set-point (never overriding the gap of eq. 22) or a lane change
-        vi = g("v")[i]
-        vt = g("vtype")[i]
+        vi = r("v")
+        vt = r("vtype")
         v_top = jnp.where(i == HV, params.hv_v_max, types.v_max[vt])
         v_low = jnp.where(i == HV, 0.0, types.v_min[vt])
         lc = (a == LEFT) | (a == RIGHT)
-        base = jnp.where(a == ACCELERATE, jnp.maximum(g("v_set")[i], vi), vi)
+        base = jnp.where(a == ACCELERATE, jnp.maximum(r("v_set"), vi), vi)
         target_v = ctl.speed_target(jnp.where(lc, MAINTAIN, a), base, params.ctrl)
         v_set = jnp.where(a == BRAKE, jnp.maximum(target_v, v_low), jnp.minimum(target_v, v_top))
         hold = jnp.where((i != HV) & (a == MAINTAIN), params.tv_maintain_hold, params.hv_hold)
@@ -196,19 +202,19 @@ def decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimCo
             hold = jnp.where(params.scenario.model[i] == events.CELL, hold, 0.0)
         tgt = lane_i + jnp.where(a == LEFT, -1, jnp.where(a == RIGHT, 1, 0))
         lc_k = events.path_index(vi, params) if params.scenario is None else events.tv_path_index(i, vi, params)
-        lanes_i = c["I"][i, LANES:]
+        lanes_i = rows["I"][LANES:]
         c = put_rows(c, i, decide_i, dict(maneuver=a, v_set=v_set, timer=jnp.where(lc, 0.0, hold), target=tgt,
-                                       lc_k=jnp.where(lc, lc_k, g("lc_k")[i]),
-                                       lc_s0=jnp.where(lc, g("s")[i], g("lc_s0")[i]),
-                                       lc_d0=jnp.where(lc, rd.lane_center(road, lane_i), g("lc_d0")[i]),
-                                       lanes=(lanes_i[0], tgt, lanes_i[2])))
+                                       lc_k=jnp.where(lc, lc_k, r("lc_k")),
+                                       lc_s0=jnp.where(lc, r("s"), r("lc_s0")),
+                                       lc_d0=jnp.where(lc, rd.lane_center(road, lane_i), r("lc_d0")),
+                                       lanes=(lanes_i[0], tgt, lanes_i[2])), rows)
         is0 = decide_i & (i == HV)
         c["n_lc"] = c["n_lc"] + (is0 & lc)
         c["n_tv_lc"] = c["n_tv_lc"] + (decide_i & (i != HV) & lc)
         c["n_unsafe"] = c["n_unsafe"] + (is0 & ~ok)
         c["hv_bits"] = jnp.where(i == HV, bits_view, c["hv_bits"])
         c["hv_index"] = jnp.where(i == HV, kappa * traffic.N_STATES + idx, c["hv_index"])
-        c["hv_action"] = jnp.where(i == HV, jnp.where(busy, get(c, "maneuver")[i], a), c["hv_action"])
+        c["hv_action"] = jnp.where(i == HV, jnp.where(busy, r("maneuver"), a), c["hv_action"])  # busy: kept
         return c, None
 
     c, _ = jax.lax.scan(body, batching.like(carry0, keys, q), (jnp.arange(N), u_spawn, gumbel_act))  # batched
