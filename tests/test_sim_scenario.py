@@ -187,3 +187,6 @@ def test_idm_only_scenes_skip_the_tvs_cells_with_the_same_bits():
             keys, scenes, cells, *args[3:])
     with pytest.raises(ParameterError, match="cell_tvs"):
         sim.SimConfig(cell_tvs=1)
+    with pytest.raises(ParameterError, match="cell_tvs"):  # the paper's simulator has no scenario TV models
+        sim.compiled(sim.SimConfig(n_vehicles=8, mode="kinematic", cell_tvs=False), 1, False)(
+            keys[0], jax.tree.map(lambda a: a[0], scenes), sc.params, sc.road, args[5])

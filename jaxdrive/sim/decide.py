@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxdrive import road as rd
+from jaxdrive.errors import ParameterError
 from jaxdrive.kernels import batching, cells, traffic
 from jaxdrive.kernels import control as ctl
 from jaxdrive.kernels import vehicle as veh
@@ -81,6 +82,8 @@ def decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimCo
 
     The HV takes the first argmax of ``q[kappa, index]``, or ``hv_action`` (int, may be traced) if given;
     state.hv_action is the action executed (after the veto; the running maneuver while one is busy)."""
+    if not cfg.cell_tvs and params.scenario is None:
+        raise ParameterError("cell_tvs", "True without scenario TV models (sim.scenario)", False)
     N = state.x.shape[0]
     n_lanes = road.n_lanes
     types = params.types
@@ -105,6 +108,7 @@ def decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimCo
            **{k: ("B", n) for n, k in enumerate(B0)}}
     LANES = len(I0)  # the lane sets: columns LANES.. of I
     get = lambda c, name: c[col[name][0]][:, col[name][1]].astype(dtypes[name])
+    field = lambda rows, name: rows[col[name][0]][col[name][1]].astype(dtypes[name])  # of one slot's group rows
     carry0 = dict(x=state.x, F=jnp.stack(list(F0.values()), -1), I=jnp.concatenate(
         [jnp.stack(list(I0.values()), -1), lanes0.astype(state.lane.dtype)], -1), B=jnp.stack(list(B0.values()), -1),
                   n_tv=jnp.sum(valid & ~is_hv), n_lc=jnp.zeros((), jnp.int32),
@@ -147,7 +151,7 @@ def decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimCo
         clear = spawn_clear(s_new, v_new, lane_new, len_new, g("s"), g("v"), c["I"][:, LANES:], g("valid"),
                             g("length"), params)
         under = (params.keep_tvs < 0) | (c["n_tv"] < params.keep_tvs)  # the scene's TV count (density) held
-        do_spawn = (i != HV) & ~rows0["B"][col["valid"][1]] & ~state.wreck[i] & (params.spawn > 0.5) \
+        do_spawn = (i != HV) & ~field(rows0, "valid") & ~state.wreck[i] & (params.spawn > 0.5) \
             & (u[5] < params.spawn_prob) & clear & under  # a wreck's slot stays it
         c["n_tv"] = c["n_tv"] + do_spawn
         Xn, Yn, thn = rd.frenet_to_global(road, s_new, rd.lane_center(road, lane_new))
@@ -158,7 +162,7 @@ def decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimCo
                                        lanes=(lane_new,) * 3), rows0)
         # ---- decision of vehicle i: own view (HV: cell_dt) and the stricter tv_cell_dt view both must allow it
         rows = batching.materialize({grp: c[grp][i] for grp in ("F", "I", "B")})
-        r = lambda name: rows[col[name][0]][col[name][1]].astype(dtypes[name])
+        r = lambda name: field(rows, name)
         lane_i = r("lane")
         busy = (r("target") != lane_i) | (r("timer") > 0.0)
         decide_i = r("valid") & ~busy
@@ -182,8 +186,6 @@ def decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimCo
         a_tv = jnp.where(safe[a_tv], a_tv, MAINTAIN)
         if params.scenario is not None:  # IDM + MOBIL TVs change lanes at every block (sim.lanechange)
             a_tv = jnp.where(params.scenario.model[i] == events.CELL, a_tv, MAINTAIN)
-        elif not cfg.cell_tvs:
-            raise ValueError("SimConfig.cell_tvs=False needs scenario TV models (sim.scenario)")
         a_raw = jnp.where(i == HV, a_hv, a_tv)
         ok = safe[a_raw] & (a_raw >= 0) & (a_raw < traffic.N_ACTIONS)  # an invalid action counts as unsafe
         a = jnp.where(ok, a_raw, MAINTAIN)

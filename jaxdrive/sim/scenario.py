@@ -17,6 +17,7 @@ import numpy as np
 from jaxdrive import host_threads, xla_options
 from jaxdrive import road as rd
 from jaxdrive.errors import ParameterError
+from jaxdrive.params import is_concrete
 from jaxdrive.sim.config import SimConfig, SimParams
 from jaxdrive.sim.events import EventLog, ScenarioValues, event_log0, scenario_params, with_scenario
 from jaxdrive.sim.rollout import CHUNK, rollout
@@ -52,12 +53,15 @@ class ScenarioBatch:
     def program(self, values, auto: bool = True) -> host_threads.SplitBatch:
         """The SplitBatch that runs ``values``: without a TV that follows the MDP's cells (cell_tvs), the one with
         SimConfig.cell_tvs=False; traced values or ``auto=False``: the one of the config as given."""
-        traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(values))
-        cells = traced or cell_tvs(values)
-        if not self.cfg.cell_tvs and cells and not traced:
+        if not all(is_concrete(x) for x in jax.tree.leaves(values)):  # under a transformation: the config's
+            return self._program(self.cfg)
+        cells = cell_tvs(values)
+        if cells and not self.cfg.cell_tvs:
             raise ParameterError("cell_tvs", "True for scenes whose TVs may follow the MDP's cells "
                                  "(tv_frac_idm + tv_frac_aggressive < 1)", False)
-        cfg = dataclasses.replace(self.cfg, cell_tvs=False) if auto and not cells else self.cfg
+        return self._program(dataclasses.replace(self.cfg, cell_tvs=False) if auto and not cells else self.cfg)
+
+    def _program(self, cfg: SimConfig) -> host_threads.SplitBatch:
         if cfg not in self._programs:
             self._programs[cfg] = _split_batch(cfg, self.n_decisions, self.chunk, self.threads)
         return self._programs[cfg]
