@@ -23,8 +23,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdrive.params import is_concrete
-
 MIN_SLICE = 64  # smallest slice worth a thread (smaller batches run as one call)
 MAX_THREADS = 8  # default cap (each execution still uses XLA's intra-op threads)
 
@@ -109,7 +107,7 @@ class SplitBatch:
         return len(self._exe)
 
     def __call__(self, *args):
-        if not all(is_concrete(x) for x in jax.tree.leaves(args)):
+        if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(args)):
             return self.jitted(*args)  # under a transformation: no concrete rows to split
         n, m, parts = self._slices(args)
         exe = self._executable(parts[0])
