@@ -2,6 +2,8 @@
 checked against closed forms (stopping distance v^2 / (2 mu g), IDM free-road speed v0, the requested event
 geometry) and by exhaustive counting (no collisions among IDM/MOBIL TVs)."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -161,17 +163,61 @@ def test_kinematic_fidelity_runs_and_keeps_lane():
     assert abs(float(s[0]) - 50.0 - 5 * 20.0) < 1.0
 
 
-def test_idm_only_scenes_skip_the_tvs_cells_with_the_same_bits():
-    # SimConfig.cell_tvs=False (chosen by compiled_scenarios when no TV can follow the MDP's cells) computes only the
-    # HV's dynamic cells at a decision: every result equal, bit for bit, to the program that computes every TV's
-    dist = scenarios.preset("highway-mixed").with_vehicles(8)
-    sc = scenarios.get(dist.road, n_vehicles=8)
-    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(3))
-    scenes, vals = scenarios.dist_batch(dist, keys, np.arange(3), 0, sc)
+def _mixed_batch(n_scenes=3, n_vehicles=8):
+    dist = scenarios.preset("highway-mixed").with_vehicles(n_vehicles)
+    sc = scenarios.get(dist.road, n_vehicles=n_vehicles)
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(n_scenes))
+    scenes, vals = scenarios.dist_batch(dist, keys, np.arange(n_scenes), 0, sc)
     assert not scen.cell_tvs(vals)  # 0.7 IDM + 0.3 aggressive
+    return sc, keys, scenes, vals
+
+
+def test_decisions_without_cell_tvs_compute_only_the_hvs_cells_with_the_same_bits():
+    # SimConfig.cell_tvs=False computes only the HV's dynamic cells at a decision instant (sim.decide): three
+    # decision instants in a row give every state leaf bit for bit as the program that computes every TV's cells
+    from jaxdrive.sim.decide import decide
+
+    sc, keys, scenes, vals = _mixed_batch()
+    q = sim.overtaking_q(sc.road.n_lanes)
+
+    def run(cfg):
+        def one(key, scene, v):
+            p = events.with_scenario(sc.params, events.scenario_params(key, v, scene.s.shape[0]))
+            st = sim.init_state(scene, p, sc.road)._replace(event=events.event_log0(),
+                                                             lc_wish=jnp.zeros(8, jnp.float32),
+                                                             lc_scale=jnp.ones(8, jnp.float32))
+            return jax.lax.scan(lambda st, k: (decide(st, k, p, sc.road, q, cfg),) * 2, st,
+                                jax.random.split(key, 3))[1]
+        return jax.jit(jax.vmap(one))(keys, scenes, vals)
+
+    cfg = sim.SimConfig(n_vehicles=8, mode="kinematic", dt=0.1, brakes="both")
+    fast, full = run(dataclasses.replace(cfg, cell_tvs=False)), run(cfg)
+    for a, b in zip(jax.tree.leaves(fast), jax.tree.leaves(full), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # the decisions exercise what the skip touches: the HV's cells and choices, TVs' spawns
+    assert np.asarray(fast.hv_bits).any() and np.asarray(fast.valid[:, -1]).sum() > 3
+    # compiled_scenarios picks the skip for these scenes; asking for it with cell TVs is refused
+    f = scen.compiled_scenarios(sim.SimConfig(n_vehicles=8, mode="kinematic", dt=0.1, brakes="both"), 8)
+    assert f.program(vals).jitted is not f.program(vals, auto=False).jitted
+    cells = vals._replace(tv_frac_idm=vals.tv_frac_idm.at[1].set(0.5))
+    assert scen.cell_tvs(cells) and f.program(cells) is f.program(vals, auto=False)
+    args = (sc.params, sc.road, q)
+    with pytest.raises(ParameterError, match="cell_tvs"):
+        scen.compiled_scenarios(dataclasses.replace(cfg, cell_tvs=False), 4)(keys, scenes, cells, *args)
+    with pytest.raises(ParameterError, match="cell_tvs"):
+        sim.SimConfig(cell_tvs=1)
+    with pytest.raises(ParameterError, match="cell_tvs"):  # the paper's simulator has no scenario TV models
+        sim.compiled(dataclasses.replace(cfg, cell_tvs=False), 1, False)(
+            keys[0], jax.tree.map(lambda a: a[0], scenes), sc.params, sc.road, q)
+
+
+@pytest.mark.slow  # the whole rollout (two compiles of the scenario simulator); the decisions alone run above
+def test_idm_only_scenes_skip_the_tvs_cells_with_the_same_bits():
+    # the whole rollout with SimConfig.cell_tvs=False (chosen by compiled_scenarios for these scenes): every result
+    # equal, bit for bit, to the program that computes every TV's cells
+    sc, keys, scenes, vals = _mixed_batch()
     cfg = sim.SimConfig(n_vehicles=8, mode="kinematic", dt=0.1, brakes="both", record=True)
     f = scen.compiled_scenarios(cfg, 8)
-    assert f.program(vals).jitted is not f.program(vals, auto=False).jitted
     args = (keys, scenes, vals, sc.params, sc.road, sim.overtaking_q(sc.road.n_lanes))
     fast, full = f(*args), f.program(vals, auto=False)(*args)
     for a, b in zip(jax.tree.leaves(fast), jax.tree.leaves(full), strict=True):
@@ -179,14 +225,3 @@ def test_idm_only_scenes_skip_the_tvs_cells_with_the_same_bits():
     m, rec = fast[0].metrics, fast[1]
     # the runs exercise what the decisions touch: the HV's cells and choices, and the IDM TVs' lane changes
     assert np.asarray(rec.hv_bits).any() and int(np.asarray(m.tv_lane_changes).sum()) > 0
-    # a scene with cell TVs runs the full program; asking for the skip there is refused
-    cells = vals._replace(tv_frac_idm=vals.tv_frac_idm.at[1].set(0.5))
-    assert scen.cell_tvs(cells) and f.program(cells) is f.program(vals, auto=False)
-    with pytest.raises(ParameterError, match="cell_tvs"):
-        scen.compiled_scenarios(sim.SimConfig(n_vehicles=8, mode="kinematic", cell_tvs=False), 4)(
-            keys, scenes, cells, *args[3:])
-    with pytest.raises(ParameterError, match="cell_tvs"):
-        sim.SimConfig(cell_tvs=1)
-    with pytest.raises(ParameterError, match="cell_tvs"):  # the paper's simulator has no scenario TV models
-        sim.compiled(sim.SimConfig(n_vehicles=8, mode="kinematic", cell_tvs=False), 1, False)(
-            keys[0], jax.tree.map(lambda a: a[0], scenes), sc.params, sc.road, args[5])
