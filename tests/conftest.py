@@ -24,5 +24,8 @@ def pytest_sessionfinish(session, exitstatus):
 
 from hypothesis import settings  # noqa: E402
 
-settings.register_profile("jaxdrive", deadline=None, max_examples=25, print_blob=True)
+# make test draws the same examples every run (as tests/fuzz_helpers.py); make test-all (JAXDRIVE_FUZZ_EXAMPLES set)
+# draws fresh ones
+settings.register_profile("jaxdrive", deadline=None, max_examples=25, print_blob=True,
+                          derandomize="JAXDRIVE_FUZZ_EXAMPLES" not in os.environ)
 settings.load_profile("jaxdrive")
