@@ -2,7 +2,7 @@
 fresh accumulator) is unbatched, and vmap's scan rule promotes such leaves to batched one fixpoint pass at a time,
 each pass re-batching the whole (nested) loop body; carries made functions of a batched input start batched: one
 pass (same values, derivatives and bits; only the trace is shorter). ``materialize``: a fusion boundary on
-XLA:CPU."""
+XLA:CPU. ``chunked_vmap``: vmap, or lax.map over chunks of a large batch."""
 
 from __future__ import annotations
 
@@ -36,3 +36,16 @@ def materialize(tree, token=None):
         return jax.tree.map(lambda x: x | False if x.dtype == jnp.bool_ else x + jnp.zeros((), x.dtype), t)
 
     return jax.lax.cond(jnp.asarray(token) >= 0, lambda t: t, copy, tree)
+
+
+def chunked_vmap(fn, n_batched: int, chunk: int):
+    """``fn`` mapped over a leading axis of its first ``n_batched`` arguments (the rest shared): vmap, or for a
+    batch larger than ``chunk`` (> 0) lax.map over chunks of ``chunk`` (a cache-sized working set)."""
+
+    def f(*args):
+        batched, shared = args[:n_batched], args[n_batched:]
+        if chunk <= 0 or jax.tree.leaves(batched[0])[0].shape[0] <= chunk:
+            return jax.vmap(fn, in_axes=(0,) * n_batched + (None,) * len(shared))(*args)
+        return jax.lax.map(lambda a: fn(*a, *shared), batched, batch_size=chunk)
+
+    return f

@@ -117,17 +117,7 @@ def simulate_batch(cfg: SimConfig, n_decisions: int, chunk: int = CHUNK, batched
     """vmap(simulate) over (key, scene[, params]); batches larger than ``chunk`` run as lax.map over chunks.
     Not jitted: for use inside another transformation (``compiled`` is its jitted form for concrete inputs)."""
     one = lambda key, scene, params, road, q: simulate(key, scene, params, road, q, cfg, n_decisions)
-    p_ax = 0 if batched_params else None
-    vm = jax.vmap(one, in_axes=(0, 0, p_ax, None, None))
-
-    def f(keys, scenes, params, road, q):
-        if chunk <= 0 or keys.shape[0] <= chunk:
-            return vm(keys, scenes, params, road, q)
-        if batched_params:
-            return jax.lax.map(lambda a: one(a[0], a[1], a[2], road, q), (keys, scenes, params), batch_size=chunk)
-        return jax.lax.map(lambda a: one(a[0], a[1], params, road, q), (keys, scenes), batch_size=chunk)
-
-    return f
+    return batching.chunked_vmap(one, 3 if batched_params else 2, chunk)
 
 
 @functools.lru_cache(maxsize=16)

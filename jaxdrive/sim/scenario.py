@@ -17,6 +17,7 @@ import numpy as np
 from jaxdrive import host_threads, xla_options
 from jaxdrive import road as rd
 from jaxdrive.errors import ParameterError
+from jaxdrive.kernels import batching
 from jaxdrive.params import is_concrete
 from jaxdrive.sim.config import SimConfig, SimParams
 from jaxdrive.sim.events import EventLog, ScenarioValues, event_log0, scenario_params, with_scenario
@@ -84,14 +85,7 @@ def compiled_scenarios(cfg: SimConfig, n_decisions: int, chunk: int = CHUNK, thr
 
 def _split_batch(cfg: SimConfig, n_decisions: int, chunk: int, threads: int | None) -> host_threads.SplitBatch:
     one = lambda k, sc, vals, params, road, q: simulate_scenario(k, sc, vals, params, road, q, cfg, n_decisions)
-    vm = jax.vmap(one, in_axes=(0, 0, 0, None, None, None))
-
-    def f(keys, scenes, values, params, road, q):
-        if chunk <= 0 or keys.shape[0] <= chunk:
-            return vm(keys, scenes, values, params, road, q)
-        return jax.lax.map(lambda a: one(a[0], a[1], a[2], params, road, q), (keys, scenes, values),
-                           batch_size=chunk)
-
+    f = batching.chunked_vmap(one, 3, chunk)
     return host_threads.SplitBatch(jax.jit(f, **xla_options.jit_kwargs(xla_options.SIMULATOR)), n_batched=3,
                                    threads=threads)
 
