@@ -1,7 +1,7 @@
-"""Float32 min / max and argmin as int32 reductions: XLA:CPU hands a float reduction to a library kernel (YNNPACK) that
-needs its input written out to memory first, while an integer reduction is fused with the elementwise code that
-produces its input. On the simulator's (scene, slot, lane, slot) neighbour searches that write-out was most of
-the lane-change pass's time (docs/performance.md)."""
+"""Float32 min / max, argmin and argmax as int32 reductions: XLA:CPU hands a float reduction to a library kernel
+(YNNPACK) that needs its input written out to memory first, while an integer reduction is fused with the
+elementwise code that produces its input. On the simulator's (scene, slot, lane, slot) neighbour searches that
+write-out was most of the lane-change pass's time (docs/performance.md)."""
 
 from __future__ import annotations
 
@@ -48,4 +48,11 @@ def argmin(x, axis=-1):
     """(jnp.min, jnp.argmin) of NaN-free float32 x along ``axis`` (first index of the minimum; 0 when all are
     +inf), as int reductions."""
     m = fmin(x, axis=axis)
+    return m, first_index(x == jnp.expand_dims(m, axis), axis)
+
+
+def argmax(x, axis=-1):
+    """(jnp.max, jnp.argmax) of NaN-free float32 x along ``axis`` (first index of the maximum; 0 when all are
+    -inf), as int reductions."""
+    m = fmax(x, axis=axis)
     return m, first_index(x == jnp.expand_dims(m, axis), axis)

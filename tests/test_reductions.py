@@ -63,3 +63,13 @@ def test_argmin_equals_numpy_ties_and_all_inf_included(axis):
     mask = x > 1.0
     assert np.array_equal(np.asarray(red.first_index(jnp.asarray(mask), axis)),
                           np.where(mask.any(axis=axis), np.argmax(mask, axis=axis), mask.shape[axis] - 1))
+
+
+@pytest.mark.parametrize("axis", [0, 1, -1])
+def test_argmax_equals_numpy_ties_and_all_minus_inf_included(axis):
+    rng = np.random.default_rng(17)
+    x = rng.choice(np.float32([-np.inf, -3.0, -0.0, 0.0, 1.5]), (40, 7))
+    x[5] = -np.inf  # a row with nothing but -inf
+    m, j = jax.jit(red.argmax, static_argnums=1)(jnp.asarray(x), axis)
+    assert np.array_equal(np.asarray(j), np.argmax(x, axis=axis))
+    assert np.array_equal(np.asarray(m), np.max(x, axis=axis))

@@ -29,7 +29,7 @@ from jaxdrive import road as rd
 from jaxdrive.kernels import idm, tire
 from jaxdrive.kernels import vehicle as veh
 from jaxdrive.kernels.batching import materialize
-from jaxdrive.kernels.reductions import argmin, first_index, fmax
+from jaxdrive.kernels.reductions import argmax, argmin
 from jaxdrive.kernels.traffic import LEFT, MAINTAIN, RIGHT
 from jaxdrive.params import GRAVITY, road_tyre
 from jaxdrive.sim.config import HV, SimParams
@@ -158,8 +158,7 @@ def lane_neighbours(i, s, v, length, lanes, valid, lane):
     ahead, behind = inl & (ds > 0), inl & (ds <= 0)
     da = jnp.where(ahead, ds, jnp.inf)
     db = jnp.where(behind, ds, -jnp.inf)
-    (ma, ja), mb = argmin(da), fmax(db)
-    jb = first_index(db == mb)
+    (ma, ja), (mb, jb) = argmin(da), argmax(db)
     li = length[i]  # none ahead (behind): ma = inf (mb = -inf), so the gap is inf (finite lengths)
     g_a = ma - 0.5 * (li + length[ja])
     g_b = -mb - 0.5 * (li + length[jb])

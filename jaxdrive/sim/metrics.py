@@ -89,8 +89,8 @@ def at_fault(i, j, config, s, changing, lc_end_t, t, headway, lane, target):
 def collisions(x, length, width, valid, overlap_prev):
     """Collision onsets of one block: (overlap (N, N), new pairs i<j (N, N))."""
     N = x.shape[0]
-    # computed once into a buffer: XLA:CPU would otherwise
-    # fuse the elementwise test into (recompute it in) each of the table's consumers
+    # computed once into a buffer: XLA:CPU would otherwise fuse the elementwise test into (recompute it in) each of
+    # the table's consumers
     ov = materialize(geometry.sat_overlap(x[:, veh.X], x[:, veh.Y], x[:, veh.PSI], length, width))
     ov = ov & valid[:, None] & valid[None, :]
     onset_u = ov & ~overlap_prev & jnp.triu(jnp.ones((N, N), bool), 1)
