@@ -195,6 +195,15 @@ def test_errors():
         sim.SimConfig(mode="bogus")
     with pytest.raises(ParameterError):
         sim.SimConfig(block_period=0.015)
+    # IDM / MOBIL decisions: by default the longest whole number of blocks up to 0.2 s dividing the decision period
+    assert (sim.SimConfig().mobil_period, sim.SimConfig().blocks_per_mobil) == (0.2, 2)
+    assert sim.SimConfig(block_period=0.05).blocks_per_mobil == 4
+    assert sim.SimConfig(block_period=0.25).mobil_period == 0.25  # no multiple of 0.25 s is <= 0.2 s
+    assert sim.SimConfig(block_period=0.1, decision_period=0.5).mobil_period == 0.1  # 2 blocks do not divide 5
+    assert sim.SimConfig(mobil_period=0.5).blocks_per_mobil == 5
+    for bad in (0.0, -0.1, 0.15, 0.3, 2.0, float("nan"), "0.2"):
+        with pytest.raises(ParameterError, match="mobil_period"):
+            sim.SimConfig(mobil_period=bad)
     with pytest.raises(ParameterError):
         sim.make_params(kappa_margin=1.5)
     with pytest.raises(ParameterError):

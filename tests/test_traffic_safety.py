@@ -246,6 +246,19 @@ def test_abort_returns_on_a_fresh_path_from_where_it_is():
     assert float(again.lc_scale[1]) == float(out.lc_scale[1])
 
 
+def test_tv_lane_changes_start_and_abort_only_at_the_mobil_period():
+    # SimConfig.mobil_period (0.2 s at blocks of 0.1 s): a TV's lane change starts (signal 0 -> +-1) or aborts
+    # (signal flips) only in the first block of a period, record k (block k of the run, from 0) with k even
+    spec = runs.run_spec(scenario="highway-idm", scenes=24, seconds=14, mode="kinematic", dt=0.1, n_vehicles=12)
+    assert sim.SimConfig(n_vehicles=12, mode="kinematic", dt=0.1).blocks_per_mobil == 2
+    _, rec, _ = runs.simulate(spec, record=True)
+    sig, valid = np.asarray(rec.signal)[:, :, 1:], np.asarray(rec.valid)[:, :, 1:]  # the TVs
+    onset = valid[:, 1:] & valid[:, :-1] & (sig[:, 1:] != sig[:, :-1]) & (sig[:, 1:] != 0)
+    k = np.nonzero(onset)[1] + 1
+    assert k.size >= 10, k.size  # TVs do change lanes: the check can see a decision at an odd block
+    assert np.all(k % 2 == 0), np.unique(k % 2, return_counts=True)
+
+
 def _traffic(preset, mode, dt, scenes, seconds=60):
     """(aggregate, TV-TV collisions, TV samples with the body beyond the road edge) of a run with records."""
     spec = runs.run_spec(scenario=preset, scenes=scenes, seconds=seconds, mode=mode, dt=dt)

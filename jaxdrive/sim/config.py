@@ -29,6 +29,7 @@ DT_DEFAULT = {"rolling": 0.01, "full": 0.001, "kinematic": 0.05}
 DT_MAX = {"rolling": 0.02, "full": 0.002, "kinematic": 0.1}
 DT_MIN = 1e-5  # below it a run's step count overflows the integer step counters long before it is useful [s]
 PERIOD_MAX = {"decision_period": 60.0, "block_period": 1.0}  # upper bounds of SimConfig's periods [s]
+MOBIL_PERIOD = 0.2  # longest default IDM / MOBIL decision period [s] (SUMO decides every step) [choice]
 
 
 def default_dt(mode: str) -> float:
@@ -60,6 +61,9 @@ class SimConfig:
     dt: float | None = None  # physics step [s]
     decision_period: float = 1.0  # [s]
     block_period: float = 0.1  # leader / collision / metric period [s]
+    # IDM / MOBIL lane-change decision period [s], a whole multiple of block_period dividing decision_period;
+    # None: the longest such period up to MOBIL_PERIOD
+    mobil_period: float | None = None
     mode: str = "rolling"  # vehicle model (fidelity), "kinematic" | "rolling" | "full"
     brakes: str = "rear"  # "rear" (the paper's rear-wheel-only braking) | "both" (both axles, up to mu g)
     # magic formula beyond the peak slip (kernels.tire): "saturate", since eq. (7)'s "literal" force with C = 5.4
@@ -92,6 +96,20 @@ class SimConfig:
         if not _is_multiple(self.decision_period, self.block_period):
             raise ParameterError("decision_period", f"a whole multiple of block_period = {self.block_period:g} s",
                                  self.decision_period)
+        object.__setattr__(self, "mobil_period", self._mobil_period())
+
+    def _mobil_period(self) -> float:
+        bpd = self.blocks_per_decision
+        if self.mobil_period is None:
+            k = max([k for k in range(1, bpd + 1) if bpd % k == 0 and k * self.block_period <= MOBIL_PERIOD + 1e-9],
+                    default=1)
+            return k * self.block_period
+        v = check_range("mobil_period", self.mobil_period, 0.0, self.decision_period, lo_open=True)
+        k = v / self.block_period
+        if not (_is_multiple(v, self.block_period) and bpd % round(k) == 0):
+            raise ParameterError("mobil_period", f"a whole multiple of block_period = {self.block_period:g} s that "
+                                 f"divides decision_period = {self.decision_period:g} s", self.mobil_period)
+        return v
 
     @property
     def steps_per_block(self) -> int:
@@ -100,6 +118,10 @@ class SimConfig:
     @property
     def blocks_per_decision(self) -> int:
         return int(round(self.decision_period / self.block_period))
+
+    @property
+    def blocks_per_mobil(self) -> int:
+        return int(round(self.mobil_period / self.block_period))
 
 
 _NESTED = ("ctrl", "tyre", "types", "scenario")  # validated by their own classes

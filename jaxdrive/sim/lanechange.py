@@ -1,13 +1,14 @@
-"""Lane changes of the IDM / MOBIL TVs (docs/model.md §9), decided per vehicle at every block (block_period):
+"""Lane changes of the IDM / MOBIL TVs (docs/model.md §9), decided per vehicle every mobil_period
+(SimConfig; sim.rollout.blocks):
 
 - keep-right MOBIL (kernels.idm.mobil_keep_right, Kesting, Treiber & Helbing 2007, European rules: a bias to the
   right lane, no overtaking on the right above V_CRIT) over the lanes left and right of the vehicle;
 - MOBIL's safety criterion held for the whole manoeuvre (kernels.idm.gap_safe over the path's duration at
   constant speeds), for the new follower and for the vehicle behind its new leader;
-- a wish (the same side chosen at every block) held PERSIST_LEFT / PERSIST_RIGHT before the change starts (SUMO
+- a wish (the same side chosen at every decision) held PERSIST_LEFT / PERSIST_RIGHT before the change starts (SUMO
   LC2013's hysteresis), and a rest of LC_REST after a lane change before the next decision;
 - one claim per gap: of two vehicles starting into the same lane within CLAIM_HEADWAY of each other in the same
-  block, the lower slot goes first (the other decides again at the next block);
+  decision, the lower slot goes first (the other decides again at the next);
 - abort: while its body centre is still in the origin lane, a lane change whose new follower would have to
   brake harder than ABORT_FACTOR x b_safe returns to the origin lane centre on a fresh path from where it is:
   the path table scaled to the offset left (SimState.lc_scale), so the reference heading steps to 0, not to the
@@ -154,9 +155,10 @@ def keep_right_cap(a_cmd, vx, s, left, len_pair_left, params: SimParams):
     return idm.keep_right_accel(a_cmd, a_left, vx, val(vx), gap)
 
 
-def mobil_step(state: SimState, params: SimParams, road: rd.Road, block_period=0.1, sd=None) -> SimState:
-    """Start of a block: IDM / MOBIL slots not changing lane decide (mobil_choice, one claim per gap); those
-    changing abort when their new follower's gap closes. The event vehicle and the HV are left alone.
+def mobil_step(state: SimState, params: SimParams, road: rd.Road, period=0.2, sd=None) -> SimState:
+    """A decision at the start of a block, ``period`` (SimConfig.mobil_period) after the last: IDM / MOBIL
+    slots not changing lane decide (mobil_choice, one claim per gap); those changing abort when their new
+    follower's gap closes. The event vehicle and the HV are left alone.
     ``sd``: the (s, d) projection of state.x when the caller has it (one projection in the program)."""
     params = with_type_speeds(params, state.vtype)
     scn = params.scenario
@@ -171,7 +173,7 @@ def mobil_step(state: SimState, params: SimParams, road: rd.Road, block_period=0
     mine = (scn.model != CELL) & state.valid & ~is_ev
     changing = state.target != state.lane
     drivers = scn.driver
-    k_new = jax.vmap(lambda i: tv_path_index(i, v[i], params))(idx)  # each slot's path, once a block
+    k_new = jax.vmap(lambda i: tv_path_index(i, v[i], params))(idx)  # each slot's path, once a decision
     horizon = manoeuvre_time(idx, v, params, k_new)
 
     def choice(i):  # the action, the keep-right rate (the right lane's leader: clipped, read only when RIGHT is
@@ -193,8 +195,8 @@ def mobil_step(state: SimState, params: SimParams, road: rd.Road, block_period=0
     wish = jnp.where(free & (act == RIGHT), 1.0, jnp.where(free & (act == LEFT), -1.0, 0.0))
     # seconds the same wish has held, signed: + right, - left
     same = (wish != 0.0) & (jnp.sign(state.lc_wish) == wish)
-    lc_wish = jnp.where(same, state.lc_wish, 0.0) + wish * block_period * jnp.where(wish > 0, rate, 1.0)
-    held = jnp.abs(lc_wish) >= jnp.where(act == RIGHT, PERSIST_RIGHT, PERSIST_LEFT) - 0.5 * block_period
+    lc_wish = jnp.where(same, state.lc_wish, 0.0) + wish * period * jnp.where(wish > 0, rate, 1.0)
+    held = jnp.abs(lc_wish) >= jnp.where(act == RIGHT, PERSIST_RIGHT, PERSIST_LEFT) - 0.5 * period
     want = free & lc & held
     tgt = state.lane + jnp.where(act == LEFT, -1, jnp.where(act == RIGHT, 1, 0))
     near = jnp.abs(s[:, None] - s[None, :]) < 0.5 * (length[:, None] + length[None, :]) + CLAIM_HEADWAY * jnp.maximum(

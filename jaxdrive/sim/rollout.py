@@ -31,16 +31,18 @@ def _frenet(x, road):
     return rd.global_to_frenet(road, x[:, veh.X], x[:, veh.Y])
 
 
-def block(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig):
-    """One block: (scenario event,) leaders, steps_per_block physics steps, then lane-change closing,
-    collisions and metrics."""
+def block(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, lane_changes=True):
+    """One block: (scenario event, IDM / MOBIL lane changes where ``lane_changes``: a bool, traced or not,
+    unbatched,) leaders, steps_per_block physics steps, then lane-change closing, collisions and metrics."""
     # barriers (same bits): XLA:CPU would otherwise fuse the event's placement into every consumer of the state,
     # the lane-change decisions into every (i, j) pair of the leader search and the physics step (and the
     # projection) into each of its three to four consumer loops
     if state.event is not None:
         state = batching.materialize(events.event_step(state, params, road))
         sd = jax.lax.optimization_barrier(_frenet(state.x, road)[:2])  # one projection: MOBIL, leaders, physics
-        state = mobil_step(state, params, road, cfg.block_period, sd)  # IDM / MOBIL lane changes (keep-right, abort)
+        # IDM / MOBIL lane changes (keep-right, abort) every mobil_period
+        mobil = lambda st: mobil_step(st, params, road, cfg.mobil_period, sd)
+        state = mobil(state) if lane_changes is True else jax.lax.cond(lane_changes, mobil, lambda st: st, state)
         state = state._replace(wreck=state.wreck & ~state.valid)  # a slot re-placed by the event is no wreck
         state = jax.lax.optimization_barrier(state)
     else:
@@ -78,8 +80,11 @@ def period(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimCo
 
 
 def blocks(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig):
-    """The blocks_per_decision blocks that follow a decision instant. Returns (state, records|None)."""
-    return jax.lax.scan(lambda st, _: block(st, params, road, cfg), state, None, length=cfg.blocks_per_decision)
+    """The blocks_per_decision blocks that follow a decision instant, lane changes decided in every
+    blocks_per_mobil-th from the first. Returns (state, records|None)."""
+    k = cfg.blocks_per_mobil
+    return jax.lax.scan(lambda st, j: block(st, params, road, cfg, True if k == 1 else j % k == 0), state,
+                        jnp.arange(cfg.blocks_per_decision))
 
 
 def step_with_action(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimConfig, action):
