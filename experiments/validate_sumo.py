@@ -6,10 +6,11 @@ count (SimParams.keep_tvs: a TV that leaves the HV's +-despawn window is replace
 initial density is set so that the window holds the requested one, and the density reported is the one measured
 in the HV's +-140 m window after a warm-up. SUMO: a 5-lane ring of that density, the same IDM parameters,
 vehicle types (lengths, top speeds, mix) and +-10 % desired-speed spread, LC2013 lane changing (SUMO's
-default, keep-right included), warmed up before the measurement. Needs the optional extra ``peers``; without
-SUMO only the jaxdrive rows are written and the SUMO rows say why.
+default, keep-right included), warmed up before the measurement; ``--sumo-seeds`` rings pooled. Each side's
+lane-change rate carries its standard error (``lane_changes_per_km_stderr``: over scenes, over rings). Needs
+the optional extra ``peers``; without SUMO only the jaxdrive rows are written and the SUMO rows say why.
 
-    python experiments/validate_sumo.py --json
+    python experiments/validate_sumo.py --json [--scenes 32] [--seconds 60] [--sumo-seeds 8]
 """
 
 from __future__ import annotations
@@ -93,8 +94,10 @@ def jax_rows(density, scenes, seconds, dt):
     on = (sig[:, 1:, 1:] != 0) & (sig[:, :-1, 1:] == 0) & tv[:, 1:]
     speed = float((v[:, :, 1:] * near).sum() / near.sum())
     right = float((on & (sig[:, 1:, 1:] < 0)).sum() / max(on.sum(), 1))
+    per_scene = on.sum(axis=(1, 2)) / np.maximum((v[:, :, 1:] * tv).sum(axis=(1, 2)) * 0.1 / 1000.0, 1e-9)
     return dict(impl="jax", density=float(dens), lane_changes_per_km=float(on.sum() / km), mean_speed=speed,
-                flow=float(dens * speed * 3.6), keep_right_share=right,
+                flow=float(dens * speed * 3.6), keep_right_share=right, scenes=scenes,
+                lane_changes_per_km_stderr=float(np.std(per_scene, ddof=1) / np.sqrt(scenes)) if scenes > 1 else None,
                 vehicle_km=km, collisions=int(summ["aggregate"]["collisions"]), initial_density=init,
                 **parts)
 
@@ -206,6 +209,25 @@ def sumo_row(density, seconds, warmup, dt, circumference=2000.0, n_lanes=5, seed
                 collisions=int(collisions), wall_s=time.perf_counter() - t0)
 
 
+def sumo_pooled(density, seconds, warmup, dt, seeds):
+    """SUMO's validation row over ``seeds`` rings (seeds 1..K: placements, speed factors, LC2013's draws), pooled:
+    lane changes over all vehicle-km, mean speed and density averaged; ``lane_changes_per_km_stderr`` the
+    standard error of the per-ring rate (one ring of ~100 vehicles carries ~100-250 changes, and rings differ
+    by more than their counting noise)."""
+    rows = [sumo_row(density, seconds, warmup, dt, seed=k) for k in range(1, seeds + 1)]
+    km = sum(r["vehicle_km"] for r in rows)
+    changes = sum(r["lane_changes_per_km"] * r["vehicle_km"] for r in rows)
+    right = sum(r["keep_right_share"] * r["lane_changes_per_km"] * r["vehicle_km"] for r in rows)
+    dens = float(np.mean([r["density"] for r in rows]))
+    speed = float(np.mean([r["mean_speed"] for r in rows]))
+    per = [r["lane_changes_per_km"] for r in rows]
+    return dict(impl="sumo", density=dens, lane_changes_per_km=changes / km, mean_speed=speed,
+                flow=dens * speed * 3.6, keep_right_share=right / max(changes, 1e-9), seeds=seeds,
+                lane_changes_per_km_stderr=float(np.std(per, ddof=1) / np.sqrt(seeds)) if seeds > 1 else None,
+                lane_changes_per_km_by_seed=per, vehicle_km=km, collisions=sum(r["collisions"] for r in rows),
+                wall_s=sum(r["wall_s"] for r in rows))
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--densities", default="8,14,20", help="densities to compare [veh/km/lane], comma list")
@@ -213,10 +235,13 @@ def main(argv=None):
     ap.add_argument("--seconds", type=flag_int(30, 3600), default=60,
                     help="simulated seconds per scene (the first 20 left out) / SUMO measurement (30-3600)")
     ap.add_argument("--dt", type=float, default=0.1, help="step of both simulators [s] (0.05 or 0.1)")
+    ap.add_argument("--sumo-seeds", type=flag_int(1, 64), default=8,
+                    help="SUMO rings per density, pooled (1-64; default 8)")
     ap.add_argument("--json", action="store_true", help="one JSON line on stdout")
     a = ap.parse_args(argv)
     try:
         check_int("--scenes", a.scenes, 1, 4096), check_int("--seconds", a.seconds, 30, 3600)
+        check_int("--sumo-seeds", a.sumo_seeds, 1, 64)
     except ParameterError as e:
         ap.error(str(e))
     if a.dt not in (0.05, 0.1):
@@ -238,7 +263,7 @@ def main(argv=None):
             rows.append(dict(impl="sumo", density=x, skipped="eclipse-sumo not installed (pip install .[peers])"))
             continue
         print(f"SUMO at density {j['density']:.2f} ...", file=sys.stderr)
-        s = sumo_row(j["density"], max(a.seconds, 120), 120.0, a.dt)
+        s = sumo_pooled(j["density"], max(a.seconds, 120), 120.0, a.dt, a.sumo_seeds)
         rows.append(s)
         compare.append({k: (j[k] - s[k]) / s[k] for k in GOALS} | {"density": s["density"]})
     met = {k: all(abs(c[k]) <= g for c in compare) for k, g in GOALS.items()} if compare else None
