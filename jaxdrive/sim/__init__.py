@@ -13,7 +13,7 @@ A package of small modules, each composing the kernels:
 - ``metrics``: collisions (kernels.geometry SAT), gaps, TTC, onsets; ``summarize``
 - ``rollout``: lax.scan over blocks and decisions, ``step_with_action``, batching, chunking, sharding
 - ``events``: the traced per-scene scenario hooks (friction, IDM + MOBIL TVs, adversarial events, EventLog)
-- ``lanechange``: the IDM TVs' keep-right MOBIL lane changes at every block (safe over the manoeuvre, abort)
+- ``lanechange``: the IDM TVs' keep-right MOBIL lane changes every mobil_period (safe over the manoeuvre, abort)
 - ``scenario``: scenes run under their scenario values (``compiled_scenarios``), ``summarize_events``
 - ``policy``: the exact overtaking Q (``overtaking_q``) and Q-table checks (``check_q``, ``load_q``)
 

@@ -184,7 +184,7 @@ def decide(state: SimState, key, params: SimParams, road: rd.Road, q, cfg: SimCo
         w = jnp.where(params.tv_random > 0.5, w, jnp.eye(traffic.N_ACTIONS)[MAINTAIN])
         a_tv = jnp.argmax(g_act + jnp.log(jnp.maximum(w, 1e-30)))  # jax.random.categorical's Gumbel-max draw
         a_tv = jnp.where(safe[a_tv], a_tv, MAINTAIN)
-        if params.scenario is not None:  # IDM + MOBIL TVs change lanes at every block (sim.lanechange)
+        if params.scenario is not None:  # IDM + MOBIL TVs change lanes every mobil_period (sim.lanechange)
             a_tv = jnp.where(params.scenario.model[i] == events.CELL, a_tv, MAINTAIN)
         a_raw = jnp.where(i == HV, a_hv, a_tv)
         ok = safe[a_raw] & (a_raw >= 0) & (a_raw < traffic.N_ACTIONS)  # an invalid action counts as unsafe
