@@ -131,32 +131,50 @@ def _program(m, piece, scenes, seconds, dt):
         exe, cw, cc, split = _timed_compile(f.jitted, *args)
         m["sim.scenario"].compiled_scenarios.cache_clear()
         return (lambda: exe(*args)), cw, cc, split, n_veh
+    keys, scs, values, params_of, road, st = block_inputs(m, cfg, args, warm=0)
+    one = lambda key, st, scene, vals: m["sim.rollout"].block(st, params_of(key, scene, vals), road, cfg)[0]
+    exe, cw, cc, split = _timed_compile(jax.jit(jax.vmap(one), **m["sim.rollout"].xla_options.jit_kwargs(
+        m["sim.rollout"].xla_options.SIMULATOR)), keys, st, scs, values)
+    for _ in range(WARM_BLOCKS):
+        st = exe(keys, st, scs, values)
+    cost = {**cost_per(exe, scenes * n_veh), **split}
+    return (lambda: exe(keys, st, scs, values)), cw, cc, cost, n_veh
+
+
+def cost_per(exe, n):
+    """XLA's cost analysis of a compiled program per ``n`` units: flops and bytes accessed."""
+    ca = exe.cost_analysis()
+    ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+    return {"flops_per_vehicle_block": float(ca.get("flops", 0.0)) / n,
+            "bytes_per_vehicle_block": float(ca.get("bytes accessed", 0.0)) / n}
+
+
+def block_inputs(m, cfg, args, warm=WARM_BLOCKS):
+    """(keys, scenes, values, params_of, road, state) of a scenario block: ``params_of(key, scene, values)`` one
+    scene's SimParams with its scenario drawn (as sim.scenario; ``params_of.draw`` and ``params_of.apply`` its
+    two halves), ``state`` the vmapped scenes' SimState ``warm`` blocks into the run (lane changes under way)."""
     ev, st_mod, ro = m["sim.events"], m["sim.state"], m["sim.rollout"]
     keys, scs, values, params, road, _ = args
+    draw = lambda key, scene, vals: (ev.scenario_params(key, vals, scene.s.shape[0]),
+                                     (jnp.sum(scene.valid) - 1).astype(jnp.float32))
+    apply = lambda scn_keep: ev.with_scenario(params, scn_keep[0]).replace(keep_tvs=scn_keep[1])
 
     def params_of(key, scene, vals):
-        p = ev.with_scenario(params, ev.scenario_params(key, vals, scene.s.shape[0]))
-        return p.replace(keep_tvs=(jnp.sum(scene.valid) - 1).astype(jnp.float32))
+        return apply(draw(key, scene, vals))
+
+    params_of.draw, params_of.apply = draw, apply
 
     def init(key, scene, vals):
         st = st_mod.init_state(scene, params_of(key, scene, vals), road)
         n = scene.s.shape[0]
         return st._replace(event=ev.event_log0(), lc_wish=jnp.zeros(n, jnp.float32), lc_scale=jnp.ones(n, jnp.float32))
 
-    def one(key, st, scene, vals):
-        return ro.block(st, params_of(key, scene, vals), road, cfg)[0]
-
     st = jax.jit(jax.vmap(init))(keys, scs, values)
-    exe, cw, cc, split = _timed_compile(jax.jit(jax.vmap(one), **m["sim.rollout"].xla_options.jit_kwargs(
-        m["sim.rollout"].xla_options.SIMULATOR)), keys, st, scs, values)
-    for _ in range(WARM_BLOCKS):
-        st = exe(keys, st, scs, values)
-    ca = exe.cost_analysis()
-    ca = ca[0] if isinstance(ca, (list, tuple)) else ca
-    per = scenes * n_veh
-    cost = {"flops_per_vehicle_block": float(ca.get("flops", 0.0)) / per,
-            "bytes_per_vehicle_block": float(ca.get("bytes accessed", 0.0)) / per, **split}
-    return (lambda: exe(keys, st, scs, values)), cw, cc, cost, n_veh
+    if warm:
+        step = jax.jit(jax.vmap(lambda key, st, scene, vals: ro.block(st, params_of(key, scene, vals), road, cfg)[0]))
+        for _ in range(warm):
+            st = step(keys, st, scs, values)
+    return keys, scs, values, params_of, road, st
 
 
 def main(argv=None):
