@@ -48,7 +48,7 @@ def ceilings(repeats):
     for name, n in TRIAD_N.items():
         k = max(1, (1 << 25) // n)  # small arrays: k triads in one call on the same arrays (a = 0.5 a + 3 c)
         b, c = jnp.ones(n, jnp.float32), jnp.full(n, 2.0, jnp.float32)
-        triad = jax.jit(lambda b, c: jax.lax.fori_loop(0, k, lambda i, a: 0.5 * a + 3.0 * c, b))
+        triad = jax.jit(lambda b, c, k=k: jax.lax.fori_loop(0, k, lambda i, a: 0.5 * a + 3.0 * c, b))
         bw[name] = 3.0 * 4.0 * n * k / _best(triad, b, c, repeats=repeats)
     return flops, bw
 
@@ -164,8 +164,9 @@ def _plot(rows, peak, bws, path):
         ax.loglog(xs, [min(peak, bws[name] * x) for x in xs], style, lw=2 if name == "cache" else 1,
                   label=f"roof: float32 GEMM {peak:.2g} flop/s, {name} triad {bws[name]:.2g} B/s")
     for r in pts:
-        ax.loglog(r["intensity_flops_per_byte"], r["flops_per_s"], "o" if r["piece"] != "block" else "*",
-                  ms=8 if r["piece"] != "block" else 14, label=f"{r['piece']}: {r['roof_fraction']:.1%} of the cache roof")
+        big = r["piece"] == "block"
+        ax.loglog(r["intensity_flops_per_byte"], r["flops_per_s"], "*" if big else "o", ms=14 if big else 8,
+                  label=f"{r['piece']}: {r['roof_fraction']:.1%} of the cache roof")
     ax.set_xlabel("arithmetic intensity [flop / byte] (XLA cost analysis)")
     ax.set_ylabel("achieved [flop / s] (wall clock, all cores)")
     ax.set_title(f"kinematic highway-idm block, {pts[0]['n']} vehicle slots, XLA:CPU")
