@@ -249,8 +249,8 @@ def test_abort_returns_on_a_fresh_path_from_where_it_is():
 def test_tv_lane_changes_start_and_abort_only_at_the_mobil_period():
     # SimConfig.mobil_period (0.2 s at blocks of 0.1 s): a TV's lane change starts (signal 0 -> +-1) or aborts
     # (signal flips) only in the first block of a period, record k (block k of the run, from 0) with k even
-    spec = runs.run_spec(scenario="highway-idm", scenes=24, seconds=14, mode="kinematic", dt=0.1, n_vehicles=12)
-    assert sim.SimConfig(n_vehicles=12, mode="kinematic", dt=0.1).blocks_per_mobil == 2
+    spec = runs.run_spec(scenario="highway-idm", scenes=32, seconds=10, mode="kinematic", dt=0.1, n_vehicles=8)
+    assert sim.SimConfig(n_vehicles=8, mode="kinematic", dt=0.1).blocks_per_mobil == 2
     _, rec, _ = runs.simulate(spec, record=True)
     sig, valid = np.asarray(rec.signal)[:, :, 1:], np.asarray(rec.valid)[:, :, 1:]  # the TVs
     onset = valid[:, 1:] & valid[:, :-1] & (sig[:, 1:] != sig[:, :-1]) & (sig[:, 1:] != 0)
