@@ -13,7 +13,7 @@ from jaxdrive.kernels import idm
 from jaxdrive.kernels.traffic import LEFT, MAINTAIN, RIGHT
 
 from jaxdrive import road as rd
-from jaxdrive import sim
+from jaxdrive import scenarios, sim
 from jaxdrive.scenarios import runs
 from jaxdrive.sim import events, lanechange
 
@@ -248,14 +248,27 @@ def test_abort_returns_on_a_fresh_path_from_where_it_is():
 
 def test_tv_lane_changes_start_and_abort_only_at_the_mobil_period():
     # SimConfig.mobil_period (0.2 s at blocks of 0.1 s): a TV's lane change starts (signal 0 -> +-1) or aborts
-    # (signal flips) only in the first block of a period, record k (block k of the run, from 0) with k even
-    spec = runs.run_spec(scenario="highway-idm", scenes=32, seconds=10, mode="kinematic", dt=0.1, n_vehicles=8)
-    assert sim.SimConfig(n_vehicles=8, mode="kinematic", dt=0.1).blocks_per_mobil == 2
-    _, rec, _ = runs.simulate(spec, record=True)
-    sig, valid = np.asarray(rec.signal)[:, :, 1:], np.asarray(rec.valid)[:, :, 1:]  # the TVs
+    # (signal flips) only in the first block of a period, block k of the run (from 0) with k even; 10 s of
+    # sim.blocks (the decision instants left out: no spawns, the HV keeps its lane) on 32 highway-idm scenes
+    n, nv = 32, 8
+    dist = scenarios.preset("highway-idm").with_vehicles(nv)
+    sc = scenarios.get(dist.road, n_vehicles=nv)
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(n))
+    scenes, vals = scenarios.dist_batch(dist, keys, np.arange(n), 0, sc)
+    cfg = sim.SimConfig(n_vehicles=nv, mode="kinematic", dt=0.1, brakes="both", record=True)
+    assert cfg.blocks_per_mobil == 2
+
+    def one(key, scene, v):
+        p = events.with_scenario(sc.params, events.scenario_params(key, v, nv))
+        st = sim.init_state(scene, p, sc.road)._replace(event=events.event_log0(), lc_wish=jnp.zeros(nv),
+                                                         lc_scale=jnp.ones(nv))
+        return jax.lax.scan(lambda st, _: sim.blocks(st, p, sc.road, cfg), st, None, length=10)[1]
+
+    rec = jax.jit(jax.vmap(one))(keys, scenes, vals)
+    sig, valid = (np.asarray(a).reshape(n, -1, nv)[:, :, 1:] for a in (rec.signal, rec.valid))  # the TVs
     onset = valid[:, 1:] & valid[:, :-1] & (sig[:, 1:] != sig[:, :-1]) & (sig[:, 1:] != 0)
     k = np.nonzero(onset)[1] + 1
-    assert k.size >= 10, k.size  # TVs do change lanes: the check can see a decision at an odd block
+    assert k.size >= 10, k.size  # TVs do change lanes (with decisions every block: 60 of 66 at odd blocks)
     assert np.all(k % 2 == 0), np.unique(k % 2, return_counts=True)
 
 
