@@ -17,7 +17,6 @@ import argparse
 import importlib
 import os
 import sys
-import time
 
 import harness as benchmark
 import jax
@@ -28,39 +27,29 @@ GEMM_N = 2048  # matrix size of the compute ceiling
 TRIAD_N = {"memory": 1 << 25, "cache": 1 << 17}  # float32 elements per triad array: 128 MiB (DRAM), 512 KiB (cache)
 
 
-def _best(f, *args, repeats):
-    jax.block_until_ready(f(*args))
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(*args))
-        best = min(best, time.perf_counter() - t0)
-    return best
-
-
 def ceilings(repeats):
     """(flop/s of a float32 GEMM, {"memory" | "cache": bytes/s of a triad}) on this machine's XLA:CPU device; the
     cache triad's arrays (1.5 MiB in all) stay in the caches, as a block's per-fusion operands mostly do."""
     a = jax.random.normal(jax.random.key(0), (GEMM_N, GEMM_N), jnp.float32)
     gemm = jax.jit(lambda x: x @ x)
-    flops = 2.0 * GEMM_N**3 / _best(gemm, a, repeats=repeats)
+    flops = 2.0 * GEMM_N**3 / benchmark.time_call(gemm, a, repeats=repeats)
     bw = {}
     for name, n in TRIAD_N.items():
         k = max(1, (1 << 25) // n)  # small arrays: k triads in one call on the same arrays (a = 0.5 a + 3 c)
         b, c = jnp.ones(n, jnp.float32), jnp.full(n, 2.0, jnp.float32)
         triad = jax.jit(lambda b, c, k=k: jax.lax.fori_loop(0, k, lambda i, a: 0.5 * a + 3.0 * c, b))
-        bw[name] = 3.0 * 4.0 * n * k / _best(triad, b, c, repeats=repeats)
+        bw[name] = 3.0 * 4.0 * n * k / benchmark.time_call(triad, b, c, repeats=repeats)
     return flops, bw
 
 
-def pieces(m, cfg, keys, scs, values, params_of, road, st):
+def pieces(m, cfg, keys, scs, values, draw, apply, road, st):
     """{name: (jitted per-scene piece vmapped, its arguments)} of one block, in the block's order."""
     # the work tree's modules (traffic_ab.load imported the package; jaxdrive.sim's names shadow some modules)
     rd, geo, veh, dec, lc, met, phys = (importlib.import_module(f"jaxdrive.{n}") for n in (
         "road", "kernels.geometry", "kernels.vehicle", "sim.decide", "sim.lanechange", "sim.metrics", "sim.physics"))
     ev, ro, lane_sets = m["sim.events"], m["sim.rollout"], m["sim.state"].lane_sets
-    sp = jax.jit(jax.vmap(params_of.draw))(keys, scs, values)
-    P = params_of.apply
+    sp = jax.jit(jax.vmap(draw))(keys, scs, values)
+    P = apply
     frenet = lambda x: rd.global_to_frenet(road, x[:, veh.X], x[:, veh.Y])
     vm = lambda f: jax.jit(jax.vmap(f))
     out = {}
@@ -113,17 +102,17 @@ def main(argv=None):
     say = sys.stderr if a.json else sys.stdout
     m = traffic_ab.load()
     cfg, args, n_veh = traffic_ab.build(m, a.scenes, a.dt)
-    keys, scs, values, params_of, road, st = traffic_ab.block_inputs(m, cfg, args)
+    keys, scs, values, (draw, apply), road, st = traffic_ab.block_inputs(m, cfg, args)
     n = a.scenes * n_veh  # vehicle slots: one vehicle-block each per block
     peak, bws = ceilings(a.repeats)
     bw = bws["cache"]
     print(f"ceilings: {peak:.3g} flop/s (float32 GEMM), triad {bws['memory']:.3g} B/s (memory), "
           f"{bw:.3g} B/s (cache)", file=say)
     rows = []
-    for name, (f, fargs) in pieces(m, cfg, keys, scs, values, params_of, road, st).items():
+    for name, (f, fargs) in pieces(m, cfg, keys, scs, values, draw, apply, road, st).items():
         exe = f.lower(*fargs).compile()
         c = traffic_ab.cost_per(exe, n)
-        t = _best(exe, *fargs, repeats=a.repeats)
+        t = benchmark.time_call(exe, *fargs, repeats=a.repeats)
         fl, by = c["flops_per_vehicle_block"], c["bytes_per_vehicle_block"]
         ai = fl / max(by, 1e-12)
         rows.append(benchmark.result("jax", n, n / t, piece=name, seconds_per_call=t, flops_per_vehicle_block=fl,
@@ -136,12 +125,10 @@ def main(argv=None):
     roll = roll.program(args[2]) if hasattr(roll, "program") else roll
     exe = roll.jitted.lower(*args).compile()
     blocks = 10 * cfg.blocks_per_decision
-    c = traffic_ab.cost_per(exe, n * blocks)
-    t = _best(exe, *args, repeats=max(a.repeats // 3, 1))
-    fl, by = c["flops_per_vehicle_block"], c["bytes_per_vehicle_block"]
-    # XLA's cost analysis counts a loop body once: the rollout's flops per block are the body's over the blocks
+    t = benchmark.time_call(exe, *args, repeats=max(a.repeats // 3, 1))
+    # no cost row: XLA's cost analysis counts a loop body once, so it does not give the rollout's work per block
     rows.append(benchmark.result("jax", n, n * blocks / t, piece="rollout (10 s, decisions included)",
-                                 seconds_per_call=t, cost_counts_loop_bodies_once=True))
+                                 seconds_per_call=t))
     if a.plot:
         _plot(rows, peak, bws, a.plot)
     benchmark.emit("vehicle-blocks", rows, a.json, preset=traffic_ab.PRESET, scenes=a.scenes, dt=a.dt,

@@ -131,8 +131,8 @@ def _program(m, piece, scenes, seconds, dt):
         exe, cw, cc, split = _timed_compile(f.jitted, *args)
         m["sim.scenario"].compiled_scenarios.cache_clear()
         return (lambda: exe(*args)), cw, cc, split, n_veh
-    keys, scs, values, params_of, road, st = block_inputs(m, cfg, args, warm=0)
-    one = lambda key, st, scene, vals: m["sim.rollout"].block(st, params_of(key, scene, vals), road, cfg)[0]
+    keys, scs, values, (draw, apply), road, st = block_inputs(m, cfg, args, warm=0)
+    one = lambda key, st, scene, vals: m["sim.rollout"].block(st, apply(draw(key, scene, vals)), road, cfg)[0]
     exe, cw, cc, split = _timed_compile(jax.jit(jax.vmap(one), **m["sim.rollout"].xla_options.jit_kwargs(
         m["sim.rollout"].xla_options.SIMULATOR)), keys, st, scs, values)
     for _ in range(WARM_BLOCKS):
@@ -150,9 +150,9 @@ def cost_per(exe, n):
 
 
 def block_inputs(m, cfg, args, warm=WARM_BLOCKS):
-    """(keys, scenes, values, params_of, road, state) of a scenario block: ``params_of(key, scene, values)`` one
-    scene's SimParams with its scenario drawn (as sim.scenario; ``params_of.draw`` and ``params_of.apply`` its
-    two halves), ``state`` the vmapped scenes' SimState ``warm`` blocks into the run (lane changes under way)."""
+    """(keys, scenes, values, (draw, apply), road, state) of a scenario block: ``apply(draw(key, scene, values))``
+    one scene's SimParams with its scenario drawn (as sim.scenario), ``state`` the vmapped scenes' SimState
+    ``warm`` blocks into the run (lane changes under way)."""
     ev, st_mod, ro = m["sim.events"], m["sim.state"], m["sim.rollout"]
     keys, scs, values, params, road, _ = args
     draw = lambda key, scene, vals: (ev.scenario_params(key, vals, scene.s.shape[0]),
@@ -161,8 +161,6 @@ def block_inputs(m, cfg, args, warm=WARM_BLOCKS):
 
     def params_of(key, scene, vals):
         return apply(draw(key, scene, vals))
-
-    params_of.draw, params_of.apply = draw, apply
 
     def init(key, scene, vals):
         st = st_mod.init_state(scene, params_of(key, scene, vals), road)
@@ -174,7 +172,7 @@ def block_inputs(m, cfg, args, warm=WARM_BLOCKS):
         step = jax.jit(jax.vmap(lambda key, st, scene, vals: ro.block(st, params_of(key, scene, vals), road, cfg)[0]))
         for _ in range(warm):
             st = step(keys, st, scs, values)
-    return keys, scs, values, params_of, road, st
+    return keys, scs, values, (draw, apply), road, st
 
 
 def main(argv=None):
