@@ -6,11 +6,13 @@ STAMP := $(VENV)/.installed
 
 .PHONY: venv test test-all lint demo bench clean
 
+# --no-compile: pip would byte-compile every installed module (24 of its 44 s here); Python compiles the ones
+# a run imports, once, on first import
 $(STAMP): pyproject.toml
 	@command -v $(PY) >/dev/null 2>&1 || { echo "python3.11 not found; set PY=/path/to/python3.11"; exit 1; }
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e '.[test]'
+	$(BIN)/python -m pip install -q --no-compile -e '.[test]'
 	touch $(STAMP)
 
 venv: $(STAMP)
