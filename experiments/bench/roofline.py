@@ -43,42 +43,31 @@ def ceilings(repeats):
 
 
 def pieces(m, cfg, keys, scs, values, draw, apply, road, st):
-    """{name: (jitted per-scene piece vmapped, its arguments)} of one block, in the block's order."""
-    # the work tree's modules (traffic_ab.load imported the package; jaxdrive.sim's names shadow some modules)
-    rd, geo, veh, dec, lc, met, phys = (importlib.import_module(f"jaxdrive.{n}") for n in (
-        "road", "kernels.geometry", "kernels.vehicle", "sim.decide", "sim.lanechange", "sim.metrics", "sim.physics"))
-    ev, ro, lane_sets = m["sim.events"], m["sim.rollout"], m["sim.state"].lane_sets
+    """{name: (jitted per-scene piece vmapped, its arguments)} of one block: sim.rollout.block's stages in its
+    order, each fed by the ones before it."""
+    ev, ro = m["sim.events"], m["sim.rollout"]
+    phys, dec = (importlib.import_module(f"jaxdrive.sim.{n}") for n in ("physics", "decide"))
     sp = jax.jit(jax.vmap(draw))(keys, scs, values)
     P = apply
-    frenet = lambda x: rd.global_to_frenet(road, x[:, veh.X], x[:, veh.Y])
     vm = lambda f: jax.jit(jax.vmap(f))
     out = {}
-    out["event"] = (vm(lambda st, sp: ev.event_step(st, P(sp), road)), (st, sp))
-    st1 = out["event"][0](*out["event"][1])
-    out["projection"] = (vm(lambda x: frenet(x)[:2]), (st1.x,))
-    sd = out["projection"][0](st1.x)
-    out["lane changes (MOBIL)"] = (vm(lambda st, sp, sd: lc.mobil_step(st, P(sp), road, cfg.mobil_period, sd)),
-                                   (st1, sp, sd))
-    st2 = out["lane changes (MOBIL)"][0](*out["lane changes (MOBIL)"][1])
-    lanes = vm(lambda st, d: lane_sets(st.lane, st.target, rd.lane_of(road, d)))(st2, sd[1])
-    out["leaders"] = (vm(geo.leaders), (sd[0], lanes, st2.valid))
-    st2 = st2._replace(leader=out["leaders"][0](sd[0], lanes, st2.valid))
-    out["physics"] = (vm(lambda st, sp, sd: phys.physics(st, P(sp), road, cfg, st.leader, cfg.steps_per_block, sd)),
-                      (st2, sp, sd))
-    x, acc = out["physics"][0](*out["physics"][1])
+
+    def piece(name, f, *args):
+        out[name] = (vm(f), args)
+        return out[name][0](*args)
+
+    st1 = piece("event", lambda st, sp: ev.event_step(st, P(sp), road), st, sp)
+    sd = piece("projection", lambda x: ro.frenet(x, road)[:2], st1.x)
+    st2 = piece("lane changes (MOBIL)", lambda st, sp, sd: ro.lane_change_step(st, P(sp), road, cfg, sd), st1, sp, sd)
+    st2 = st2._replace(leader=piece("leaders", lambda st, sd: ro.leaders_of(st, road, sd), st2, sd))
+    x, acc = piece("physics", lambda st, sp, sd: phys.physics(st, P(sp), road, cfg, st.leader, cfg.steps_per_block,
+                                                               sd), st2, sp, sd)
     st3 = st2._replace(x=x, acc=acc, t=st2.t + cfg.block_period)
-    s, d, th = vm(frenet)(x)
-    out["lane-change closing"] = (vm(lambda st, sp, s, d, th: dec.close_lane_changes(st, P(sp), road, s, d, th)),
-                                  (st3, sp, s, d, th))
-    lane, target, _, changing, timeout = out["lane-change closing"][0](*out["lane-change closing"][1])
-
-    def measure(st, sp, s, d, changing, lane, target, timeout):
-        p = P(sp)
-        ty = p.types.of(st.vtype)
-        return met.measure(st, p, road, s, d, ty.length, ty.width, changing, lane, target, timeout,
-                           cfg.block_period)
-
-    out["measures (collisions, metrics)"] = (vm(measure), (st3, sp, s, d, changing, lane, target, timeout))
+    sdt = vm(lambda x: ro.frenet(x, road))(x)
+    closed = piece("lane-change closing", lambda st, sp, sdt: dec.close_lane_changes(st, P(sp), road, *sdt),
+                   st3, sp, sdt)
+    piece("measures (collisions, metrics)", lambda st, sp, sdt, c: ro.finish(st, P(sp), road, cfg, sdt, c),
+          st3, sp, sdt, closed)
     out["block"] = (vm(lambda st, sp: ro.block(st, P(sp), road, cfg)[0]), (st, sp))
     return out
 

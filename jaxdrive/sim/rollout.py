@@ -27,8 +27,39 @@ from jaxdrive.sim.state import Record, Scene, SimState, init_state, lane_sets
 CHUNK = 512  # scenes per vmapped chunk in batched runs (cache-sized working set; ~10% faster at 4096 on CPU)
 
 
-def _frenet(x, road):
+def frenet(x, road):
+    """(s, d, theta) of the slots' poses x [N, 7] on the road."""
     return rd.global_to_frenet(road, x[:, veh.X], x[:, veh.Y])
+
+
+# The stages of a block, in its order (block composes them; experiments/bench/roofline.py times each alone):
+# events.event_step, frenet, lane_change_step, leaders_of, physics, frenet, close_lane_changes, finish.
+
+def lane_change_step(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, sd, lane_changes=True):
+    """IDM / MOBIL lane changes (keep-right, abort) where ``lane_changes`` (a bool, traced or not, unbatched),
+    from the block start's (s, d) ``sd``; a slot the event re-placed is no wreck."""
+    mobil = lambda st: mobil_step(st, params, road, cfg.mobil_period, sd)
+    state = mobil(state) if lane_changes is True else jax.lax.cond(lane_changes, mobil, lambda st: st, state)
+    return state._replace(wreck=state.wreck & ~state.valid)
+
+
+def leaders_of(state: SimState, road: rd.Road, sd):
+    """Each slot's leader (geometry.leaders) in its lane and target lane, from (s, d) ``sd``."""
+    s, d = sd
+    return geometry.leaders(s, lane_sets(state.lane, state.target, rd.lane_of(road, d)), state.valid)
+
+
+def finish(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, sdt, closed):
+    """The block's end after physics: lane-change end times, collisions and metrics (metrics.measure) from the
+    new (s, d, theta) ``sdt`` and close_lane_changes' ``closed``, then the slots' lanes, manoeuvres, timers."""
+    s, d, _ = sdt
+    lane, target, maneuver, changing, timeout = closed
+    ty = params.types.of(state.vtype)
+    state = state._replace(lc_end_t=jnp.where(changing & (lane == target), state.t, state.lc_end_t))
+    state = measure(state, params, road, s, d, ty.length, ty.width, changing, lane, target, timeout,
+                    cfg.block_period)
+    return state._replace(lane=lane, target=target, maneuver=maneuver,
+                          timer=jnp.maximum(state.timer - cfg.block_period, 0.0))
 
 
 def block(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, lane_changes=True):
@@ -39,30 +70,19 @@ def block(state: SimState, params: SimParams, road: rd.Road, cfg: SimConfig, lan
     # projection) into each of its three to four consumer loops
     if state.event is not None:
         state = batching.materialize(events.event_step(state, params, road))
-        sd = jax.lax.optimization_barrier(_frenet(state.x, road)[:2])  # one projection: MOBIL, leaders, physics
-        # IDM / MOBIL lane changes (keep-right, abort) every mobil_period
-        mobil = lambda st: mobil_step(st, params, road, cfg.mobil_period, sd)
-        state = mobil(state) if lane_changes is True else jax.lax.cond(lane_changes, mobil, lambda st: st, state)
-        state = state._replace(wreck=state.wreck & ~state.valid)  # a slot re-placed by the event is no wreck
-        state = jax.lax.optimization_barrier(state)
+        sd = jax.lax.optimization_barrier(frenet(state.x, road)[:2])  # one projection: MOBIL, leaders, physics
+        state = jax.lax.optimization_barrier(lane_change_step(state, params, road, cfg, sd, lane_changes))
     else:
-        sd = _frenet(state.x, road)[:2]
-    s, d = sd
-    leader = jax.lax.optimization_barrier(geometry.leaders(s, lane_sets(state.lane, state.target,
-                                                                      rd.lane_of(road, d)), state.valid))
+        sd = frenet(state.x, road)[:2]
+    leader = jax.lax.optimization_barrier(leaders_of(state, road, sd))
     state = state._replace(leader=leader)
     x, acc = jax.lax.optimization_barrier(physics(state, params, road, cfg, leader, cfg.steps_per_block, sd))
     state = state._replace(x=x, acc=acc, t=state.t + cfg.block_period)
-    s, d, th = jax.lax.optimization_barrier(_frenet(x, road))
-    ty = params.types.of(state.vtype)
-    lane, target, maneuver, changing, timeout = close_lane_changes(state, params, road, s, d, th)
-    state = state._replace(lc_end_t=jnp.where(changing & (lane == target), state.t, state.lc_end_t))
-    state = measure(state, params, road, s, d, ty.length, ty.width, changing, lane, target, timeout,
-                    cfg.block_period)
-    state = state._replace(lane=lane, target=target, maneuver=maneuver,
-                           timer=jnp.maximum(state.timer - cfg.block_period, 0.0))
+    sdt = jax.lax.optimization_barrier(frenet(x, road))
+    state = finish(state, params, road, cfg, sdt, close_lane_changes(state, params, road, *sdt))
     rec = None
     if cfg.record:
+        s, d, _ = sdt
         signal = jnp.sign(state.lane - state.target).astype(jnp.int32)  # +1 = towards lane 0 = left
         rec = Record(pose=x[:, [veh.X, veh.Y, veh.PSI]], s=s, d=d, v=x[:, veh.VX], valid=state.valid,
                      vtype=state.vtype, signal=signal, brake=state.acc < params.brake_light, hv_bits=state.hv_bits,
