@@ -183,9 +183,7 @@ def test_decisions_without_cell_tvs_compute_only_the_hvs_cells_with_the_same_bit
     def run(cfg):
         def one(key, scene, v):
             p = events.with_scenario(sc.params, events.scenario_params(key, v, scene.s.shape[0]))
-            st = sim.init_state(scene, p, sc.road)._replace(event=events.event_log0(),
-                                                             lc_wish=jnp.zeros(8, jnp.float32),
-                                                             lc_scale=jnp.ones(8, jnp.float32))
+            st = scen.scene_state(scene, p, sc.road)
             return jax.lax.scan(lambda st, k: (decide(st, k, p, sc.road, q, cfg),) * 2, st,
                                 jax.random.split(key, 3))[1]
         return jax.jit(jax.vmap(one))(keys, scenes, vals)

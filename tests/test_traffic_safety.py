@@ -15,7 +15,7 @@ from jaxdrive.kernels.traffic import LEFT, MAINTAIN, RIGHT
 from jaxdrive import road as rd
 from jaxdrive import scenarios, sim
 from jaxdrive.scenarios import runs
-from jaxdrive.sim import events, lanechange
+from jaxdrive.sim import events, lanechange, scenario
 
 N_LANES = 3
 FIELDS = ("v0", "T", "s0", "a", "b", "delta")
@@ -260,8 +260,7 @@ def test_tv_lane_changes_start_and_abort_only_at_the_mobil_period():
 
     def one(key, scene, v):
         p = events.with_scenario(sc.params, events.scenario_params(key, v, nv))
-        st = sim.init_state(scene, p, sc.road)._replace(event=events.event_log0(), lc_wish=jnp.zeros(nv),
-                                                         lc_scale=jnp.ones(nv))
+        st = scenario.scene_state(scene, p, sc.road)
         return jax.lax.scan(lambda st, _: sim.blocks(st, p, sc.road, cfg), st, None, length=10)[1]
 
     rec = jax.jit(jax.vmap(one))(keys, scenes, vals)

@@ -26,7 +26,7 @@ from jaxdrive.kernels import vehicle as veh
 from jaxdrive.kernels.batching import materialize
 from jaxdrive.kernels.reductions import argmin
 from jaxdrive.kernels.traffic import LEFT, MAINTAIN, RIGHT
-from jaxdrive.sim.config import SimParams
+from jaxdrive.sim.config import MOBIL_PERIOD, SimParams
 from jaxdrive.sim.events import CELL, HOLD, lane_neighbours, tv_path_index, with_type_speeds
 from jaxdrive.sim.state import SimState, lane_sets
 
@@ -155,7 +155,7 @@ def keep_right_cap(a_cmd, vx, s, left, len_pair_left, params: SimParams):
     return idm.keep_right_accel(a_cmd, a_left, vx, val(vx), gap)
 
 
-def mobil_step(state: SimState, params: SimParams, road: rd.Road, period=0.2, sd=None) -> SimState:
+def mobil_step(state: SimState, params: SimParams, road: rd.Road, period=MOBIL_PERIOD, sd=None) -> SimState:
     """A decision at the start of a block, ``period`` (SimConfig.mobil_period) after the last: IDM / MOBIL
     slots not changing lane decide (mobil_choice, one claim per gap); those changing abort when their new
     follower's gap closes. The event vehicle and the HV are left alone.

@@ -22,18 +22,29 @@ from jaxdrive.params import is_concrete
 from jaxdrive.sim.config import SimConfig, SimParams
 from jaxdrive.sim.events import EventLog, ScenarioValues, event_log0, scenario_params, with_scenario
 from jaxdrive.sim.rollout import CHUNK, rollout
-from jaxdrive.sim.state import Scene, init_state
+from jaxdrive.sim.state import Scene, SimState, init_state
+
+
+def scene_params(key, scene: Scene, values: ScenarioValues, params: SimParams) -> SimParams:
+    """One scene's SimParams under its scenario values (scenario_params drawn from ``key``); respawns keep the
+    scene's density."""
+    p = with_scenario(params, scenario_params(key, values, scene.s.shape[0]))
+    return p.replace(keep_tvs=(jnp.sum(scene.valid) - 1).astype(jnp.float32))
+
+
+def scene_state(scene: Scene, params: SimParams, road: rd.Road) -> SimState:
+    """The state a scenario run starts from: init_state with an empty event log, no lane-change wish and
+    full-size lane-change paths."""
+    n = scene.s.shape[0]
+    return init_state(scene, params, road)._replace(event=event_log0(), lc_wish=jnp.zeros(n, jnp.float32),
+                                                    lc_scale=jnp.ones(n, jnp.float32))
 
 
 def simulate_scenario(key, scene: Scene, values: ScenarioValues, params: SimParams, road: rd.Road, q,
                       cfg: SimConfig, n_decisions: int):
     """One scene under its scenario values: (final state, records). Same key => same slots, events, result."""
-    p = with_scenario(params, scenario_params(key, values, scene.s.shape[0]))
-    p = p.replace(keep_tvs=(jnp.sum(scene.valid) - 1).astype(jnp.float32))  # respawns keep the scene's density
-    n = scene.s.shape[0]
-    st = init_state(scene, p, road)._replace(event=event_log0(), lc_wish=jnp.zeros(n, jnp.float32),
-                                             lc_scale=jnp.ones(n, jnp.float32))
-    return rollout(key, st, p, road, q, cfg, n_decisions)
+    p = scene_params(key, scene, values, params)
+    return rollout(key, scene_state(scene, p, road), p, road, q, cfg, n_decisions)
 
 
 def cell_tvs(values: ScenarioValues) -> bool:
